@@ -1,0 +1,1 @@
+"""The ``snowlo`` command line (typer). Torch-side modules are imported lazily inside commands."""

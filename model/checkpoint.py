@@ -1,0 +1,104 @@
+"""Checkpoints: {format, config, state_dict, meta}, read back with ``torch.load(weights_only=True)``."""
+
+from __future__ import annotations
+
+import datetime
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+import snowlo
+
+from ..runtime.config import ModelConfig
+from .network import SnowLO
+
+CHECKPOINT_FORMAT = "snowlo-checkpoint/1"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used; the message names the file and the problem."""
+
+
+def save_checkpoint(model: SnowLO, path: str | os.PathLike, extra_meta: dict | None = None) -> Path:
+    """Write atomically (temporary file + rename), so a crash never leaves half a checkpoint."""
+    path = Path(path)
+    payload = {
+        "format": CHECKPOINT_FORMAT,
+        "config": _plain(model.config.to_dict()),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "meta": {
+            "snowlo_version": snowlo.__version__,
+            "torch_version": torch.__version__,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            **(extra_meta or {}),
+        },
+    }
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict:
+    """The raw checkpoint dict, validated for format; raises CheckpointError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # pickle, zip or weights_only refusals all mean "not ours"
+        raise CheckpointError(f"{path}: not a snowlo checkpoint (torch.load failed: {exc.__class__.__name__}: {str(exc)[:200]})") from None
+    if not isinstance(payload, dict) or "format" not in payload:
+        raise CheckpointError(f"{path}: not a snowlo checkpoint (no 'format' entry)")
+    fmt = payload["format"]
+    if fmt != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: unknown checkpoint format {fmt!r}; this snowlo reads {CHECKPOINT_FORMAT!r}")
+    for key in ("config", "state_dict", "meta"):
+        if key not in payload:
+            raise CheckpointError(f"{path}: checkpoint has no {key!r} entry")
+    return payload
+
+
+def load_checkpoint(path: str | os.PathLike) -> SnowLO:
+    """Rebuild the model from its stored config and load the weights strictly."""
+    payload = read_checkpoint(path)
+    try:
+        config = ModelConfig.from_dict(payload["config"])
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: invalid model config: {exc}") from None
+    model = SnowLO(config)
+    expected = model.state_dict()
+    state = payload["state_dict"]
+    missing = sorted(set(expected) - set(state))
+    unexpected = sorted(set(state) - set(expected))
+    mismatched = [
+        f"{k}: checkpoint {tuple(state[k].shape)} vs model {tuple(expected[k].shape)}"
+        for k in sorted(set(state) & set(expected))
+        if tuple(state[k].shape) != tuple(expected[k].shape)
+    ]
+    if missing or unexpected or mismatched:
+        lines = [f"{path}: state_dict does not match the model built from its config:"]
+        lines += [f"  missing key: {k}" for k in missing]
+        lines += [f"  unexpected key: {k}" for k in unexpected]
+        lines += [f"  shape mismatch: {m}" for m in mismatched]
+        raise CheckpointError("\n".join(lines))
+    model.load_state_dict(state)
+    model.eval()
+    return model
+
+
+def _plain(value):
+    """Tuples -> lists, so the config survives torch.load(weights_only=True) everywhere."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value

@@ -1,0 +1,94 @@
+"""Small building blocks shared by the network: gathers, MLPs, attention, PointConv, IDW up-sampling.
+
+Layout is channels-last everywhere: points are (B, N, C); grouped neighbourhoods are (B, N, k, C).
+Every op here exports to plain ONNX (GatherElements, MatMul, Softmax, ScatterElements).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+
+def gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """values (B, N, C), index (B, ...) int64 -> (B, ..., C): values[b, index[b, ...]]."""
+    batch, channels = values.shape[0], values.shape[-1]
+    flat = index.reshape(batch, -1, 1).expand(-1, -1, channels)
+    return torch.gather(values, 1, flat).reshape(*index.shape, channels)
+
+
+def gather_scalar(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """values (B, N), index (B, ...) -> (B, ...)."""
+    return gather(values.unsqueeze(-1), index).squeeze(-1)
+
+
+def scatter_max(values: torch.Tensor, index: torch.Tensor, size: int | torch.SymInt) -> torch.Tensor:
+    """Largest of ``values`` (B, ...) landing on each of ``size`` slots via ``index`` (B, ...); 0 elsewhere.
+
+    Used with values in [0, 1], so the zero start never wins over a real value. This is the paper's
+    "scatter back ... select maximum" conflict rule for points shared by several patches.
+    """
+    batch = values.shape[0]
+    out = values.new_zeros(batch, size)
+    return out.scatter_reduce(1, index.reshape(batch, -1), values.reshape(batch, -1), reduce="amax", include_self=True)
+
+
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+    """softmax(Q K^T / sqrt(d_k)) V over the second-to-last axis (paper eqs. A_2, A).
+
+    Written out rather than F.scaled_dot_product_attention: on CPU that falls back to a math path
+    with extra masking passes over the score matrix (a third of the l0 non-local block's time).
+    """
+    scores = torch.matmul(q, k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
+    return torch.matmul(torch.softmax(scores, dim=-1), v)
+
+
+class MLP(nn.Sequential):
+    """Shared per-point MLP (a 1x1 convolution in channels-last form) with LeakyReLU after each layer."""
+
+    def __init__(self, widths: tuple[int, ...] | list[int], slope: float, last_activation: bool = True):
+        layers: list[nn.Module] = []
+        for i, (a, b) in enumerate(zip(widths, widths[1:])):
+            layers.append(nn.Linear(a, b))
+            if last_activation or i < len(widths) - 2:
+                layers.append(nn.LeakyReLU(slope))
+        super().__init__(*layers)
+
+
+class PointConv(nn.Module):
+    """PointConv (Wu et al. 2019) in its efficient form: out = Linear(sum_k f_k WeightNet(rel_k)^T).
+
+    ``features`` (B, N, k, C_in) are neighbour features, ``rel`` (B, N, k, 3) neighbour minus centre.
+    The relative position is appended to the features, as in PointConv.
+    """
+
+    def __init__(self, in_channels: int, out_channels: int, weightnet_width: int, slope: float):
+        super().__init__()
+        self.weightnet = MLP((3, 8, weightnet_width), slope)
+        self.linear = nn.Linear((in_channels + 3) * weightnet_width, out_channels)
+        self.act = nn.LeakyReLU(slope)
+
+    def forward(self, features: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+        f = torch.cat([features, rel], dim=-1).transpose(-1, -2)  # (B, N, C+3, k)
+        agg = torch.matmul(f, self.weightnet(rel))  # (B, N, C+3, W)
+        return self.act(self.linear(agg.flatten(-2)))
+
+
+def upsample_idw(fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor, up_idx: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """Inverse-distance interpolation of coarse ``values`` at fine points from their 3 nearest coarse points."""
+    nbr = gather(coarse_xyz, up_idx)  # (B, N, 3, 3)
+    dist = torch.linalg.vector_norm(nbr - fine_xyz.unsqueeze(2), dim=-1).clamp_min(1e-8)
+    w = 1.0 / dist
+    w = w / w.sum(dim=-1, keepdim=True)
+    return (gather(values, up_idx) * w.unsqueeze(-1)).sum(dim=2)
+
+
+def init_weights(module: nn.Module) -> None:
+    """Kaiming-uniform for LeakyReLU(0.1) nets, zero biases: deterministic under torch.manual_seed."""
+    for m in module.modules():
+        if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d)):
+            nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5))
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)

@@ -1,0 +1,30 @@
+"""Unsupervised point-to-plane loss (paper eq. loss; DESIGN section 3).
+
+For each level's composed pose (R^l, t^l): mean over source l0 points p of |n_q . (R p + t - q)|,
+q the nearest target l0 point to R p + t and n_q its normal; the levels are summed.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from .layers import gather
+from .neighbours import NeighbourSearch
+from .solver import transform_points
+
+
+def point_to_plane_loss(
+    level_poses: list[torch.Tensor],
+    source_xyz: torch.Tensor,
+    target_xyz: torch.Tensor,
+    target_normals: torch.Tensor,
+    neighbour_search: NeighbourSearch,
+) -> torch.Tensor:
+    total = source_xyz.new_zeros((), dtype=torch.float64)
+    for pose in level_poses:
+        moved = transform_points(pose, source_xyz)  # (B, N, 3) float64
+        nearest = neighbour_search(target_xyz, moved.float(), 1)  # (B, N, 1)
+        q = gather(target_xyz, nearest).squeeze(2).double()
+        n_q = gather(target_normals, nearest).squeeze(2).double()
+        total = total + ((moved - q) * n_q).sum(-1).abs().mean()
+    return total

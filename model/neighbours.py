@@ -1,0 +1,49 @@
+"""Pluggable neighbour search for the warp-dependent kNN inside ``forward`` (cost volume, loss).
+
+``TorchKnn`` (default) is exact brute force on tensors; ``HostKnn`` calls the runtime's
+``geometry.knn`` (scipy kd-tree), i.e. exactly what the deployed runtime does. Parity checks that
+both give the same neighbour sets on the test frames. Indices carry no gradient.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+import torch
+
+from ..runtime import geometry
+
+
+class NeighbourSearch(Protocol):
+    def __call__(self, ref: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
+        """ref (B, N, 3), query (B, M, 3) -> (B, M, k) int64 indices into ref, nearest first."""
+        ...
+
+
+class TorchKnn:
+    """Brute-force kNN in chunks of queries (keeps the distance matrix at a few hundred MB)."""
+
+    def __init__(self, chunk: int = 4096):
+        self.chunk = chunk
+
+    @torch.no_grad()
+    def __call__(self, ref: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
+        ref, query = ref.detach().float(), query.detach().float()
+        parts = []
+        for start in range(0, query.shape[1], self.chunk):
+            q = query[:, start : start + self.chunk]
+            d = torch.cdist(q, ref, compute_mode="donot_use_mm_for_euclid_dist")
+            parts.append(d.topk(k, dim=-1, largest=False, sorted=True).indices)
+        return torch.cat(parts, dim=1)
+
+
+class HostKnn:
+    """The runtime's kd-tree kNN, per batch element."""
+
+    @torch.no_grad()
+    def __call__(self, ref: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
+        r = ref.detach().cpu().numpy()
+        q = query.detach().cpu().numpy()
+        idx = np.stack([geometry.knn(r[b], q[b], k) for b in range(len(r))])
+        return torch.from_numpy(idx).to(ref.device)

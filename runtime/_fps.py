@@ -1,0 +1,98 @@
+"""Exact farthest point sampling, compiled with numba.
+
+Why our own kernel: fpsample's fast QuickFPS (``bucket_fps_kdline_sampling``) is exact but ignores
+the requested start index (it starts from a point of its internal kd-order), so its start cannot be
+documented; its plain exact ``fps_sampling`` takes ~40 ms for 8192 -> 2048 here, over the 20 ms budget.
+This kernel is the textbook algorithm with one exact pruning rule, in the spirit of QuickFPS:
+points are bucketed into grid cells with tight bounding boxes; a cell whose every point is already
+closer to the chosen set than the new pick can possibly be (lower bound = squared distance from the
+pick to the cell's box >= the cell's largest running distance) is skipped without touching its points.
+Skipping never changes a running distance, so the picks are those of the literal algorithm.
+Ties are broken towards the smaller original index, as ``numpy.argmax`` does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, nogil=True)
+def _fps_kernel(pts: np.ndarray, order: np.ndarray, cell_start: np.ndarray, m: int, start: int) -> np.ndarray:
+    # pts: points sorted by cell (float64), order[i] = original index of pts[i]
+    n = pts.shape[0]
+    n_cells = cell_start.shape[0] - 1
+    lo = np.empty((n_cells, 3))
+    hi = np.empty((n_cells, 3))
+    cell_max = np.full(n_cells, np.inf)
+    cell_arg = np.empty(n_cells, np.int64)  # sorted position of the cell's farthest point
+    for c in range(n_cells):
+        for a in range(3):
+            lo[c, a] = np.inf
+            hi[c, a] = -np.inf
+        for i in range(cell_start[c], cell_start[c + 1]):
+            for a in range(3):
+                lo[c, a] = min(lo[c, a], pts[i, a])
+                hi[c, a] = max(hi[c, a], pts[i, a])
+        cell_arg[c] = cell_start[c]
+    dist = np.full(n, np.inf)
+    out = np.empty(m, np.int64)
+    # sorted position of the start point
+    cur = 0
+    for i in range(n):
+        if order[i] == start:
+            cur = i
+    for s in range(m):
+        out[s] = order[cur]
+        cx, cy, cz = pts[cur, 0], pts[cur, 1], pts[cur, 2]
+        for c in range(n_cells):
+            # squared distance from the pick to the cell's box: a lower bound for every member
+            dx = max(lo[c, 0] - cx, 0.0, cx - hi[c, 0])
+            dy = max(lo[c, 1] - cy, 0.0, cy - hi[c, 1])
+            dz = max(lo[c, 2] - cz, 0.0, cz - hi[c, 2])
+            if dx * dx + dy * dy + dz * dz >= cell_max[c]:
+                continue
+            best = -1.0
+            best_i = cell_start[c]
+            for i in range(cell_start[c], cell_start[c + 1]):
+                ex = pts[i, 0] - cx
+                ey = pts[i, 1] - cy
+                ez = pts[i, 2] - cz
+                d = ex * ex + ey * ey + ez * ez
+                if d < dist[i]:
+                    dist[i] = d
+                d = dist[i]
+                if d > best or (d == best and order[i] < order[best_i]):
+                    best = d
+                    best_i = i
+            cell_max[c] = best
+            cell_arg[c] = best_i
+        best = -1.0
+        best_i = 0
+        for c in range(n_cells):
+            d = cell_max[c]
+            i = cell_arg[c]
+            if d > best or (d == best and order[i] < order[best_i]):
+                best = d
+                best_i = i
+        cur = best_i
+    return out
+
+
+def farthest_point_sample_exact(xyz: np.ndarray, m: int, start: int = 0, points_per_cell: int = 48) -> np.ndarray:
+    pts = np.asarray(xyz, dtype=np.float64)
+    n = len(pts)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    extent = np.maximum(hi - lo, 1e-9)
+    # cubic cells sized so that a cell holds ~points_per_cell points on average
+    n_cells_target = max(1, n // points_per_cell)
+    side = (np.prod(extent) / n_cells_target) ** (1.0 / 3.0)
+    side = max(side, extent.max() / 64.0)
+    dims = np.minimum(np.ceil(extent / side).astype(np.int64), 64)
+    dims = np.maximum(dims, 1)
+    cell = np.minimum(((pts - lo) / extent * dims).astype(np.int64), dims - 1)
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    _, counts = np.unique(key, return_counts=True)  # non-empty cells only
+    cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return _fps_kernel(np.ascontiguousarray(pts[order]), order.astype(np.int64), cell_start, int(m), int(start))

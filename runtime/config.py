@@ -1,0 +1,110 @@
+"""The one typed configuration of the network and its host geometry.
+
+It lives in the torch-free runtime because the deployed runtime needs the same numbers (points per
+level, neighbour counts, patch size) to build a frame's host indices; ``snowlo.model`` re-exports it.
+Defaults follow DESIGN section 4: the paper first, HPPLO-Net where the paper is silent, and our own
+documented choices (docs/paper-silent.md) where both are.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any, Literal
+
+NonLocalVariant = Literal["global", "superpoint", "none"]
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    # --- pyramid (paper III-A, IV-A) ---
+    points_per_level: tuple[int, int, int, int] = (8192, 2048, 512, 128)
+    # --- feature pyramid (HPPLO-Net "down" preset) ---
+    feature_widths: tuple[int, int, int, int] = (32, 64, 128, 256)
+    normal_conv_widths: tuple[int, int] = (16, 16)  # l0 input conv on normals 3 -> 16 -> 16
+    grouping_k: int = 12  # PointConv down-sampling neighbours (l-1 points around each l point)
+    cost_volume_k: int = 16  # neighbours of warped P_l in Q_l
+    flow_k: int = 9  # neighbours of P_l in P_l for the scene-flow PointConv
+    weightnet_width: int = 8  # PointConv WeightNet output channels
+    leaky_slope: float = 0.1
+    # --- non-local block at l0 (paper: "non-local network"; variant is ours) ---
+    nonlocal_variant: NonLocalVariant = "global"
+    nonlocal_width: int = 16
+    # --- outlier removal filter (paper III-B) ---
+    patch_size: int = 128  # M: l0 points per superpoint patch (paper silent)
+    psm_hidden: tuple[int, ...] = (16, 16)  # MLP(SA) -> [0, 1]
+    attention_dk: int = 32  # d_k of MPWP self- and cross-attention
+    prepool_widths: tuple[int, ...] = (32, 32)  # Conv2d over (patch, point)
+    postpool_widths: tuple[int, ...] = (32,)  # Conv1d over points, then -> 1
+    uncovered_weight: float = 0.0  # weight of l0 points that no patch covers (see docs)
+    mask_ratio: float = 0.01  # intensity threshold tau = ratio * max(I) (paper eq. mask)
+    range_scale: float = 30.0  # R fed to MPWP is r / range_scale (crop radius)
+    # --- ablation switches (paper Tables ablation) ---
+    use_psm: bool = True
+    use_mpwp: bool = True
+    use_mask: bool = True
+    # --- pose estimator ---
+    flow_widths: tuple[int, int, int, int] = (32, 32, 64, 64)  # scene-flow hidden width per level
+
+    def __post_init__(self) -> None:
+        n = self.points_per_level
+        if len(n) != 4 or any(b > a for a, b in zip(n, n[1:])):
+            raise ValueError(f"points_per_level must be 4 non-increasing counts, got {n}")
+        if len(self.feature_widths) != 4 or len(self.flow_widths) != 4:
+            raise ValueError("feature_widths and flow_widths need one entry per level (4)")
+        if self.patch_size > n[0]:
+            raise ValueError(f"patch_size {self.patch_size} exceeds the l0 point count {n[0]}")
+        if min(self.grouping_k, self.flow_k) > n[3] or self.cost_volume_k > n[3]:
+            raise ValueError("neighbour counts must not exceed the coarsest level's point count")
+        if self.nonlocal_variant not in ("global", "superpoint", "none"):
+            raise ValueError(f"unknown nonlocal_variant {self.nonlocal_variant!r}")
+
+    # ----- serialisation (checkpoints, manifests) -----
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(known))
+        if unknown:
+            raise ValueError(f"unknown ModelConfig fields: {', '.join(unknown)}")
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**values)
+
+    def config_hash(self) -> str:
+        """sha256 of the canonical JSON form; stamped into every exported graph."""
+        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    @classmethod
+    def small(cls, **overrides: Any) -> "ModelConfig":
+        """A tiny configuration for fast tests (same structure, fewer points and channels)."""
+        base = dict(
+            points_per_level=(512, 128, 64, 16),
+            feature_widths=(16, 16, 32, 32),
+            normal_conv_widths=(8, 8),
+            nonlocal_width=8,
+            patch_size=32,
+            attention_dk=8,
+            psm_hidden=(8,),
+            prepool_widths=(8,),
+            postpool_widths=(8,),
+            flow_widths=(8, 8, 16, 16),
+            grouping_k=8,
+            cost_volume_k=8,
+            flow_k=6,
+            weightnet_width=4,
+        )
+        base.update(overrides)
+        return cls(**base)
+
+
+def config_field_table() -> list[tuple[str, Any]]:
+    """(name, default) of every field, for ``snowlo info``."""
+    return [(f.name, f.default) for f in dataclasses.fields(ModelConfig)]
+
+
+__all__ = ["ModelConfig", "NonLocalVariant", "config_field_table"]

@@ -1,0 +1,216 @@
+"""Host geometry: the one implementation of FPS, kNN, the intensity mask and spherical Moran's I.
+
+Used by training (the model's data pipeline), export, parity and the deployed runtime alike, so the
+torch model and the ONNX graphs are always fed the very same indices (DESIGN sections 2, 3, 6).
+numpy + scipy + numba only; never torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ._fps import farthest_point_sample_exact
+from .config import ModelConfig
+
+MORANS_EPS = 1e-6  # rad^2, keeps w_kj finite for points at the same angle (DESIGN section 3)
+MORANS_FLAT = 1e-12  # sum of squared range deviations below which a patch scores 0
+
+
+def farthest_point_sample(xyz: np.ndarray, m: int, start: int = 0) -> np.ndarray:
+    """Exact FPS: ``m`` indices into ``xyz``; each pick is the point farthest from the picks before it.
+
+    Deterministic: starts at index ``start`` (default 0, the first point of the input order) and
+    breaks distance ties towards the smaller index. Distances are squared Euclidean in float64.
+    """
+    xyz = _points(xyz, "xyz")
+    if not 1 <= m <= len(xyz):
+        raise ValueError(f"cannot sample {m} points from {len(xyz)}")
+    if not 0 <= start < len(xyz):
+        raise ValueError(f"start index {start} outside 0..{len(xyz) - 1}")
+    return farthest_point_sample_exact(xyz, m, start)
+
+
+def knn(ref: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
+    """Indices into ``ref`` of the ``k`` nearest points of each query point, nearest first.
+
+    Returns (len(query), k) int64. A query point that is also in ``ref`` finds itself first.
+    """
+    ref = _points(ref, "ref")
+    query = _points(query, "query")
+    if not 1 <= k <= len(ref):
+        raise ValueError(f"k={k} needs 1..{len(ref)} reference points")
+    _, idx = cKDTree(ref).query(query, k=k)
+    return np.asarray(idx, dtype=np.int64).reshape(len(query), k)
+
+
+def intensity_mask(intensity: np.ndarray, ratio: float = 0.01) -> np.ndarray:
+    """Paper eq. (mask): keep (True) iff I >= ratio * max(I); scale-free (KITTI 0..1, WADS 0..255)."""
+    intensity = np.asarray(intensity, dtype=np.float64).reshape(-1)
+    if intensity.size == 0:
+        raise ValueError("intensity_mask: no points")
+    if not np.isfinite(intensity).all():
+        raise ValueError("intensity_mask: intensity has NaN or inf values")
+    return intensity >= ratio * intensity.max()
+
+
+def spherical_morans_i(xyz: np.ndarray, patches: np.ndarray) -> np.ndarray:
+    """Global Moran's I of the range inside each patch (paper eqs. sa, wij; DESIGN section 3).
+
+    ``patches`` is (S, M) indices into ``xyz``. Returns (S,) float32, computed in float64.
+    w_kj = 1 / (dtheta^2 + dphi^2 + eps) for k != j with dtheta wrapped to (-pi, pi]; w_kk = 0.
+    A patch with constant range (sum of squared deviations < 1e-12) scores 0.
+    """
+    xyz = _points(xyz, "xyz")
+    patches = np.asarray(patches, dtype=np.int64)
+    if patches.ndim != 2:
+        raise ValueError(f"patches must be (S, M), got shape {patches.shape}")
+    p = xyz[patches]  # (S, M, 3)
+    r = np.linalg.norm(p, axis=-1)
+    theta = np.arctan2(p[..., 1], p[..., 0])
+    phi = np.arcsin(np.clip(p[..., 2] / np.maximum(r, 1e-12), -1.0, 1.0))
+    d_theta = theta[:, :, None] - theta[:, None, :]
+    d_theta = np.pi - np.mod(np.pi - d_theta, 2.0 * np.pi)  # wrap to (-pi, pi]
+    d_phi = phi[:, :, None] - phi[:, None, :]
+    w = 1.0 / (d_theta**2 + d_phi**2 + MORANS_EPS)
+    m = patches.shape[1]
+    w[:, np.arange(m), np.arange(m)] = 0.0
+    dev = r - r.mean(axis=1, keepdims=True)
+    num = np.einsum("sk,skj,sj->s", dev, w, dev)
+    den = (dev**2).sum(axis=1)
+    flat = den < MORANS_FLAT
+    sa = (m / w.sum(axis=(1, 2))) * num / np.where(flat, 1.0, den)
+    return np.where(flat, 0.0, sa).astype(np.float32)
+
+
+@dataclass
+class Pyramid:
+    """All frame-constant host indices of one frame (DESIGN section 2).
+
+    Level l points are ``xyz[level_points[l]]`` (level_points[0] = arange(N0)).
+    - ``fps_idx[l-1]``   (N_l,)         indices of level l points into level l-1 (l = 1..3)
+    - ``group_idx[l-1]`` (N_l, k_g)     level l-1 neighbours of each level l point (PointConv down)
+    - ``patch_idx``      (N_3, M)       the M nearest l0 points of each l3 superpoint
+    - ``up_idx[l]``      (N_l, 3)       3 nearest level l+1 points of each level l point (l = 0..2)
+    - ``flow_idx[l]``    (N_l, k_f)     level l neighbours of each level l point (scene-flow PointConv)
+    Rigid warps keep all of these valid, which is why they can be computed once per frame.
+    """
+
+    fps_idx: tuple[np.ndarray, np.ndarray, np.ndarray]
+    group_idx: tuple[np.ndarray, np.ndarray, np.ndarray]
+    patch_idx: np.ndarray
+    up_idx: tuple[np.ndarray, np.ndarray, np.ndarray]
+    flow_idx: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+    level_points: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def build_pyramid(xyz: np.ndarray, config: ModelConfig) -> Pyramid:
+    """FPS chain l0 -> l1 -> l2 -> l3 and every neighbour index the network needs."""
+    xyz = _points(xyz, "xyz")
+    n0 = config.points_per_level[0]
+    if len(xyz) != n0:
+        raise ValueError(f"frame has {len(xyz)} points, the configuration expects {n0} at l0")
+    levels = [np.arange(n0, dtype=np.int64)]
+    fps_idx = []
+    for count in config.points_per_level[1:]:
+        local = farthest_point_sample(xyz[levels[-1]], count)
+        fps_idx.append(local)
+        levels.append(levels[-1][local])
+    pts = [xyz[lv] for lv in levels]
+    group_idx = tuple(knn(pts[l - 1], pts[l], config.grouping_k) for l in (1, 2, 3))
+    up_idx = tuple(knn(pts[l + 1], pts[l], 3) for l in (0, 1, 2))
+    flow_idx = tuple(knn(pts[l], pts[l], config.flow_k) for l in range(4))
+    patch_idx = knn(pts[0], pts[3], config.patch_size)
+    return Pyramid(tuple(fps_idx), group_idx, patch_idx, up_idx, flow_idx, tuple(levels))
+
+
+@dataclass
+class Frame:
+    """One preprocessed scan with everything the encoder needs (float32 points, int64 indices)."""
+
+    xyz: np.ndarray  # (N0, 3) float32
+    normals: np.ndarray  # (N0, 3) float32
+    intensity: np.ndarray  # (N0,) float32
+    mask: np.ndarray  # (N0,) float32, 1 = keep (intensity mask, or all ones when disabled)
+    morans_i: np.ndarray  # (N3,) float32, spherical Moran's I of each superpoint patch
+    pyramid: Pyramid
+
+    def level_xyz(self, level: int) -> np.ndarray:
+        return self.xyz[self.pyramid.level_points[level]]
+
+    def level_normals(self, level: int) -> np.ndarray:
+        return self.normals[self.pyramid.level_points[level]]
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """Every array of the frame under the input names of the graphs (runtime.graphs) and FrameInputs."""
+        p = self.pyramid
+        out = {
+            "xyz": self.xyz,
+            "normals": self.normals,
+            "intensity": self.intensity,
+            "mask": self.mask,
+            "morans_i": self.morans_i,
+            "patch_idx": p.patch_idx,
+        }
+        for i in range(3):
+            out[f"fps_idx{i + 1}"] = p.fps_idx[i]
+            out[f"group_idx{i + 1}"] = p.group_idx[i]
+            out[f"up_idx{i}"] = p.up_idx[i]
+        for i in range(4):
+            out[f"flow_idx{i}"] = p.flow_idx[i]
+        return out
+
+
+def prepare_frame(
+    xyz: np.ndarray, normals: np.ndarray, intensity: np.ndarray | None, config: ModelConfig
+) -> Frame:
+    """Host side of one frame: pyramid indices, intensity mask and per-patch Moran's I.
+
+    ``intensity=None`` (a scan without an intensity field) disables the mask: every point is kept.
+    """
+    xyz = _points(xyz, "xyz").astype(np.float32)
+    normals = _points(normals, "normals").astype(np.float32)
+    if normals.shape != xyz.shape:
+        raise ValueError(f"normals {normals.shape} do not match points {xyz.shape}")
+    if intensity is None:
+        intensity = np.zeros(len(xyz), np.float32)
+        keep = np.ones(len(xyz), bool)
+    else:
+        intensity = np.asarray(intensity, dtype=np.float32).reshape(-1)
+        if len(intensity) != len(xyz):
+            raise ValueError(f"{len(intensity)} intensities for {len(xyz)} points")
+        keep = intensity_mask(intensity, config.mask_ratio) if config.use_mask else np.ones(len(xyz), bool)
+    pyramid = build_pyramid(xyz, config)
+    return Frame(
+        xyz=xyz,
+        normals=normals,
+        intensity=intensity,
+        mask=keep.astype(np.float32),
+        morans_i=spherical_morans_i(xyz, pyramid.patch_idx),
+        pyramid=pyramid,
+    )
+
+
+def _points(a: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim != 2 or a.shape[1] != 3:
+        raise ValueError(f"{name} must be an (N, 3) array, got shape {a.shape}")
+    if not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{name} must be floating point, got {a.dtype}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"{name} has NaN or inf values")
+    return a
+
+
+__all__ = [
+    "Frame",
+    "Pyramid",
+    "build_pyramid",
+    "farthest_point_sample",
+    "intensity_mask",
+    "knn",
+    "prepare_frame",
+    "spherical_morans_i",
+]
