@@ -30,7 +30,7 @@ def save_checkpoint(model: SnowLO, path: str | os.PathLike, extra_meta: dict | N
         "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
         "meta": {
             "snowlo_version": snowlo.__version__,
-            "torch_version": torch.__version__,
+            "torch_version": str(torch.__version__),
             "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
             **(extra_meta or {}),
         },

@@ -29,13 +29,13 @@ fi
 
 PYTHON=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
-.venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v '^WARNING: Location' || true
+.venv/bin/python -m pip install -q --upgrade pip
 
 constraints=${SNOWLO_CONSTRAINTS-constraints/cpu-torch.txt}
 pin=()
 [ -n "$constraints" ] && pin=(-c "$constraints")
 echo "==> installing snowlo[$extras] into .venv"
-.venv/bin/python -m pip install -q "${pin[@]}" -e ".[$extras]" 2>&1 | grep -v '^WARNING: Location' || true
+.venv/bin/python -m pip install -q "${pin[@]}" -e ".[$extras]"
 .venv/bin/python -c "import snowlo.runtime.geometry, open3d, onnxruntime" \
   || { echo "error: the installed environment does not import (see above)" >&2; exit 1; }
 echo "==> ready: .venv/bin/snowlo --help"
