@@ -7,6 +7,7 @@ Errors the user can fix print one line and exit 2; ``--debug`` shows the traceba
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import typer
 from rich.console import Console
@@ -109,6 +110,94 @@ def bench(
     for name, value in extra:
         table.add_row(name, value)
     console.print(table)
+
+
+def _need_export_extra(command: str):
+    try:
+        import torch  # noqa: F401
+        import onnx  # noqa: F401
+    except ImportError as exc:
+        raise fail(f"'snowlo {command}' needs torch and onnx ({exc.name} is missing): pip install 'snowlo[export]'")
+
+
+@app.command()
+def export(
+    checkpoint: Path = typer.Argument(..., help="A snowlo checkpoint (.pt) written by save_checkpoint / snowlo train."),
+    out_dir: Path = typer.Argument(..., help="New model directory to write (graphs + manifest.json)."),
+    force: bool = typer.Option(False, "--force", help="Replace OUT_DIR if it exists (swapped in only when complete)."),
+) -> None:
+    """Export CHECKPOINT to ONNX graphs in OUT_DIR and validate them against torch."""
+    _need_export_extra("export")
+    import json
+    import time
+
+    from snowlo.export import export_model
+
+    t0 = time.perf_counter()
+    with console.status(f"exporting {checkpoint} (tracing, checking, validating each graph)..."):
+        out = export_model(checkpoint, out_dir, overwrite=force)
+    manifest = json.loads((out / "manifest.json").read_text())
+    table = Table(title=f"{out} (opset {manifest['opset']}, config {manifest['config_hash'][:12]})")
+    for col in ("graph", "file", "sha256", "inputs", "outputs"):
+        table.add_column(col)
+    for name, g in manifest["graphs"].items():
+        table.add_row(name, g["file"], g["sha256"][:16], str(len(g["inputs"])), ", ".join(o["name"] for o in g["outputs"]))
+    console.print(table)
+    console.print(f"exported in {time.perf_counter() - t0:.1f} s; validated against torch on the example pair")
+
+
+@app.command()
+def parity(
+    checkpoint: Path = typer.Argument(..., help="The checkpoint the model directory claims to be."),
+    model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
+    frames: int = typer.Option(3, "--frames", min=2, help="Synthetic test frames (consecutive pairs are compared)."),
+    json_file: Path = typer.Option(None, "--json", help="Also write the full report as JSON to this new file."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing --json file."),
+    threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
+) -> None:
+    """Compare the torch model with the exported runtime; exit 0 within tolerance, 1 if not, 2 on bad input."""
+    _need_export_extra("parity")
+    import json
+
+    from snowlo.export import check_parity
+    from snowlo.runtime.files import atomic_write_text
+
+    if json_file is not None and json_file.exists() and not force:
+        raise fail(f"{json_file}: already exists; not overwriting it (pass --force)")
+    with console.status("running torch and the runtime on the same frames..."):
+        report = check_parity(checkpoint, model_dir, frames=frames, threads=threads)
+    tol = report.tolerances
+    for note in report.notes:
+        console.print(f"[yellow]note:[/yellow] {note}")
+    for problem in report.problems:
+        console.print(f"[bold red]FAIL:[/bold red] {problem}")
+    if report.outputs:
+        table = Table(title=f"graph outputs over {report.pairs} pairs (atol {tol['graph_atol']:g}, rtol {tol['graph_rtol']:g})")
+        for col in ("output", "shape", "dtype", "max abs", "max rel", ""):
+            table.add_column(col, justify="right" if col.startswith("max") else "left")
+        for d in report.outputs:
+            table.add_row(d.name, str(d.shape), d.dtype, f"{d.max_abs:.2e}", f"{d.max_rel:.2e}", _mark(d.ok) if not d.problem else f"[red]{d.problem}")
+        console.print(table)
+        poses = Table(title=f"poses (<= {tol['rotation_rad']:g} rad, <= {tol['translation_m']:g} m)")
+        for col in ("pose", "rotation err (rad)", "translation err (m)", ""):
+            poses.add_column(col, justify="left" if col in ("pose", "") else "right")
+        for p in report.poses:
+            poses.add_row(p.name, f"{p.rotation_rad:.2e}", f"{p.translation_m:.2e}", _mark(p.ok))
+        console.print(poses)
+        nbrs = Table(title="cost-volume neighbour sets: torch search vs runtime kNN")
+        for col in ("level", "query points", "differing", ""):
+            nbrs.add_column(col)
+        for n in report.neighbours:
+            nbrs.add_row(str(n.level), str(n.queries), str(n.differing), _mark(n.ok))
+        console.print(nbrs)
+    if json_file is not None:
+        atomic_write_text(json_file, json.dumps(report.to_dict(), indent=2) + "\n", overwrite=force)
+    console.print("[bold green]PARITY OK[/bold green]" if report.ok else "[bold red]PARITY FAILED[/bold red]")
+    raise typer.Exit(0 if report.ok else 1)
+
+
+def _mark(ok: bool) -> str:
+    return "[green]ok[/green]" if ok else "[bold red]FAIL[/bold red]"
 
 
 def fail(message: str, code: int = 2) -> "typer.Exit":

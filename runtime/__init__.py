@@ -1,8 +1,21 @@
-"""Torch-free deployment runtime: numpy + onnxruntime (+ open3d/scipy/numba for geometry and I/O).
+"""Torch-free deployment runtime: numpy + onnxruntime (+ scipy, numba, open3d for geometry and I/O).
 
-Never import torch here (a test proves it).
+Never imports torch (a test proves it). ``Odometry`` is loaded on first use, so that importing the
+geometry (as the torch model's data pipeline does) does not pull in onnxruntime and Open3D.
 """
 
 from .config import ModelConfig
 
-__all__ = ["ModelConfig"]
+__all__ = ["ModelConfig", "Odometry", "Scan", "read_scan"]
+
+
+def __getattr__(name: str):
+    if name == "Odometry":
+        from .odometry import Odometry
+
+        return Odometry
+    if name in ("Scan", "read_scan"):
+        from . import io
+
+        return getattr(io, name)
+    raise AttributeError(f"module 'snowlo.runtime' has no attribute {name!r}")

@@ -49,8 +49,9 @@ def transform_points(t: np.ndarray, xyz: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(r: np.ndarray) -> float:
-    """Geodesic angle (rad) of a rotation matrix."""
-    return float(np.arccos(np.clip((np.trace(r) - 1.0) / 2.0, -1.0, 1.0)))
+    """Geodesic angle (rad) of a rotation matrix; atan2 form, accurate near 0 (arccos is not)."""
+    sin_part = 0.5 * np.linalg.norm([r[2, 1] - r[1, 2], r[0, 2] - r[2, 0], r[1, 0] - r[0, 1]])
+    return float(np.arctan2(sin_part, (np.trace(r) - 1.0) / 2.0))
 
 
 __all__ = ["PINV_RTOL", "euler_zyx_to_matrix", "rotation_angle", "solve_point_to_plane", "transform_points"]

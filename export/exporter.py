@@ -1,0 +1,189 @@
+"""Checkpoint -> model directory: the encoder graph, one flow-head graph per level, manifest.json.
+
+Every graph is declared once in ``snowlo.runtime.graphs`` (names, dtypes, symbolic shapes); here each
+is traced with torch.export (dynamo) at opset 18 with its point counts dynamic, renamed to the
+spec's symbols, stamped with the config hash, checked (onnx.checker full check, strict shape
+inference) and validated against torch on the example inputs before the directory is published.
+The directory appears atomically: it is written under a temporary name and renamed at the end.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import os
+import shutil
+import tempfile
+import warnings
+from pathlib import Path
+
+import onnx
+import onnxruntime as ort
+import torch
+from torch.export import Dim
+
+import snowlo
+
+from ..model import FrameInputs, SnowLO, load_checkpoint
+from ..model.checkpoint import CheckpointError
+from ..runtime.graphs import ENCODER_INPUTS, GraphSpec, graph_specs
+from ..runtime.manifest import DEFAULT_TOLERANCES, MANIFEST_FORMAT, MANIFEST_NAME, sha256_file
+from ..runtime.synthetic import synthetic_frames
+from .validate import compare_outputs, failures
+
+OPSET = 18
+
+
+class ExportError(ValueError):
+    """Export cannot proceed or produced graphs that do not match torch; names the file."""
+
+
+def example_inputs(model: SnowLO, seed: int = 0) -> dict[str, tuple[torch.Tensor, ...]]:
+    """Inputs of every graph on one synthetic pair, captured from a torch forward pass."""
+    frames, _ = synthetic_frames(model.config, 2, seed)
+    source, target = FrameInputs.from_frames([frames[1]]), FrameInputs.from_frames([frames[0]])
+    captured: dict[str, tuple[torch.Tensor, ...]] = {"encoder": source.select(ENCODER_INPUTS)}
+    hooks = [
+        head.register_forward_pre_hook(lambda _m, args, name=f"flow_head{l}": captured.setdefault(name, tuple(a.detach().clone() for a in args)))
+        for l, head in enumerate(model.flow_heads)
+    ]
+    try:
+        with torch.no_grad():
+            model(source, target)
+    finally:
+        for h in hooks:
+            h.remove()
+    return captured
+
+
+def graph_module(model: SnowLO, spec: GraphSpec) -> torch.nn.Module:
+    return model.encoder if spec.name == "encoder" else model.flow_heads[int(spec.name.removeprefix("flow_head"))]
+
+
+def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: GraphSpec, path: Path, config_hash: str) -> None:
+    dynamic = {t.name: {axis: Dim.DYNAMIC for axis, d in enumerate(t.dims) if isinstance(d, str)} for t in spec.inputs}
+    with warnings.catch_warnings(), _quiet_exporter():
+        warnings.simplefilter("ignore")
+        program = torch.onnx.export(
+            module.eval(),
+            args,
+            input_names=spec.input_names,
+            output_names=spec.output_names,
+            dynamic_shapes=dynamic,
+            opset_version=OPSET,
+            dynamo=True,
+            verbose=False,
+        )
+    model = program.model_proto
+    _rename_symbolic_dims(model, spec)
+    meta = {"snowlo_config_hash": config_hash, "snowlo_graph": spec.name, "snowlo_version": snowlo.__version__}
+    for key, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.checker.check_model(model, full_check=True)
+    model = onnx.shape_inference.infer_shapes(model, check_type=True, strict_mode=True)
+    onnx.save_model(model, str(path))
+    names_in = [i.name for i in model.graph.input]
+    names_out = [o.name for o in model.graph.output]
+    if names_in != spec.input_names or names_out != spec.output_names:
+        raise ExportError(f"{path}: exported names {names_in} -> {names_out} differ from the spec of {spec.name!r}")
+
+
+def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike, *, overwrite: bool = False, seed: int = 0) -> Path:
+    """Export a checkpoint to a model directory (DESIGN section 5). Returns the directory."""
+    checkpoint_path, out_dir = Path(checkpoint_path), Path(out_dir)
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
+        raise ExportError(f"{out_dir}: already exists and is not empty; choose a new folder or pass --force to replace it")
+    model = load_checkpoint(checkpoint_path)
+    cfg = model.config
+    config_hash = cfg.config_hash()
+    examples = example_inputs(model, seed)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        graphs = {}
+        for spec in graph_specs(cfg):
+            path = staging / spec.file
+            export_graph(graph_module(model, spec), examples[spec.name], spec, path, config_hash)
+            _self_check(path, spec, graph_module(model, spec), examples[spec.name])
+            graphs[spec.name] = {
+                "file": spec.file,
+                "sha256": sha256_file(path),
+                "inputs": [t.to_dict() for t in spec.inputs],
+                "outputs": [t.to_dict() for t in spec.outputs],
+            }
+        manifest = {
+            "format": MANIFEST_FORMAT,
+            "snowlo_version": snowlo.__version__,
+            "torch_version": str(torch.__version__),
+            "onnx_version": onnx.__version__,
+            "opset": OPSET,
+            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "checkpoint": {"file": checkpoint_path.name, "sha256": sha256_file(checkpoint_path)},
+            "config": cfg.to_dict(),
+            "config_hash": config_hash,
+            "graphs": graphs,
+            "parity_tolerances": dict(DEFAULT_TOLERANCES),
+        }
+        (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
+        _publish(staging, out_dir)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out_dir
+
+
+def _self_check(path: Path, spec: GraphSpec, module: torch.nn.Module, args: tuple[torch.Tensor, ...]) -> None:
+    """onnxruntime vs torch on the example inputs, with the default tolerances."""
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    got = dict(zip(spec.output_names, session.run(None, {n: a.numpy() for n, a in zip(spec.input_names, args)})))
+    with torch.no_grad():
+        want = {n: t.numpy() for n, t in zip(spec.output_names, module(*args))}
+    diffs = compare_outputs(want, got, DEFAULT_TOLERANCES["graph_atol"], DEFAULT_TOLERANCES["graph_rtol"], prefix=spec.name + ".")
+    bad = failures(diffs)
+    if bad:
+        raise ExportError(f"{path}: onnxruntime disagrees with torch: " + "; ".join(d.describe() for d in bad))
+
+
+def _publish(staging: Path, out_dir: Path) -> None:
+    if out_dir.exists():  # --force: swap the old directory out only once the new one is complete
+        old = out_dir.with_name(f".{out_dir.name}.old")
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(out_dir, old)
+        os.replace(staging, out_dir)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(staging, out_dir)
+
+
+def _rename_symbolic_dims(model: onnx.ModelProto, spec: GraphSpec) -> None:
+    """Give the graph's dynamic dims the spec's names (n0, m2, ...) everywhere they occur."""
+    mapping: dict[str, str] = {}
+    for value, t in zip(list(model.graph.input) + list(model.graph.output), spec.inputs + spec.outputs):
+        for dim, want in zip(value.type.tensor_type.shape.dim, t.dims):
+            if isinstance(want, str) and dim.dim_param:
+                mapping.setdefault(dim.dim_param, want)
+    for value in list(model.graph.input) + list(model.graph.output) + list(model.graph.value_info):
+        for dim in value.type.tensor_type.shape.dim:
+            if dim.dim_param in mapping:
+                dim.dim_param = mapping[dim.dim_param]
+
+
+class _quiet_exporter:
+    """The dynamo exporter logs progress lines and torchvision notices at WARNING; keep the CLI clean."""
+
+    def __enter__(self):
+        self.loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._dynamo", "onnxscript")]
+        self.levels = [lg.level for lg in self.loggers]
+        for lg in self.loggers:
+            lg.setLevel(logging.ERROR)
+        return self
+
+    def __exit__(self, *exc):
+        for lg, level in zip(self.loggers, self.levels):
+            lg.setLevel(level)
+        return False
+
+
+__all__ = ["CheckpointError", "ExportError", "OPSET", "example_inputs", "export_model"]

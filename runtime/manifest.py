@@ -1,0 +1,94 @@
+"""The model directory (DESIGN section 5): manifest.json plus one ONNX file per graph.
+
+``open_model_dir`` is the runtime's only way in: it refuses unknown format versions, missing
+graphs and any file whose sha256 differs from the manifest, before a session is created.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import ModelConfig
+from .graphs import GraphSpec, graph_specs
+
+MANIFEST_FORMAT = "snowlo-model/1"
+MANIFEST_NAME = "manifest.json"
+
+# Default parity tolerances (issue: export parity); written into every manifest.
+DEFAULT_TOLERANCES = {
+    "graph_atol": 1e-4,  # |runtime - torch| <= atol + rtol * |torch| for every graph output element
+    "graph_rtol": 1e-3,
+    "rotation_rad": 1e-5,  # per-level and final poses
+    "translation_m": 1e-4,
+}
+
+
+class ModelDirError(ValueError):
+    """A model directory the runtime cannot use; the message names the file and what to do."""
+
+
+@dataclass
+class ModelDir:
+    path: Path
+    manifest: dict
+    config: ModelConfig
+    specs: dict[str, GraphSpec]
+
+    def graph_path(self, name: str) -> Path:
+        return self.path / self.specs[name].file
+
+    @property
+    def tolerances(self) -> dict[str, float]:
+        return {**DEFAULT_TOLERANCES, **self.manifest.get("parity_tolerances", {})}
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def open_model_dir(path: str | Path) -> ModelDir:
+    path = Path(path)
+    manifest_path = path / MANIFEST_NAME
+    if not path.is_dir():
+        raise ModelDirError(f"{path}: not a directory (expected a model directory written by 'snowlo export')")
+    if not manifest_path.is_file():
+        raise ModelDirError(f"{manifest_path}: missing; is {path} a model directory written by 'snowlo export'?")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ModelDirError(f"{manifest_path}: not valid JSON ({exc})") from None
+    fmt = manifest.get("format") if isinstance(manifest, dict) else None
+    if fmt != MANIFEST_FORMAT:
+        raise ModelDirError(
+            f"{manifest_path}: unknown model-directory format {fmt!r}; this snowlo reads {MANIFEST_FORMAT!r}. "
+            "Re-export the checkpoint with this snowlo version ('snowlo export CKPT OUT_DIR')."
+        )
+    try:
+        config = ModelConfig.from_dict(manifest["config"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelDirError(f"{manifest_path}: invalid model config ({exc})") from None
+    specs = {spec.name: spec for spec in graph_specs(config)}
+    graphs = manifest.get("graphs", {})
+    for name, spec in specs.items():
+        entry = graphs.get(name)
+        if entry is None:
+            raise ModelDirError(f"{manifest_path}: no entry for graph {name!r}")
+        file = path / entry["file"]
+        if not file.is_file():
+            raise ModelDirError(f"{file}: graph {name!r} is missing from the model directory")
+        digest = sha256_file(file)
+        if digest != entry["sha256"]:
+            raise ModelDirError(
+                f"{file}: sha256 {digest[:12]}... does not match the manifest ({entry['sha256'][:12]}...); "
+                "the file was modified or corrupted. Re-export the model."
+            )
+        if entry.get("inputs") and [t["name"] for t in entry["inputs"]] != spec.input_names:
+            raise ModelDirError(f"{file}: graph inputs differ from what this snowlo expects for {name!r}")
+    return ModelDir(path, manifest, config, specs)

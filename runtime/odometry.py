@@ -1,0 +1,184 @@
+"""The deployed odometry: host geometry + onnxruntime graphs + float64 solve, no torch.
+
+Per frame:  preprocess -> pyramid, mask, Moran's I (host) -> encoder graph (features, weights)
+Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line):
+    warp P_l by the current pose -> kNN of warped P_l in Q_l (host) -> flow-head graph l
+    -> D_l = P_l + SF_l -> weighted point-to-plane solve (float64) -> T = dT_l T
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from .geometry import Frame, knn, prepare_frame
+from .graphs import GraphSpec
+from .io import Scan
+from .manifest import ModelDirError, open_model_dir
+from .preprocess import PreprocessConfig, preprocess
+from .solver import solve_point_to_plane, transform_points
+
+_NP_DTYPES = {"float32": np.float32, "int64": np.int64}
+
+
+class InputError(ValueError):
+    """An array fed to a graph has the wrong dtype or shape; the message names graph and input."""
+
+
+class GraphSession:
+    """One onnxruntime session, fed and checked by its GraphSpec."""
+
+    def __init__(self, path: Path, spec: GraphSpec, options: ort.SessionOptions):
+        self.spec = spec
+        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+
+    def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        symbols: dict[str, int] = {}
+        for t in self.spec.inputs:
+            if t.name not in feeds:
+                raise InputError(f"{self.spec.name}: missing input {t.name!r}")
+            a = feeds[t.name]
+            if not isinstance(a, np.ndarray) or a.dtype != _NP_DTYPES[t.dtype]:
+                got = a.dtype if isinstance(a, np.ndarray) else type(a).__name__
+                raise InputError(f"{self.spec.name}: input {t.name!r} must be {t.dtype}, got {got}")
+            if a.ndim != len(t.dims):
+                raise InputError(f"{self.spec.name}: input {t.name!r} must have {len(t.dims)} dims {t.dims}, got shape {a.shape}")
+            for axis, (dim, size) in enumerate(zip(t.dims, a.shape)):
+                if isinstance(dim, int) and size != dim:
+                    raise InputError(f"{self.spec.name}: input {t.name!r} axis {axis} must be {dim}, got shape {a.shape}")
+                if isinstance(dim, str) and symbols.setdefault(dim, size) != size:
+                    raise InputError(
+                        f"{self.spec.name}: input {t.name!r} axis {axis} ({dim}) is {size} but another input has {dim}={symbols[dim]}"
+                    )
+        out = self.session.run(self.spec.output_names, {t.name: feeds[t.name] for t in self.spec.inputs})
+        return dict(zip(self.spec.output_names, out))
+
+
+@dataclass
+class EncodedFrame:
+    frame: Frame
+    features: list[np.ndarray]  # (1, N_l, C_l) float32 per level
+    weights: list[np.ndarray]  # (1, N_l) float32 per level
+    xyz: list[np.ndarray] = field(default_factory=list)  # (N_l, 3) float32 per level
+    normals: list[np.ndarray] = field(default_factory=list)
+
+
+@dataclass
+class PairResult:
+    pose: np.ndarray  # (4, 4) float64, maps source into target's frame
+    level_poses: list[np.ndarray]  # composed pose after each level 0..3
+    graph_outputs: dict[str, np.ndarray]  # "flow_head3.scene_flow" -> array, ...
+    knn: dict[int, np.ndarray]  # level -> (N_l, k) cost-volume neighbours used
+
+
+def session_options(threads: int | None) -> ort.SessionOptions:
+    """Explicit threading: ``threads`` intra-op threads (None: all cores), sequential execution."""
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = int(threads) if threads else (os.cpu_count() or 1)
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.log_severity_level = 3
+    return opts
+
+
+class Odometry:
+    """``Odometry(model_dir)``: ``.estimate(source, target)`` for a pair, ``.register(scan)`` streaming."""
+
+    def __init__(self, model_dir: str | Path, threads: int | None = None, preprocess_config: PreprocessConfig | None = None):
+        self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
+        self.config = self.model_dir.config
+        self.preprocess_config = preprocess_config or PreprocessConfig(max_range=self.config.range_scale)
+        options = session_options(threads)
+        self.sessions = {name: GraphSession(self.model_dir.graph_path(name), spec, options) for name, spec in self.model_dir.specs.items()}
+        self.timings_ms: dict[str, float] = {}
+        self.reset()
+
+    # ----- streaming -----
+    def reset(self) -> None:
+        self._previous: EncodedFrame | None = None
+        self._world = np.eye(4)
+
+    def register(self, scan: Scan) -> np.ndarray:
+        """Add the next scan; returns its world pose (the first scan's sensor frame is the world)."""
+        current = self.encode(self.prepare(scan))
+        if self._previous is not None:
+            t0 = time.perf_counter()
+            self._world = self._world @ self.estimate_encoded(current, self._previous).pose
+            self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3
+        self._previous = current  # its encoder outputs serve again when it is the target
+        return self._world.copy()
+
+    # ----- one pair -----
+    def estimate(self, source: Scan, target: Scan) -> np.ndarray:
+        """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
+        return self.estimate_encoded(self.encode(self.prepare(source)), self.encode(self.prepare(target))).pose
+
+    # ----- steps -----
+    def prepare(self, scan: Scan) -> Frame:
+        t0 = time.perf_counter()
+        pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
+        t1 = time.perf_counter()
+        frame = prepare_frame(pre.xyz, pre.normals, pre.intensity, self.config)
+        self.timings_ms.update(preprocess=(t1 - t0) * 1e3, pyramid=(time.perf_counter() - t1) * 1e3)
+        return frame
+
+    def encode(self, frame: Frame) -> EncodedFrame:
+        t0 = time.perf_counter()
+        spec = self.sessions["encoder"].spec
+        arrays = frame.arrays()
+        out = self.sessions["encoder"].run({name: arrays[name][None] for name in spec.input_names})
+        self.timings_ms["encoder"] = (time.perf_counter() - t0) * 1e3
+        return EncodedFrame(
+            frame,
+            [out[f"features{l}"] for l in range(4)],
+            [out[f"weights{l}"] for l in range(4)],
+            [frame.level_xyz(l) for l in range(4)],
+            [frame.level_normals(l) for l in range(4)],
+        )
+
+    def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame) -> PairResult:
+        pose = np.eye(4)
+        level_poses: list[np.ndarray] = [np.eye(4)] * 4
+        outputs: dict[str, np.ndarray] = {}
+        neighbours: dict[int, np.ndarray] = {}
+        coarse: dict[str, np.ndarray] = {}
+        for l in (3, 2, 1, 0):
+            warped = transform_points(pose, source.xyz[l].astype(np.float64))  # P_l^warp
+            normals = source.normals[l].astype(np.float64) @ pose[:3, :3].T
+            warped32 = warped.astype(np.float32)
+            neighbours[l] = knn(target.xyz[l], warped32, self.config.cost_volume_k)
+            head = self.sessions[f"flow_head{l}"]
+            out = head.run(
+                {
+                    "source_xyz": warped32[None],
+                    "source_features": source.features[l],
+                    "target_xyz": target.xyz[l][None],
+                    "target_features": target.features[l],
+                    "knn_idx": neighbours[l][None],
+                    "flow_idx": source.frame.pyramid.flow_idx[l][None],
+                    **coarse,
+                }
+            )
+            outputs.update({f"{head.spec.name}.{k}": v for k, v in out.items()})
+            pseudo_target = warped + out["scene_flow"][0].astype(np.float64)  # D_l = P_l + SF_l
+            delta = solve_point_to_plane(warped, pseudo_target, normals, source.weights[l][0])
+            pose = delta @ pose
+            rewarped = transform_points(delta, warped)
+            if l > 0:  # the flow the rigid residual did not explain, for the next finer level
+                coarse = {
+                    "up_idx": source.frame.pyramid.up_idx[l - 1][None],
+                    "coarse_xyz": rewarped.astype(np.float32)[None],
+                    "coarse_flow": (pseudo_target - rewarped).astype(np.float32)[None],
+                    "coarse_features": out["flow_features"],
+                }
+            level_poses[l] = pose
+        return PairResult(pose, level_poses, outputs, neighbours)
+
+
+__all__ = ["EncodedFrame", "GraphSession", "InputError", "ModelDirError", "Odometry", "PairResult", "session_options"]

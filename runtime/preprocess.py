@@ -1,0 +1,158 @@
+"""The paper's preprocessing (section IV-A; DESIGN section 2), deterministic.
+
+    crop at 30 m -> remove ground (points within 0.5 m of the fitted ground plane)
+    -> 0.2 m voxels -> sample / pad to N0 -> normals at the kept points from raw-cloud
+       neighbourhoods (hybrid radius 4 m, max_nn 50, oriented to the sensor)
+
+Normals are those of the raw cloud (as the paper computes them before downsampling) but are only
+evaluated where they are needed: at the N0 kept points, with neighbourhoods searched in the raw
+cloud. Open3D's ``estimate_normals`` computes them for every raw point, which is 15x the work here.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+from .io import Scan
+
+
+class PreprocessError(ValueError):
+    """A scan that yields no usable frame; the message names the frame."""
+
+
+@dataclass(frozen=True)
+class PreprocessConfig:
+    max_range: float = 30.0  # m, crop radius (paper IV-A)
+    ground_band: float = 0.5  # m, points this close to the ground plane are removed
+    voxel_size: float = 0.2  # m
+    normal_radius: float = 4.0  # m, hybrid search radius
+    normal_max_nn: int = 50
+    # ground fit: RANSAC on a coarse copy of the cloud, plane normal within this angle of +z
+    ground_fit_voxel: float = 0.5
+    ground_fit_threshold: float = 0.15
+    ground_fit_iterations: int = 100
+    ground_max_tilt_deg: float = 20.0
+    seed: int = 0  # RANSAC and sampling seeds: the same scan gives the same frame
+    min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
+
+
+@dataclass
+class Preprocessed:
+    xyz: np.ndarray  # (N0, 3) float32
+    normals: np.ndarray  # (N0, 3) float32, unit, facing the sensor
+    intensity: np.ndarray | None  # (N0,) float32 or None
+    padded: int  # how many of the N0 points are repeats (fewer than N0 voxels)
+    ground_plane: np.ndarray | None  # (4,) a, b, c, d with a x + b y + c z + d = 0, or None
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessConfig()) -> Preprocessed:
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+
+    def lap(name: str) -> None:
+        nonlocal t0
+        now = time.perf_counter()
+        timings[name] = (now - t0) * 1e3
+        t0 = now
+
+    xyz = scan.xyz
+    finite = np.isfinite(xyz).all(axis=1)
+    if scan.intensity is not None:
+        finite &= np.isfinite(scan.intensity)
+    if not finite.any():
+        raise PreprocessError(f"{scan.name}: the scan has no finite points (empty or all NaN)")
+    raw = xyz[finite]
+    intensity = scan.intensity[finite] if scan.intensity is not None else None
+    # crop at max_range
+    keep = np.einsum("ij,ij->i", raw, raw) <= cfg.max_range**2
+    lap("crop")
+    # ground removal
+    plane = _fit_ground(raw[keep], cfg)
+    if plane is not None:
+        keep &= np.abs(raw @ plane[:3] + plane[3]) >= cfg.ground_band
+    lap("ground")
+    if not keep.any():
+        raise PreprocessError(f"{scan.name}: no points left after cropping at {cfg.max_range} m and ground removal")
+    # voxelise (Open3D averages positions and, through the colour channel, intensities)
+    kept = raw[keep]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kept.astype(np.float64)))
+    if intensity is not None:
+        cloud.colors = o3d.utility.Vector3dVector(np.repeat(intensity[keep, None].astype(np.float64), 3, axis=1))
+    cloud = cloud.voxel_down_sample(cfg.voxel_size)
+    vox = np.asarray(cloud.points)
+    vox_i = np.asarray(cloud.colors)[:, 0] if intensity is not None else None
+    lap("voxel")
+    if len(vox) < cfg.min_points:
+        raise PreprocessError(f"{scan.name}: only {len(vox)} points after voxelisation (need >= {cfg.min_points})")
+    # sample / pad to exactly num_points, deterministically
+    rng = np.random.default_rng(cfg.seed)
+    if len(vox) >= num_points:
+        pick = np.sort(rng.choice(len(vox), num_points, replace=False))
+        padded = 0
+    else:  # pad by repeating randomly chosen points (duplicates add no new geometry)
+        padded = num_points - len(vox)
+        pick = np.concatenate([np.arange(len(vox)), np.sort(rng.choice(len(vox), padded, replace=True))])
+    pts = vox[pick]
+    lap("sample")
+    # normals of the raw cloud at the kept points, oriented to the sensor (origin)
+    near = np.einsum("ij,ij->i", raw, raw) <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
+    normals = estimate_normals_at(raw[near], pts, cfg.normal_radius, cfg.normal_max_nn)
+    lap("normals")
+    return Preprocessed(
+        xyz=pts.astype(np.float32),
+        normals=normals.astype(np.float32),
+        intensity=vox_i[pick].astype(np.float32) if vox_i is not None else None,
+        padded=padded,
+        ground_plane=plane,
+        timings_ms=timings,
+    )
+
+
+def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
+    """PCA normals at ``query`` from up to ``max_nn`` cloud neighbours within ``radius`` (Open3D's hybrid
+    search), flipped to face the origin. Fewer than 3 neighbours: the unit vector towards the sensor."""
+    dist, idx = cKDTree(cloud).query(query, k=max_nn, distance_upper_bound=radius)
+    valid = np.isfinite(dist)  # (Q, k); missing neighbours come back as inf / index len(cloud)
+    count = valid.sum(axis=1)
+    nbr = cloud[np.minimum(idx, len(cloud) - 1)]
+    w = valid[..., None].astype(np.float64)
+    mean = (nbr * w).sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = (nbr - mean[:, None]) * w
+    cov = np.einsum("qki,qkj->qij", centred, centred)
+    _, vecs = np.linalg.eigh(cov)
+    normals = vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
+    to_sensor = -query / np.maximum(np.linalg.norm(query, axis=1, keepdims=True), 1e-9)
+    normals = np.where(count[:, None] >= 3, normals, to_sensor)
+    flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
+    normals[flip] *= -1
+    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def _fit_ground(points: np.ndarray, cfg: PreprocessConfig) -> np.ndarray | None:
+    """RANSAC plane on a coarse copy, accepted only if near-horizontal and below the sensor."""
+    if len(points) < 3:
+        return None
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    coarse = cloud.voxel_down_sample(cfg.ground_fit_voxel)
+    # candidates: the lower part of the cloud, so facades cannot win
+    pts = np.asarray(coarse.points)
+    low = pts[pts[:, 2] < np.percentile(pts[:, 2], 40)] if len(pts) > 10 else pts
+    if len(low) < 3:
+        return None
+    o3d.utility.random.seed(cfg.seed)
+    plane, inliers = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(low)).segment_plane(
+        cfg.ground_fit_threshold, 3, cfg.ground_fit_iterations
+    )
+    plane = np.asarray(plane, dtype=np.float64)
+    plane /= np.linalg.norm(plane[:3])
+    if plane[2] < 0:
+        plane = -plane
+    if np.degrees(np.arccos(min(1.0, plane[2]))) > cfg.ground_max_tilt_deg or plane[3] < 0 or len(inliers) < 3:
+        return None  # not a ground plane below the sensor (d > 0 <=> origin above the plane)
+    return plane

@@ -1,0 +1,234 @@
+"""Export, the torch-free runtime and export parity, on real files and real onnxruntime sessions."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import onnx
+import pytest
+import torch
+
+from snowlo.export import check_parity, export_model
+from snowlo.export.exporter import ExportError
+from snowlo.model import FrameInputs, ModelConfig, SnowLO, load_checkpoint, save_checkpoint
+from snowlo.runtime.geometry import prepare_frame
+from snowlo.runtime.manifest import MANIFEST_FORMAT, ModelDirError, open_model_dir, sha256_file
+from snowlo.runtime.odometry import InputError, Odometry
+from snowlo.runtime.synthetic import scene_points, se3, synthetic_frames
+
+
+def lively(model: SnowLO) -> SnowLO:
+    """Scale up the near-zero initial flow outputs so that parity is checked on real motion."""
+    with torch.no_grad():
+        for head in model.flow_heads:
+            head.to_flow.weight.mul_(30.0)
+    return model
+
+
+@pytest.fixture(scope="module")
+def small(tmp_path_factory):
+    root = tmp_path_factory.mktemp("small")
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(lively(SnowLO(ModelConfig.small())), root / "small.pt")
+    return ckpt, export_model(ckpt, root / "model")
+
+
+def test_model_directory_contents(small):
+    ckpt, model_dir = small
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    cfg = ModelConfig.small()
+    assert manifest["format"] == MANIFEST_FORMAT and manifest["opset"] >= 18
+    assert manifest["config"] == json.loads(json.dumps(cfg.to_dict())) and manifest["config_hash"] == cfg.config_hash()
+    assert set(manifest["graphs"]) == {"encoder", "flow_head0", "flow_head1", "flow_head2", "flow_head3"}
+    assert {"torch_version", "onnx_version", "snowlo_version", "parity_tolerances"} <= set(manifest)
+    assert manifest["checkpoint"]["sha256"] == sha256_file(ckpt)
+    for name, entry in manifest["graphs"].items():
+        path = model_dir / entry["file"]
+        assert entry["sha256"] == sha256_file(path)
+        graph = onnx.load(path)
+        onnx.checker.check_model(graph, full_check=True)
+        assert {p.key: p.value for p in graph.metadata_props}["snowlo_config_hash"] == cfg.config_hash()
+        assert max(o.version for o in graph.opset_import if o.domain in ("", "ai.onnx")) >= 18
+        # point counts are symbolic, named as in the manifest
+        for value, spec in zip(graph.graph.input, entry["inputs"]):
+            dims = [d.dim_param or d.dim_value for d in value.type.tensor_type.shape.dim]
+            assert dims == spec["dims"], (name, value.name)
+    assert "n0" in manifest["graphs"]["encoder"]["inputs"][0]["dims"]
+
+
+def test_export_refuses_to_overwrite_and_names_the_folder(small, tmp_path):
+    ckpt, model_dir = small
+    with pytest.raises(ExportError, match=str(model_dir) + ".*already exists"):
+        export_model(ckpt, model_dir)
+
+
+def test_parity_small_config_at_two_point_counts(small):
+    ckpt, model_dir = small
+    report = check_parity(ckpt, model_dir, frames=3)
+    assert report.ok, report.to_dict()
+    assert report.pairs == 2 and {d.name for d in report.outputs} >= {"encoder.weights0", "flow_head0.scene_flow"}
+    assert all(n.queries > 0 for n in report.neighbours)
+    # the motion is real, so the comparison is not between two identities
+    frames, _ = synthetic_frames(ModelConfig.small(), 2, seed=1)
+    est = Odometry(model_dir).estimate_encoded(*(Odometry(model_dir).encode(f) for f in (frames[1], frames[0])))
+    assert np.linalg.norm(est.pose[:3, 3]) > 1e-3
+    # a point count other than the export example's (512 -> 1024 points at l0)
+    other = dataclasses.replace(ModelConfig.small(), points_per_level=(1024, 256, 64, 16))
+    frames, _ = synthetic_frames(other, 3, seed=7)
+    report = check_parity(ckpt, model_dir, test_frames=frames)
+    assert report.ok, report.to_dict()
+    assert report.outputs[0].shape[1] in (16, 64, 256, 1024)
+    assert any(d.shape == (1, 1024, 3) for d in report.outputs)
+
+
+def test_parity_against_another_checkpoint_fails(small, tmp_path):
+    _, model_dir = small
+    torch.manual_seed(99)
+    other = save_checkpoint(lively(SnowLO(ModelConfig.small())), tmp_path / "other.pt")
+    report = check_parity(other, model_dir, frames=2)
+    assert not report.ok
+    assert any(not d.ok for d in report.outputs)
+    assert any("different checkpoint" in n for n in report.notes)
+
+
+def test_tampered_missing_and_unknown_format_model_dirs(small, tmp_path):
+    _, model_dir = small
+    bad = tmp_path / "bad"
+    shutil.copytree(model_dir, bad)
+    data = bytearray((bad / "flow_head1.onnx").read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    (bad / "flow_head1.onnx").write_bytes(bytes(data))
+    with pytest.raises(ModelDirError, match=r"flow_head1\.onnx: sha256 .* does not match the manifest"):
+        Odometry(bad)
+    (bad / "flow_head1.onnx").unlink()
+    with pytest.raises(ModelDirError, match=r"flow_head1\.onnx: graph 'flow_head1' is missing"):
+        open_model_dir(bad)
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    shutil.rmtree(bad)
+    shutil.copytree(model_dir, bad)
+    (bad / "manifest.json").write_text(json.dumps(dict(manifest, format="snowlo-model/7")))
+    with pytest.raises(ModelDirError, match=r"manifest\.json: unknown model-directory format 'snowlo-model/7'.*Re-export"):
+        open_model_dir(bad)
+    with pytest.raises(ModelDirError, match="not a directory"):
+        open_model_dir(tmp_path / "nowhere")
+
+
+def test_wrong_input_shape_or_dtype_is_a_clear_error(small):
+    _, model_dir = small
+    odo = Odometry(model_dir)
+    frames, _ = synthetic_frames(ModelConfig.small(), 1)
+    feeds = {k: v[None] for k, v in frames[0].arrays().items() if k in odo.sessions["encoder"].spec.input_names}
+    with pytest.raises(InputError, match="encoder: input 'xyz' must be float32, got float64"):
+        odo.sessions["encoder"].run(dict(feeds, xyz=feeds["xyz"].astype(np.float64)))
+    with pytest.raises(InputError, match="encoder: input 'patch_idx' axis 2 must be 32"):
+        odo.sessions["encoder"].run(dict(feeds, patch_idx=feeds["patch_idx"][:, :, :5]))
+    with pytest.raises(InputError, match=r"encoder: input 'normals' axis 1 \(n0\) is 100 but another input has n0=512"):
+        odo.sessions["encoder"].run(dict(feeds, normals=feeds["normals"][:, :100]))
+
+
+def test_runtime_exported_graphs_follow_torch_at_another_point_count(small):
+    """Same weights, 2048 points at l0 instead of 512: torch and the runtime still agree."""
+    ckpt, model_dir = small
+    cfg = dataclasses.replace(ModelConfig.small(), points_per_level=(2048, 512, 128, 32))
+    model = SnowLO(cfg).eval()
+    model.load_state_dict(load_checkpoint(ckpt).state_dict())
+    src, tgt = prepare_pair(cfg)
+    odo = Odometry(model_dir)
+    runtime = odo.estimate_encoded(odo.encode(src), odo.encode(tgt))
+    with torch.no_grad():
+        torch_pose = model(FrameInputs.from_frames([src]), FrameInputs.from_frames([tgt])).pose[0].numpy()
+    np.testing.assert_allclose(runtime.pose, torch_pose, atol=1e-5)
+    assert runtime.graph_outputs["flow_head0.scene_flow"].shape == (1, 2048, 3)
+
+
+def prepare_pair(cfg):
+    rng = np.random.default_rng(5)
+    out = []
+    for motion in (se3(rz=0.01, t=(0.5, 0, 0)), np.eye(4)):
+        xyz, n = scene_points(cfg.points_per_level[0], rng)
+        inv = np.linalg.inv(motion)
+        out.append(prepare_frame(xyz @ inv[:3, :3].T + inv[:3, 3], n @ inv[:3, :3].T, rng.uniform(0.1, 1, len(xyz)), cfg))
+    return out
+
+
+def test_runtime_runs_where_torch_cannot_be_imported(small, tmp_path):
+    _, model_dir = small
+    script = textwrap.dedent(
+        f"""
+        import sys, importlib.abc
+        class NoTorch(importlib.abc.MetaPathFinder):
+            def find_spec(self, name, path=None, target=None):
+                if name == "torch" or name.startswith("torch."):
+                    raise ImportError("torch is blocked in this test")
+        sys.meta_path.insert(0, NoTorch())
+        try:
+            import torch
+        except ImportError:
+            pass
+        else:
+            raise SystemExit("torch import was not blocked")
+        import numpy as np
+        from snowlo.runtime import Odometry, Scan
+        from snowlo.runtime.synthetic import scene_points, se3
+        rng = np.random.default_rng(0)
+        scans = []
+        for i in range(3):
+            xyz, _ = scene_points(20000, rng)
+            inv = np.linalg.inv(se3(rz=0.01 * i, t=(0.5 * i, 0, 0)))
+            scans.append(Scan(xyz @ inv[:3, :3].T + inv[:3, 3], rng.uniform(1, 255, len(xyz))))
+        odo = Odometry({str(model_dir)!r}, threads=1)
+        pose = odo.estimate(scans[1], scans[0])
+        assert pose.shape == (4, 4) and np.isfinite(pose).all()
+        worlds = [odo.register(s) for s in scans]
+        assert np.array_equal(worlds[0], np.eye(4))
+        assert "torch" not in sys.modules
+        print("OK", [m for m in sys.modules if m.startswith("snowlo")])
+        """
+    )
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert result.stdout.startswith("OK")
+
+
+def test_streaming_register_runs_the_encoder_once_per_frame(small):
+    _, model_dir = small
+    odo = Odometry(model_dir, threads=1)
+    rng = np.random.default_rng(3)
+    from snowlo.runtime import Scan
+
+    scans = []
+    for i in range(4):
+        xyz, _ = scene_points(20000, rng)
+        inv = np.linalg.inv(se3(rz=0.01 * i, t=(0.6 * i, 0, 0)))
+        scans.append(Scan(xyz @ inv[:3, :3].T + inv[:3, 3], rng.uniform(1, 255, len(xyz))))
+    calls = []
+    encode = odo.encode
+    odo.encode = lambda frame: calls.append(1) or encode(frame)
+    worlds = [odo.register(s) for s in scans]
+    assert len(calls) == 4  # once per frame: frame t is reused as the target of pair (t+1, t)
+    # the streamed world poses are the running product of the pairwise estimates
+    pairwise = [odo.estimate(scans[i + 1], scans[i]) for i in range(3)]
+    want = np.eye(4)
+    for i, rel in enumerate(pairwise):
+        want = want @ rel
+        np.testing.assert_allclose(worlds[i + 1], want, atol=1e-9)
+
+
+@pytest.mark.slow
+def test_parity_default_configuration_at_two_point_counts(tmp_path):
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(SnowLO(ModelConfig()), tmp_path / "default.pt")
+    model_dir = export_model(ckpt, tmp_path / "model")
+    report = check_parity(ckpt, model_dir, frames=2)
+    assert report.ok, report.to_dict()
+    other = dataclasses.replace(ModelConfig(), points_per_level=(4096, 1024, 256, 128))
+    frames, _ = synthetic_frames(other, 2, seed=3)
+    report = check_parity(ckpt, model_dir, test_frames=frames)
+    assert report.ok, report.to_dict()
+    assert any(d.shape == (1, 4096, 3) for d in report.outputs)
