@@ -21,7 +21,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)
 state = {"debug": False}
 
 
@@ -200,8 +200,14 @@ def _mark(ok: bool) -> str:
     return "[green]ok[/green]" if ok else "[bold red]FAIL[/bold red]"
 
 
+def print_error(message: str) -> None:
+    """One red 'error:' and the message verbatim (no markup: paths may contain brackets; no wrapping)."""
+    err_console.print("[bold red]error:[/bold red] ", end="")
+    err_console.print(message, markup=False, highlight=False)
+
+
 def fail(message: str, code: int = 2) -> "typer.Exit":
-    err_console.print(f"[bold red]error:[/bold red] {message}")
+    print_error(message)
     return typer.Exit(code)
 
 
@@ -212,7 +218,7 @@ def main() -> None:
     except (ValueError, FileNotFoundError, OSError) as exc:
         if "--debug" in sys.argv:
             raise
-        err_console.print(f"[bold red]error:[/bold red] {exc}")
+        print_error(str(exc))
         sys.exit(2)
 
 

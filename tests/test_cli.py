@@ -1,0 +1,73 @@
+"""The ``snowlo`` console script, run as a user runs it (subprocess, real files)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from snowlo.export import export_model
+from snowlo.model import ModelConfig, SnowLO, save_checkpoint
+
+SNOWLO = str(Path(sys.executable).with_name("snowlo"))
+
+
+def run(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([SNOWLO, *args], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cli")
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(SnowLO(ModelConfig.small()), root / "a.pt")
+    torch.manual_seed(1)
+    other = save_checkpoint(SnowLO(ModelConfig.small()), root / "b.pt")
+    return ckpt, other, export_model(ckpt, root / "model")
+
+
+def test_help_and_info():
+    out = run("--help")
+    assert out.returncode == 0
+    for command in ("export", "parity", "info", "bench"):
+        assert command in out.stdout
+    info = run("info")
+    assert info.returncode == 0
+    assert "onnxruntime" in info.stdout and "points_per_level" in info.stdout and "(8192, 2048, 512, 128)" in info.stdout
+
+
+def test_parity_exit_codes_and_json(exported, tmp_path):
+    ckpt, other, model_dir = exported
+    report_file = tmp_path / "parity.json"
+    good = run("parity", str(ckpt), str(model_dir), "--frames", "2", "--json", str(report_file))
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert "PARITY OK" in good.stdout and "flow_head0.scene_flow" in good.stdout
+    report = json.loads(report_file.read_text())
+    assert report["ok"] is True and len(report["poses"]) == 5
+    again = run("parity", str(ckpt), str(model_dir), "--frames", "2", "--json", str(report_file))
+    assert again.returncode == 2 and "already exists" in again.stderr
+    bad = run("parity", str(other), str(model_dir), "--frames", "2")
+    assert bad.returncode == 1 and "PARITY FAILED" in bad.stdout
+
+
+def test_unusable_input_exits_2_without_traceback(exported, tmp_path):
+    ckpt, _, model_dir = exported
+    junk = tmp_path / "junk.pt"
+    junk.write_text("hello")
+    out = run("export", str(junk), str(tmp_path / "out"))
+    assert out.returncode == 2
+    assert "junk.pt: not a snowlo checkpoint" in out.stderr and "Traceback" not in out.stderr
+    assert not (tmp_path / "out").exists()
+    tampered = tmp_path / "tampered"
+    shutil.copytree(model_dir, tampered)
+    with open(tampered / "encoder.onnx", "ab") as f:
+        f.write(b"\0")
+    out = run("parity", str(ckpt), str(tampered), "--frames", "2")
+    assert out.returncode == 2 and "encoder.onnx: sha256" in out.stderr and "Traceback" not in out.stderr
+    debug = run("--debug", "parity", str(ckpt), str(tampered), "--frames", "2")
+    assert debug.returncode != 0 and "Traceback" in debug.stderr
