@@ -7,8 +7,10 @@ Errors the user can fix print one line and exit 2; ``--debug`` shows the traceba
 from __future__ import annotations
 
 import sys
+import time
 from pathlib import Path
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -129,7 +131,6 @@ def export(
     """Export CHECKPOINT to ONNX graphs in OUT_DIR and validate them against torch."""
     _need_export_extra("export")
     import json
-    import time
 
     from snowlo.export import export_model
 
@@ -194,6 +195,179 @@ def parity(
         atomic_write_text(json_file, json.dumps(report.to_dict(), indent=2) + "\n", overwrite=force)
     console.print("[bold green]PARITY OK[/bold green]" if report.ok else "[bold red]PARITY FAILED[/bold red]")
     raise typer.Exit(0 if report.ok else 1)
+
+
+@app.command()
+def run(
+    model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
+    data: Path = typer.Argument(..., help="A folder of scans, or a KITTI sequence folder (velodyne/, poses.txt, times.txt, calib.txt)."),
+    out: Path = typer.Option(Path("runs"), "--out", help="Where new run folders are created (never overwritten)."),
+    threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
+    start: int = typer.Option(0, "--start", min=0, help="First scan index."),
+    max_frames: int = typer.Option(None, "--max-frames", min=2, help="At most this many scans."),
+    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
+) -> None:
+    """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
+    import json
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from snowlo.runtime.pipeline import TIMING_COLUMNS, run_sequence
+
+    columns = (TextColumn("[bold]odometry"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeRemainingColumn())
+    with Progress(*columns, console=err_console, transient=True, disable=as_json) as progress:
+        task = progress.add_task("run", total=None, fps="-")
+        t0 = time.perf_counter()
+
+        def on_frame(done: int, total: int) -> None:
+            elapsed = time.perf_counter() - t0
+            progress.update(task, completed=done, total=total, fps=f"{done / elapsed:.1f}")
+
+        result = run_sequence(model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame)
+    stages = {c: float(np.median([row[c] for row in result.timings_ms])) for c in (*TIMING_COLUMNS, "total")}
+    summary = {
+        "run_dir": str(result.run_dir),
+        "frames": len(result.frames),
+        "frames_per_second": result.frames_per_second,
+        "median_ms": stages,
+        "metrics": result.metrics,
+    }
+    if as_json:
+        print(json.dumps(summary, indent=2))
+        return
+    table = Table(title=f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s")
+    table.add_column("stage")
+    table.add_column("median ms / frame", justify="right")
+    for name, ms in stages.items():
+        table.add_row(name, f"{ms:.1f}")
+    console.print(table)
+    if result.metrics:
+        console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
+    console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
+
+
+@app.command("eval")
+def evaluate(
+    gt: Path = typer.Argument(..., help="Ground-truth poses (KITTI 12 columns or TUM 8 columns)."),
+    est: Path = typer.Argument(..., help="Estimated poses, same format family, same number of poses."),
+    plot: Path = typer.Option(None, "--plot", help="Write a top-view trajectory plot (PNG) to this new file."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing --plot file."),
+    as_json: bool = typer.Option(False, "--json", help="Print the metrics as JSON."),
+) -> None:
+    """KITTI t_rel (%), r_rel (deg/100 m) and ATE (m, SE(3)-aligned RMSE) of EST against GT."""
+    import json
+
+    from snowlo.runtime.metrics import absolute_trajectory_error, kitti_errors
+    from snowlo.runtime.plot import plot_trajectories
+    from snowlo.runtime.poses import read_poses
+
+    gt_poses, est_poses = read_poses(gt), read_poses(est)
+    if len(gt_poses) != len(est_poses):
+        raise fail(f"{est}: {len(est_poses)} poses, but the ground truth {gt} has {len(gt_poses)}")
+    if plot is not None and plot.exists() and not force:
+        raise fail(f"{plot}: already exists; not overwriting it (pass --force)")
+    gt_poses = np.linalg.inv(gt_poses[0]) @ gt_poses
+    est_poses = np.linalg.inv(est_poses[0]) @ est_poses
+    t_rel, r_rel = kitti_errors(gt_poses, est_poses)
+    metrics = {"t_rel_percent": t_rel, "r_rel_deg_per_100m": r_rel, "ate_m": absolute_trajectory_error(gt_poses, est_poses), "frames": len(gt_poses)}
+    if plot is not None:
+        extent = np.ptp(gt_poses[:, :3, 3], axis=0)
+        a, b = sorted(np.argsort(extent)[-2:])  # the ground plane: LiDAR x-y, KITTI camera x-z
+        plot_trajectories(plot, gt_poses, {est.name: est_poses}, title=f"{est.name}: t_rel {t_rel:.2f} %, ATE {metrics['ate_m']:.2f} m", axes=(int(a), int(b)))
+    if as_json:
+        print(json.dumps(metrics, indent=2))
+        return
+    console.print(_metrics_table(metrics, f"{est} vs {gt}"))
+    if np.isnan(t_rel):
+        console.print("[yellow]t_rel / r_rel: the path is shorter than 100 m, the shortest KITTI segment[/yellow]")
+    if plot is not None:
+        console.print(f"plot: {plot}")
+
+
+@app.command()
+def simulate(
+    out: Path = typer.Argument(..., help="New folder for the sequence (KITTI layout + SemanticKITTI labels)."),
+    frames: int = typer.Option(100, "--frames", min=1, help="Scans to simulate (10 Hz)."),
+    snow: str = typer.Option("heavy", "--snow", help="none | light | heavy"),
+    seed: int = typer.Option(0, "--seed", help="Scene, trajectory and noise seed; same seed -> identical bytes."),
+    sensor: str = typer.Option("hdl64", "--sensor", help="hdl64 | vlp32 | os1-128"),
+    force: bool = typer.Option(False, "--force", help="Replace OUT if it exists."),
+) -> None:
+    """Simulate a LiDAR sequence in a procedural city, with snow, exact poses and per-point labels."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from snowlo.runtime.simulator import SimConfig, write_sequence
+
+    cfg = SimConfig(frames=frames, snow=snow, seed=seed, sensor=sensor)
+    t0 = time.perf_counter()
+    with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), console=err_console, transient=True) as progress:
+        task = progress.add_task("sim", total=frames)
+        write_sequence(out, cfg, overwrite=force, on_frame=lambda done, total: progress.update(task, completed=done))
+    wall = time.perf_counter() - t0
+    console.print(f"{out}: {frames} scans ({sensor}, snow {snow}, seed {seed}) in {wall:.1f} s = {frames / wall:.1f} frames/s")
+
+
+@app.command()
+def train(
+    data: list[Path] = typer.Argument(..., help="KITTI-layout sequence folders to train on."),
+    out: Path = typer.Option(Path("training"), "--out", help="Folder for checkpoints (last.pt, epoch_NNN.pt) and train_log.csv."),
+    config: Path = typer.Option(None, "--config", help="JSON/TOML with optional 'model' and 'train' tables (ModelConfig / TrainConfig fields)."),
+    epochs: int = typer.Option(None, "--epochs", min=1, help="Total epochs (overrides the config)."),
+    val: Path = typer.Option(None, "--val", help="Held-out sequence with ground truth: t_rel / r_rel each epoch."),
+    resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+) -> None:
+    """Train the network unsupervised (point-to-plane loss) on scans; a checkpoint each epoch."""
+    _need_export_extra("train")
+    import dataclasses
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from snowlo.model.train import TrainConfig
+    from snowlo.model.train import train as run_training
+    from snowlo.runtime.config import ModelConfig
+
+    model_cfg, train_cfg = None, TrainConfig()
+    if config is not None:
+        tables = _read_config_file(config)
+        model_cfg = ModelConfig.from_dict(tables.get("model", {})) if "model" in tables else None
+        train_cfg = TrainConfig.from_dict(tables.get("train", {}))
+    if epochs is not None:
+        train_cfg = dataclasses.replace(train_cfg, epochs=epochs)
+    columns = (TextColumn("[bold]epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn())
+    with Progress(*columns, console=err_console) as progress:
+        task = progress.add_task("train", total=None, epoch=1, loss="-")
+        state = {"epoch": 1}
+
+        def on_step(step: int, total: int, loss: float) -> None:
+            progress.update(task, completed=step, total=total, loss=f"{loss:.4f}", epoch=state["epoch"])
+
+        def on_epoch(log) -> None:
+            state["epoch"] = log.epoch + 1
+            val_text = f", val t_rel {log.val_t_rel:.2f} % r_rel {log.val_r_rel:.2f} deg/100m ATE {log.val_ate:.2f} m" if val else ""
+            progress.console.print(f"epoch {log.epoch}: loss {log.train_loss:.4f}, lr {log.lr:.2g}, {log.seconds:.0f} s{val_text}")
+
+        history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, on_step=on_step, on_epoch=on_epoch)
+    console.print(f"{len(history)} epochs; checkpoints in {out} (last.pt), log {out / 'train_log.csv'}")
+
+
+def _read_config_file(path: Path) -> dict:
+    import json
+    import tomllib
+
+    if not path.is_file():
+        raise fail(f"{path}: no such config file")
+    try:
+        return tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
+    except (ValueError, tomllib.TOMLDecodeError) as exc:
+        raise fail(f"{path}: cannot be parsed ({exc})")
+
+
+def _metrics_table(metrics: dict, title: str) -> Table:
+    table = Table(title=title)
+    for col in ("t_rel (%)", "r_rel (deg/100 m)", "ATE (m)"):
+        table.add_column(col, justify="right")
+    table.add_row(f"{metrics['t_rel_percent']:.3f}", f"{metrics['r_rel_deg_per_100m']:.3f}", f"{metrics['ate_m']:.3f}")
+    return table
 
 
 def _mark(ok: bool) -> str:

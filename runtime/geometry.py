@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ._fps import farthest_point_sample_exact
+from ._kernels import farthest_point_sample_exact
 from .config import ModelConfig
 
 MORANS_EPS = 1e-6  # rad^2, keeps w_kj finite for points at the same angle (DESIGN section 3)

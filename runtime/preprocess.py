@@ -1,7 +1,7 @@
 """The paper's preprocessing (section IV-A; DESIGN section 2), deterministic.
 
     crop at 30 m -> remove ground (points within 0.5 m of the fitted ground plane)
-    -> 0.2 m voxels -> sample / pad to N0 -> normals at the kept points from raw-cloud
+    -> 0.2 m voxels -> sample to N0 (or fill up with raw points) -> normals at the kept points from raw-cloud
        neighbourhoods (hybrid radius 4 m, max_nn 50, oriented to the sensor)
 
 Normals are those of the raw cloud (as the paper computes them before downsampling) but are only
@@ -16,8 +16,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
+from ._kernels import pca_normals
 from .io import Scan
 
 
@@ -33,9 +34,9 @@ class PreprocessConfig:
     normal_radius: float = 4.0  # m, hybrid search radius
     normal_max_nn: int = 50
     # ground fit: RANSAC on a coarse copy of the cloud, plane normal within this angle of +z
-    ground_fit_voxel: float = 0.5
-    ground_fit_threshold: float = 0.15
-    ground_fit_iterations: int = 100
+    ground_fit_voxel: float = 1.0
+    ground_fit_threshold: float = 0.2
+    ground_fit_iterations: int = 60
     ground_max_tilt_deg: float = 20.0
     seed: int = 0  # RANSAC and sampling seeds: the same scan gives the same frame
     min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
@@ -46,7 +47,7 @@ class Preprocessed:
     xyz: np.ndarray  # (N0, 3) float32
     normals: np.ndarray  # (N0, 3) float32, unit, facing the sensor
     intensity: np.ndarray | None  # (N0,) float32 or None
-    padded: int  # how many of the N0 points are repeats (fewer than N0 voxels)
+    padded: int  # how many of the N0 points are raw points filled in (fewer than N0 voxels)
     ground_plane: np.ndarray | None  # (4,) a, b, c, d with a x + b y + c z + d = 0, or None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
@@ -95,10 +96,14 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     if len(vox) >= num_points:
         pick = np.sort(rng.choice(len(vox), num_points, replace=False))
         padded = 0
-    else:  # pad by repeating randomly chosen points (duplicates add no new geometry)
+        pts, pts_i = vox[pick], (vox_i[pick] if vox_i is not None else None)
+    else:
+        # fewer voxels than N0: fill up with distinct raw points of the kept (cropped, non-ground)
+        # cloud, denser where the scan is dense; points repeat only if even those run out
         padded = num_points - len(vox)
-        pick = np.concatenate([np.arange(len(vox)), np.sort(rng.choice(len(vox), padded, replace=True))])
-    pts = vox[pick]
+        extra = np.sort(rng.choice(len(kept), padded, replace=len(kept) < padded))
+        pts = np.concatenate([vox, kept[extra]])
+        pts_i = np.concatenate([vox_i, intensity[keep][extra]]) if vox_i is not None else None
     lap("sample")
     # normals of the raw cloud at the kept points, oriented to the sensor (origin)
     near = np.einsum("ij,ij->i", raw, raw) <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
@@ -107,7 +112,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     return Preprocessed(
         xyz=pts.astype(np.float32),
         normals=normals.astype(np.float32),
-        intensity=vox_i[pick].astype(np.float32) if vox_i is not None else None,
+        intensity=pts_i.astype(np.float32) if pts_i is not None else None,
         padded=padded,
         ground_plane=plane,
         timings_ms=timings,
@@ -117,16 +122,11 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
 def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
     """PCA normals at ``query`` from up to ``max_nn`` cloud neighbours within ``radius`` (Open3D's hybrid
     search), flipped to face the origin. Fewer than 3 neighbours: the unit vector towards the sensor."""
-    dist, idx = cKDTree(cloud).query(query, k=max_nn, distance_upper_bound=radius)
-    valid = np.isfinite(dist)  # (Q, k); missing neighbours come back as inf / index len(cloud)
-    count = valid.sum(axis=1)
-    nbr = cloud[np.minimum(idx, len(cloud) - 1)]
-    w = valid[..., None].astype(np.float64)
-    mean = (nbr * w).sum(axis=1) / np.maximum(count, 1)[:, None]
-    centred = (nbr - mean[:, None]) * w
-    cov = np.einsum("qki,qkj->qij", centred, centred)
-    _, vecs = np.linalg.eigh(cov)
-    normals = vecs[:, :, 0]  # eigenvector of the smallest eigenvalue
+    # pykdtree (OpenMP) builds and answers this 50-NN query in ~2/3 of scipy's time (24 vs 35 ms here)
+    cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
+    dist, idx = KDTree(cloud32, leafsize=16).query(np.ascontiguousarray(query, dtype=np.float32), k=max_nn, distance_upper_bound=radius)
+    count = np.isfinite(dist).sum(axis=1)  # missing neighbours come back as inf, sorted last
+    normals = pca_normals(cloud32, idx, count)  # only the first count[i] (valid) neighbours are read
     to_sensor = -query / np.maximum(np.linalg.norm(query, axis=1, keepdims=True), 1e-9)
     normals = np.where(count[:, None] >= 3, normals, to_sensor)
     flip = np.einsum("ij,ij->i", normals, to_sensor) < 0

@@ -1,6 +1,6 @@
-"""Exact farthest point sampling, compiled with numba.
+"""numba kernels of the host geometry: exact farthest point sampling and PCA normals.
 
-Why our own kernel: fpsample's fast QuickFPS (``bucket_fps_kdline_sampling``) is exact but ignores
+FPS. Why our own kernel: fpsample's fast QuickFPS (``bucket_fps_kdline_sampling``) is exact but ignores
 the requested start index (it starts from a point of its internal kd-order), so its start cannot be
 documented; its plain exact ``fps_sampling`` takes ~40 ms for 8192 -> 2048 here, over the 20 ms budget.
 This kernel is the textbook algorithm with one exact pruning rule, in the spirit of QuickFPS:
@@ -96,3 +96,48 @@ def farthest_point_sample_exact(xyz: np.ndarray, m: int, start: int = 0, points_
     _, counts = np.unique(key, return_counts=True)  # non-empty cells only
     cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
     return _fps_kernel(np.ascontiguousarray(pts[order]), order.astype(np.int64), cell_start, int(m), int(start))
+
+
+@njit(cache=True, nogil=True)
+def pca_normals(cloud: np.ndarray, idx: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Eigenvector of the smallest eigenvalue of each neighbourhood's covariance (unoriented).
+
+    ``idx[i, :count[i]]`` are the neighbours of query i in ``cloud``; fewer than 3 give a zero row.
+    A loop in numba instead of batched numpy: the (Q, k, 3) temporaries cost 3x more here.
+    """
+    q = idx.shape[0]
+    out = np.zeros((q, 3))
+    c = np.zeros((3, 3))
+    for i in range(q):
+        n = count[i]
+        if n < 3:
+            continue
+        mx = my = mz = 0.0
+        for j in range(n):
+            p = idx[i, j]
+            mx += cloud[p, 0]
+            my += cloud[p, 1]
+            mz += cloud[p, 2]
+        mx /= n
+        my /= n
+        mz /= n
+        c[:] = 0.0
+        for j in range(n):
+            p = idx[i, j]
+            dx = cloud[p, 0] - mx
+            dy = cloud[p, 1] - my
+            dz = cloud[p, 2] - mz
+            c[0, 0] += dx * dx
+            c[0, 1] += dx * dy
+            c[0, 2] += dx * dz
+            c[1, 1] += dy * dy
+            c[1, 2] += dy * dz
+            c[2, 2] += dz * dz
+        c[1, 0] = c[0, 1]
+        c[2, 0] = c[0, 2]
+        c[2, 1] = c[1, 2]
+        _, v = np.linalg.eigh(c)
+        out[i, 0] = v[0, 0]
+        out[i, 1] = v[1, 0]
+        out[i, 2] = v[2, 0]
+    return out

@@ -1,0 +1,218 @@
+"""Unsupervised training with the point-to-plane loss (paper III-D, IV-B; DESIGN sections 3, 4).
+
+Pairs of consecutive frames (plus frame skips as augmentation) from KITTI-layout folders; host
+indices are computed in data-loader workers by the same runtime geometry the deployment uses.
+Adam (lr 1e-3, betas (0.9, 0.99), weight decay 1e-5) with a step decay every 20 epochs.
+A checkpoint is written atomically after every epoch; ``resume`` continues exactly: the shuffling
+of epoch e depends only on (seed, e), and the model, optimiser and scheduler states are restored.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence as Seq
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from ..runtime.config import ModelConfig
+from ..runtime.dataset import Sequence, open_sequence
+from ..runtime.files import atomic_write_text
+from ..runtime.geometry import Frame, prepare_frame
+from ..runtime.io import read_scan
+from ..runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
+from ..runtime.preprocess import PreprocessConfig, preprocess
+from .checkpoint import load_checkpoint, save_checkpoint
+from .inputs import FrameInputs
+from .loss import point_to_plane_loss
+from .network import SnowLO
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    epochs: int = 40
+    batch_size: int = 2
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.99)
+    weight_decay: float = 1e-5
+    lr_step_epochs: int = 20  # paper: step decay every 20 epochs
+    lr_gamma: float = 0.5  # paper silent on the factor
+    frame_skips: tuple[int, ...] = (1, 2)  # pair (t + s, t) for each s: skips augment motion size
+    pairs_per_epoch: int | None = None  # a random subset per epoch (None: all pairs)
+    seed: int = 0
+    workers: int = 1
+    grad_clip: float = 10.0  # max gradient norm: the SVD solve can give rare gradient spikes
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"unknown TrainConfig fields: {', '.join(unknown)}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+class PairDataset(Dataset):
+    """(source = newer frame t + s, target = older frame t) pairs from one or more sequences."""
+
+    def __init__(self, sequences: Seq[Sequence], model_config: ModelConfig, skips: Seq[int] = (1,), preprocess_config: PreprocessConfig | None = None):
+        self.sequences = list(sequences)
+        self.cfg = model_config
+        self.pre = preprocess_config or PreprocessConfig(max_range=model_config.range_scale)
+        self.pairs = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq.scans) - s)]
+        if not self.pairs:
+            raise ValueError("no frame pairs: every sequence needs at least 2 scans")
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def frame(self, seq: int, index: int) -> Frame:
+        scan = read_scan(self.sequences[seq].scans[index])
+        pre = preprocess(scan, self.cfg.points_per_level[0], self.pre)
+        return prepare_frame(pre.xyz, pre.normals, pre.intensity, self.cfg)
+
+    def __getitem__(self, i: int) -> tuple[Frame, Frame]:
+        seq, src, tgt = self.pairs[i]
+        return self.frame(seq, src), self.frame(seq, tgt)
+
+
+def collate(batch: list[tuple[Frame, Frame]]) -> tuple[FrameInputs, FrameInputs]:
+    return FrameInputs.from_frames([b[0] for b in batch]), FrameInputs.from_frames([b[1] for b in batch])
+
+
+@dataclass
+class EpochLog:
+    epoch: int
+    train_loss: float
+    lr: float
+    seconds: float
+    val_t_rel: float = float("nan")
+    val_r_rel: float = float("nan")
+    val_ate: float = float("nan")
+    step_losses: list[float] = field(default_factory=list)
+
+
+def train(
+    data: Seq[str | Path],
+    out_dir: str | Path,
+    model_config: ModelConfig | None = None,
+    train_config: TrainConfig = TrainConfig(),
+    val_data: str | Path | None = None,
+    resume: bool = False,
+    on_step: Callable[[int, int, float], None] | None = None,
+    on_epoch: Callable[[EpochLog], None] | None = None,
+) -> list[EpochLog]:
+    """Train (or resume) into ``out_dir``: last.pt (every epoch), epoch_NNN.pt, train_log.csv."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    last = out_dir / "last.pt"
+    sequences = [open_sequence(p) for p in data]
+    history: list[EpochLog] = []
+    torch.manual_seed(train_config.seed)
+    if resume:
+        if not last.is_file():
+            raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
+        model = load_checkpoint(last)
+        state = torch.load(last, map_location="cpu", weights_only=True)["meta"]["training"]
+        if model_config is not None and model_config != model.config:
+            raise ValueError(f"{last}: was trained with a different model config than the one given")
+        train_config = TrainConfig.from_dict(json.loads(state["train_config"]))
+        history = [EpochLog(**row) for row in json.loads(state["history"])]
+    else:
+        if last.exists():
+            raise FileExistsError(f"{last}: a training run already lives in {out_dir}; pass --resume or choose a new --out")
+        model = SnowLO(model_config or ModelConfig())
+    cfg = model.config
+    model.train()
+    optimiser = torch.optim.Adam(model.parameters(), lr=train_config.lr, betas=train_config.betas, weight_decay=train_config.weight_decay)
+    scheduler = torch.optim.lr_scheduler.StepLR(optimiser, train_config.lr_step_epochs, train_config.lr_gamma)
+    if resume:
+        optimiser.load_state_dict(state["optimiser"])
+        scheduler.load_state_dict(state["scheduler"])
+    dataset = PairDataset(sequences, cfg, train_config.frame_skips)
+    val_seq = open_sequence(val_data) if val_data else None
+    for epoch in range(len(history), train_config.epochs):
+        t0 = time.perf_counter()
+        order = np.random.default_rng([train_config.seed, epoch]).permutation(len(dataset))
+        if train_config.pairs_per_epoch:
+            order = order[: train_config.pairs_per_epoch]
+        loader = DataLoader(
+            torch.utils.data.Subset(dataset, order.tolist()),
+            batch_size=train_config.batch_size,
+            shuffle=False,
+            num_workers=train_config.workers,
+            collate_fn=collate,
+            persistent_workers=False,
+        )
+        torch.manual_seed(train_config.seed * 1000 + epoch)
+        losses = []
+        for step, (source, target) in enumerate(loader):
+            optimiser.zero_grad(set_to_none=True)
+            out = model(source, target)
+            loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
+            optimiser.step()
+            losses.append(loss.item())
+            if on_step:
+                on_step(step + 1, len(loader), losses[-1])
+        lr = optimiser.param_groups[0]["lr"]
+        scheduler.step()
+        log = EpochLog(epoch + 1, float(np.mean(losses)), lr, time.perf_counter() - t0, step_losses=losses)
+        if val_seq is not None:
+            log.val_t_rel, log.val_r_rel, log.val_ate = validate(model, val_seq)
+            model.train()
+        history.append(log)
+        meta = {
+            "training": {
+                "optimiser": optimiser.state_dict(),
+                "scheduler": scheduler.state_dict(),
+                "train_config": json.dumps(dataclasses.asdict(train_config)),
+                "history": json.dumps([dataclasses.asdict(h) for h in history]),
+                "data": json.dumps([str(p) for p in data]),
+            }
+        }
+        save_checkpoint(model, out_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)
+        save_checkpoint(model, last, extra_meta=meta)
+        _write_log(out_dir / "train_log.csv", history)
+        if on_epoch:
+            on_epoch(log)
+    return history
+
+
+@torch.no_grad()
+def validate(model: SnowLO, sequence: Sequence, max_frames: int | None = None) -> tuple[float, float, float]:
+    """(t_rel %, r_rel deg/100 m, ATE m) of the torch model over a sequence with ground truth."""
+    if sequence.gt_poses is None:
+        raise ValueError(f"{sequence.folder}: validation needs ground truth (poses.txt)")
+    model.eval()
+    data = PairDataset([sequence], model.config)
+    n = len(sequence.scans) if max_frames is None else min(max_frames, len(sequence.scans))
+    frames = [data.frame(0, i) for i in range(n)]
+    poses = [np.eye(4)]
+    for older, newer in zip(frames, frames[1:]):
+        rel = model(FrameInputs.from_frames([newer]), FrameInputs.from_frames([older])).pose[0].numpy()
+        poses.append(poses[-1] @ rel)
+    est = sequence.to_gt_frame(np.stack(poses))
+    gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses[:n]
+    t_rel, r_rel = kitti_errors(gt, est, fitting_lengths(gt))
+    return t_rel, r_rel, absolute_trajectory_error(gt, est)
+
+
+def _write_log(path: Path, history: list[EpochLog]) -> None:
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(["epoch", "train_loss", "lr", "seconds", "val_t_rel_percent", "val_r_rel_deg_per_100m", "val_ate_m"])
+    for h in history:
+        w.writerow([h.epoch, f"{h.train_loss:.6f}", f"{h.lr:.3g}", f"{h.seconds:.1f}", f"{h.val_t_rel:.4f}", f"{h.val_r_rel:.4f}", f"{h.val_ate:.4f}"])
+    atomic_write_text(path, buf.getvalue(), overwrite=True)
+
+
+__all__ = ["EpochLog", "PairDataset", "TrainConfig", "train", "validate"]

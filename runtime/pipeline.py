@@ -1,0 +1,135 @@
+"""``snowlo run``: a sequence of scans in, poses, timings and (with ground truth) metrics out.
+
+Results go to a new run folder under ``out_root`` that never replaces an earlier one. The folder is
+written under a hidden temporary name and renamed when complete; ``latest`` then points at it.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime
+import io
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+import snowlo
+
+from .dataset import Sequence, open_sequence
+from .io import read_scan
+from .metrics import absolute_trajectory_error, kitti_errors
+from .odometry import Odometry
+from .poses import format_kitti, format_tum
+
+TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose")
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    sequence: Sequence
+    frames: np.ndarray  # indices of the scans used
+    poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
+    timings_ms: list[dict[str, float]] = field(default_factory=list)
+    metrics: dict[str, float] | None = None
+    wall_s: float = 0.0
+
+    @property
+    def frames_per_second(self) -> float:
+        return len(self.frames) / self.wall_s if self.wall_s else float("nan")
+
+
+def new_run_dir(out_root: Path, name: str) -> Path:
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    candidate = out_root / f"{stamp}_{name}"
+    n = 2
+    while candidate.exists():
+        candidate = out_root / f"{stamp}_{name}-{n}"
+        n += 1
+    return candidate
+
+
+def run_sequence(
+    model_dir: str | Path,
+    data: str | Path,
+    out_root: str | Path = "runs",
+    threads: int | None = None,
+    start: int = 0,
+    max_frames: int | None = None,
+    on_frame: Callable[[int, int], None] | None = None,
+    odometry: Odometry | None = None,
+) -> RunResult:
+    sequence = open_sequence(data)
+    count = len(sequence.scans)
+    if not 0 <= start < count:
+        raise ValueError(f"--start {start} is outside the {count} scans of {data}")
+    stop = count if max_frames is None else min(count, start + max_frames)
+    frames = np.arange(start, stop)
+    odometry = odometry or Odometry(model_dir, threads=threads)
+    lidar_poses, timings = [], []
+    t_start = time.perf_counter()
+    for i, index in enumerate(frames):
+        t0 = time.perf_counter()
+        scan = read_scan(sequence.scans[index])
+        odometry.timings_ms.clear()
+        read_ms = (time.perf_counter() - t0) * 1e3
+        lidar_poses.append(odometry.register(scan))
+        row = {"frame": int(index), "read": read_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in TIMING_COLUMNS[1:]}}
+        row["total"] = (time.perf_counter() - t0) * 1e3
+        timings.append(row)
+        if on_frame:
+            on_frame(i + 1, len(frames))
+    wall = time.perf_counter() - t_start
+    poses = sequence.to_gt_frame(np.stack(lidar_poses))
+    result = RunResult(Path(), sequence, frames, poses, timings, wall_s=wall)
+    if sequence.gt_poses is not None:
+        gt = sequence.gt_poses[frames]
+        gt = np.linalg.inv(gt[0]) @ gt  # both trajectories start at the identity
+        t_rel, r_rel = kitti_errors(gt, poses)
+        result.metrics = {"t_rel_percent": t_rel, "r_rel_deg_per_100m": r_rel, "ate_m": absolute_trajectory_error(gt, poses)}
+    result.run_dir = _write_run(Path(out_root), result, model_dir, threads)
+    return result
+
+
+def _write_run(out_root: Path, r: RunResult, model_dir, threads) -> Path:
+    out_root.mkdir(parents=True, exist_ok=True)
+    final = new_run_dir(out_root, r.sequence.name)
+    staging = out_root / f".{final.name}.partial"
+    staging.mkdir()
+    stamps = r.sequence.stamps(r.frames)
+    (staging / "poses_kitti.txt").write_text(format_kitti(r.poses))
+    (staging / "poses_tum.txt").write_text(format_tum(r.poses, stamps))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=["frame", *(f"{c}_ms" for c in TIMING_COLUMNS), "total_ms"])
+    writer.writeheader()
+    for row in r.timings_ms:
+        writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}})
+    (staging / "timings.csv").write_text(buf.getvalue())
+    meta = {
+        "snowlo_version": snowlo.__version__,
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "model_dir": str(Path(model_dir).resolve()),
+        "data": str(r.sequence.folder.resolve()),
+        "frames": [int(r.frames[0]), int(r.frames[-1])],
+        "threads": threads,
+        "timestamps": r.sequence.timestamp_source,
+        "pose_frame": "camera-0 (KITTI calib.txt Tr)" if r.sequence.calib_tr is not None else "LiDAR (first scan's sensor frame)",
+        "ground_truth": str(r.sequence.gt_file) if r.sequence.gt_file else None,
+        "frames_per_second": r.frames_per_second,
+        "metrics": r.metrics,
+    }
+    (staging / "metadata.json").write_text(json.dumps(meta, indent=2) + "\n")
+    os.replace(staging, final)
+    latest = out_root / "latest"
+    if latest.is_symlink() or not latest.exists():
+        tmp = out_root / f".latest.{os.getpid()}"
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(final.name)
+        os.replace(tmp, latest)
+    return final

@@ -1,0 +1,420 @@
+"""A LiDAR simulator with snow and exact ground truth, on Open3D's RaycastingScene.
+
+    city      a Manhattan grid: roads, kerbs, building blocks, poles, trees, parked and moving cars
+    drive     a 10 Hz vehicle trajectory along the streets with 90-degree turns and speed changes
+    sensor    the chosen beam pattern (hdl64 / vlp32 / os1-128), range noise and dropouts
+    intensity reflectivity x |cos incidence| x range fall-off, on the sensor's 0..255 scale
+    snow      falling-snow returns with intensity 0..2, dense 4-11 m from the sensor and sparser
+              farther out (~5 % of returns at 'heavy'), low-intensity accumulated snow on the ground
+
+Writes the KITTI layout (velodyne/*.bin, poses.txt, times.txt, calib.txt) and per-point labels in
+SemanticKITTI .label format. The same seed gives identical bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+# SemanticKITTI label ids (lower 16 bits of a .label entry)
+LABELS = {"car": 10, "road": 40, "sidewalk": 48, "building": 50, "vegetation": 70, "trunk": 71, "pole": 80, "moving-car": 252}
+FALLING_SNOW = 110
+ACCUMULATED_SNOW = 111
+
+
+@dataclass(frozen=True)
+class Sensor:
+    name: str
+    elevations_deg: tuple[float, float]  # lowest, highest beam
+    beams: int
+    azimuth_steps: int
+    max_range: float
+    height: float  # m above the road
+    range_noise: float  # m, 1 sigma
+    dropout: float  # fraction of rays with no return
+
+
+SENSORS = {
+    "hdl64": Sensor("hdl64", (-24.8, 2.0), 64, 1800, 120.0, 1.73, 0.02, 0.02),
+    "vlp32": Sensor("vlp32", (-25.0, 15.0), 32, 1800, 200.0, 1.80, 0.03, 0.02),
+    "os1-128": Sensor("os1-128", (-22.5, 22.5), 128, 1024, 120.0, 1.80, 0.02, 0.03),
+}
+# fraction of returns that are falling snow, and fraction of ground covered by accumulated snow
+SNOW_LEVELS = {"none": (0.0, 0.0), "light": (0.015, 0.05), "heavy": (0.05, 0.15)}
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    frames: int = 100
+    snow: str = "heavy"
+    seed: int = 0
+    sensor: str = "hdl64"
+    block: float = 60.0  # m between street centre lines
+    street_width: float = 14.0
+    speed_range: tuple[float, float] = (4.0, 11.0)  # m/s
+    moving_cars: int = 4
+
+    def __post_init__(self):
+        if self.snow not in SNOW_LEVELS:
+            raise ValueError(f"snow must be one of {', '.join(SNOW_LEVELS)}, got {self.snow!r}")
+        if self.sensor not in SENSORS:
+            raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
+        if self.frames < 1:
+            raise ValueError("frames must be >= 1")
+
+
+# ---------------------------------------------------------------- city
+class _MeshBuilder:
+    """Accumulates boxes/cylinders of one label into a triangle mesh with per-triangle reflectivity."""
+
+    def __init__(self):
+        self.vertices, self.triangles, self.reflect, self.count = [], [], [], 0
+
+    def add(self, mesh: o3d.geometry.TriangleMesh, reflectivity: float) -> None:
+        v = np.asarray(mesh.vertices)
+        t = np.asarray(mesh.triangles) + self.count
+        self.vertices.append(v)
+        self.triangles.append(t)
+        self.reflect.append(np.full(len(t), reflectivity, np.float32))
+        self.count += len(v)
+
+    def box(self, lo, hi, reflectivity: float) -> None:
+        lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+        mesh = o3d.geometry.TriangleMesh.create_box(*(hi - lo))
+        mesh.translate(lo)
+        self.add(mesh, reflectivity)
+
+    def cylinder(self, x, y, z0, radius, height, reflectivity: float) -> None:
+        mesh = o3d.geometry.TriangleMesh.create_cylinder(radius, height, resolution=12, split=1)
+        mesh.translate((x, y, z0 + height / 2))
+        self.add(mesh, reflectivity)
+
+    def sphere(self, centre, radius, reflectivity: float) -> None:
+        mesh = o3d.geometry.TriangleMesh.create_sphere(radius, resolution=8)
+        mesh.translate(centre)
+        self.add(mesh, reflectivity)
+
+    def tensor_mesh(self) -> o3d.t.geometry.TriangleMesh:
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(np.concatenate(self.vertices).astype(np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(np.concatenate(self.triangles).astype(np.int32))
+        return mesh
+
+
+def _car(builder: _MeshBuilder, x: float, y: float, yaw: float, reflectivity: float) -> None:
+    body = o3d.geometry.TriangleMesh.create_box(4.4, 1.8, 0.9)
+    body.translate((-2.2, -0.9, 0.25))
+    cabin = o3d.geometry.TriangleMesh.create_box(2.4, 1.6, 0.6)
+    cabin.translate((-1.4, -0.8, 1.15))
+    rot = o3d.geometry.get_rotation_matrix_from_xyz((0, 0, yaw))
+    for part in (body, cabin):
+        part.rotate(rot, center=(0, 0, 0))
+        part.translate((x, y, 0))
+        builder.add(part, reflectivity)
+
+
+@dataclass
+class City:
+    static: dict[str, _MeshBuilder]
+    extent: int  # blocks per side
+
+
+def build_city(cfg: SimConfig, rng: np.random.Generator, extent: int = 8) -> City:
+    b = {name: _MeshBuilder() for name in ("road", "sidewalk", "building", "pole", "trunk", "vegetation", "car")}
+    size = cfg.block * extent
+    half_w = cfg.street_width / 2
+    b["road"].box((-size, -size, -0.2), (2 * size, 2 * size, 0.0), 0.12)
+    for i in range(-1, 2 * extent):
+        for j in range(-1, 2 * extent):
+            x0, y0 = i * cfg.block + half_w, j * cfg.block + half_w  # block corner (streets on grid lines)
+            x1, y1 = (i + 1) * cfg.block - half_w, (j + 1) * cfg.block - half_w
+            if min(x0, y0) > size or max(x1, y1) < -size * 0.5:
+                continue
+            b["sidewalk"].box((x0, y0, 0.0), (x1, y1, 0.15), 0.3)  # kerb-high sidewalk slab
+            # buildings: a row along each edge of the block, with gaps
+            for side in range(4):
+                u = 0.0
+                length = x1 - x0 - 6
+                while u < length - 6:
+                    w = rng.uniform(8, 22)
+                    if rng.random() < 0.2:  # a gap
+                        u += w
+                        continue
+                    w = min(w, length - u)
+                    depth, height = rng.uniform(8, 14), rng.uniform(5, 20)
+                    refl = rng.uniform(0.25, 0.65)
+                    if side == 0:
+                        lo, hi = (x0 + 3 + u, y0 + 3, 0), (x0 + 3 + u + w, y0 + 3 + depth, height)
+                    elif side == 1:
+                        lo, hi = (x0 + 3 + u, y1 - 3 - depth, 0), (x0 + 3 + u + w, y1 - 3, height)
+                    elif side == 2:
+                        lo, hi = (x0 + 3, y0 + 3 + u, 0), (x0 + 3 + depth, y0 + 3 + u + w, height)
+                    else:
+                        lo, hi = (x1 - 3 - depth, y0 + 3 + u, 0), (x1 - 3, y0 + 3 + u + w, height)
+                    b["building"].box(lo, hi, refl)
+                    for _ in range(rng.integers(0, 4)):  # balconies, porches, signs: facade relief
+                        c = rng.uniform(lo, hi)
+                        ext = rng.uniform((0.6, 0.6, 0.3), (2.5, 2.5, 1.2))
+                        b["building"].box(c - ext, c + ext, refl * rng.uniform(0.7, 1.3))
+                    u += w + rng.uniform(0, 3)
+            # poles and trees along the block's kerbs, parked cars beside them
+            for _ in range(rng.integers(10, 20)):
+                edge = rng.integers(4)
+                t = rng.uniform(0.05, 0.95)
+                px = x0 + t * (x1 - x0) if edge < 2 else (x0 + 1.0 if edge == 2 else x1 - 1.0)
+                py = (y0 + 1.0 if edge == 0 else y1 - 1.0) if edge < 2 else y0 + t * (y1 - y0)
+                kind = rng.random()
+                if kind < 0.35:
+                    b["pole"].cylinder(px, py, 0.15, 0.12, rng.uniform(4, 8), 0.55)
+                elif kind < 0.6:  # a bush
+                    b["vegetation"].sphere((px, py, 0.6), rng.uniform(0.5, 1.0), 0.2)
+                else:
+                    b["trunk"].cylinder(px, py, 0.15, 0.2, 2.5, 0.3)
+                    b["vegetation"].sphere((px, py, 3.6), rng.uniform(1.4, 2.4), 0.22)
+            for _ in range(rng.integers(3, 9)):
+                edge = rng.integers(4)
+                t = rng.uniform(0.1, 0.9)
+                if edge < 2:
+                    cx, cy, yaw = x0 + t * (x1 - x0), (y0 - 2.3 if edge == 0 else y1 + 2.3), 0.0
+                else:
+                    cx, cy, yaw = (x0 - 2.3 if edge == 2 else x1 + 2.3), y0 + t * (y1 - y0), math.pi / 2
+                _car(b["car"], cx, cy, yaw, rng.uniform(0.3, 0.9))
+    return City(b, extent)
+
+
+# ---------------------------------------------------------------- trajectory
+def drive(cfg: SimConfig, rng: np.random.Generator, extent: int = 8) -> np.ndarray:
+    """(frames, 4, 4) world poses of the sensor at 10 Hz: streets, 90-degree turns, speed changes."""
+    dt, radius = 0.1, 8.0
+    # a random walk over street intersections, never reversing
+    node = np.array([extent // 2, extent // 2])
+    heading = np.array([1, 0])
+    waypoints = [node * cfg.block]
+    needed = cfg.frames * cfg.speed_range[1] * dt + 200
+    length = 0.0
+    while length < needed:
+        options = [heading, np.array([-heading[1], heading[0]]), np.array([heading[1], -heading[0]])]
+        weights = np.array([0.5, 0.25, 0.25])
+        nxt = None
+        for _ in range(10):
+            choice = options[rng.choice(3, p=weights)]
+            cand = node + choice
+            if (0 <= cand).all() and (cand < extent).all():
+                nxt = cand
+                break
+        if nxt is None:
+            choice = -heading
+            nxt = node + choice
+        heading, node = choice, nxt
+        waypoints.append(node * cfg.block)
+        length += cfg.block
+    # densify the polyline with circular fillets at the corners
+    pts = _fillet(np.asarray(waypoints, float), radius)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    s_path = np.concatenate([[0], np.cumsum(seg)])
+    # smooth speed profile: a few random speed targets, slower in turns
+    t = np.arange(cfg.frames) * dt
+    knots = rng.uniform(*cfg.speed_range, size=max(2, cfg.frames // 40 + 2))
+    speed = np.interp(t, np.linspace(0, t[-1] if cfg.frames > 1 else 1, len(knots)), knots)
+    s = np.concatenate([[0], np.cumsum(speed[:-1] * dt)]) + 5.0
+    x, y = np.interp(s, s_path, pts[:, 0]), np.interp(s, s_path, pts[:, 1])
+    ahead = s + 1.0
+    yaw = np.arctan2(np.interp(ahead, s_path, pts[:, 1]) - y, np.interp(ahead, s_path, pts[:, 0]) - x)
+    poses = np.tile(np.eye(4), (cfg.frames, 1, 1))
+    roll, pitch = rng.normal(0, 0.003, cfg.frames), rng.normal(0, 0.003, cfg.frames)  # body vibration
+    for i in range(cfg.frames):
+        poses[i, :3, :3] = o3d.geometry.get_rotation_matrix_from_xyz((roll[i], pitch[i], yaw[i]))
+        poses[i, :3, 3] = (x[i], y[i], SENSORS[cfg.sensor].height)
+    return poses
+
+
+def _fillet(pts: np.ndarray, radius: float, step: float = 0.25) -> np.ndarray:
+    out = [pts[0]]
+    for a, b, c in zip(pts, pts[1:], pts[2:]):
+        d1, d2 = (b - a) / np.linalg.norm(b - a), (c - b) / np.linalg.norm(c - b)
+        if np.allclose(d1, d2):
+            out.append(b)
+            continue
+        p0, p1 = b - d1 * radius, b + d2 * radius
+        for u in np.linspace(0, 1, 16):  # quadratic Bezier through the corner
+            out.append((1 - u) ** 2 * p0 + 2 * u * (1 - u) * b + u**2 * p1)
+    out.append(pts[-1])
+    pts = np.asarray(out)
+    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
+    keep = np.concatenate([[True], seg > 1e-6])
+    pts = pts[keep]
+    s = np.concatenate([[0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    fine = np.arange(0, s[-1], step)
+    return np.c_[np.interp(fine, s, pts[:, 0]), np.interp(fine, s, pts[:, 1])]
+
+
+# ---------------------------------------------------------------- sensor
+def beam_directions(sensor: Sensor) -> np.ndarray:
+    """(beams * azimuth_steps, 3) unit ray directions in the sensor frame."""
+    elev = np.deg2rad(np.linspace(*sensor.elevations_deg, sensor.beams))
+    az = np.linspace(-np.pi, np.pi, sensor.azimuth_steps, endpoint=False)
+    e, a = np.meshgrid(elev, az, indexing="ij")
+    return np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], -1).reshape(-1, 3)
+
+
+class Simulator:
+    def __init__(self, cfg: SimConfig):
+        self.cfg = cfg
+        self.sensor = SENSORS[cfg.sensor]
+        rng = np.random.default_rng(cfg.seed)
+        self.city = build_city(cfg, rng)
+        self.poses = drive(cfg, rng)
+        self.directions = beam_directions(self.sensor).astype(np.float32)
+        self.labels = [LABELS[k] for k in self.city.static]
+        self.reflectivity = [np.concatenate(b.reflect) for b in self.city.static.values()]
+        self.static_scene = o3d.t.geometry.RaycastingScene()  # built once; movers get their own scene
+        for b in self.city.static.values():
+            self.static_scene.add_triangles(b.tensor_mesh())
+        # moving cars: in the other lane of the street the vehicle is on at some frame, either direction
+        self.movers = []
+        for _ in range(cfg.moving_cars):
+            k = int(rng.integers(0, len(self.poses)))
+            yaw = math.atan2(self.poses[k, 1, 0], self.poses[k, 0, 0])
+            yaw = round(yaw / (math.pi / 2)) * (math.pi / 2)
+            left = np.array([-math.sin(yaw), math.cos(yaw)])
+            start = self.poses[k, :2, 3] + 3.5 * left
+            heading = yaw + (math.pi if rng.random() < 0.5 else 0.0)
+            speed = rng.uniform(4, 10)
+            # place it so that it passes frame k's position at frame k
+            start = start - speed * 0.1 * k * np.array([math.cos(heading), math.sin(heading)])
+            self.movers.append((start, heading, speed, rng.uniform(0.4, 0.9)))
+
+    def _cast(self, frame: int, rays: np.ndarray):
+        """Nearest hit over the static city and this frame's moving cars: t, label, reflectivity, normal."""
+        hit = self.static_scene.cast_rays(o3d.core.Tensor(rays))
+        t = hit["t_hit"].numpy().astype(np.float64)
+        gid = hit["geometry_ids"].numpy()
+        prim = hit["primitive_ids"].numpy()
+        normal = hit["primitive_normals"].numpy()
+        valid = np.isfinite(t)
+        label = np.zeros(len(t), np.uint32)
+        refl = np.zeros(len(t))
+        label[valid] = np.asarray(self.labels, np.uint32)[gid[valid]]
+        refl[valid] = _lookup(self.reflectivity, gid[valid], prim[valid])
+        if self.movers:
+            cars = _MeshBuilder()
+            for start, heading, speed, r in self.movers:
+                pos = start + speed * 0.1 * frame * np.array([math.cos(heading), math.sin(heading)])
+                _car(cars, pos[0], pos[1], heading, r)
+            scene = o3d.t.geometry.RaycastingScene()
+            scene.add_triangles(cars.tensor_mesh())
+            moving = scene.cast_rays(o3d.core.Tensor(rays))
+            tm = moving["t_hit"].numpy().astype(np.float64)
+            nearer = np.isfinite(tm) & (tm < t)
+            t[nearer] = tm[nearer]
+            label[nearer] = LABELS["moving-car"]
+            refl[nearer] = np.concatenate(cars.reflect)[moving["primitive_ids"].numpy()[nearer]]
+            normal[nearer] = moving["primitive_normals"].numpy()[nearer]
+        return t, label, refl, normal
+
+    def scan(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 4) float32 x, y, z, intensity in the sensor frame and (N,) uint32 labels."""
+        rng = np.random.default_rng([self.cfg.seed, frame])
+        pose = self.poses[frame]
+        dirs = self.directions @ pose[:3, :3].T.astype(np.float32)  # world-frame ray directions
+        rays = np.ascontiguousarray(np.concatenate([np.broadcast_to(pose[:3, 3].astype(np.float32), dirs.shape), dirs], 1))
+        t, label, refl, normal = self._cast(frame, rays)
+        alive = rng.random(len(t)) >= self.sensor.dropout
+        surface = np.where(np.isfinite(t) & (t > 0.5) & (t < self.sensor.max_range), t, np.inf)
+        # falling snow: a flake in front of the surface returns first (any ray, sky rays included);
+        # 75 % of flakes 4-11 m out, a few closer, the rest thinning out with range
+        r = surface + rng.normal(0, self.sensor.range_noise, len(t))
+        fraction = SNOW_LEVELS[self.cfg.snow][0]
+        snow = np.zeros(len(t), bool)
+        if fraction > 0:
+            n_returns = int((np.isfinite(surface) & alive).sum())
+            target = rng.binomial(n_returns, fraction / (1 - fraction))
+            k = min(len(t), 3 * target)  # candidates; flakes behind a surface (near ground) are hidden
+            which = rng.choice(len(t), k, replace=False)
+            band = rng.random(k)
+            r_snow = np.where(band < 0.75, rng.uniform(4.0, 11.0, k), 11.0 + rng.exponential(8.0, k))
+            r_snow = np.where(band > 0.96, rng.uniform(1.5, 4.0, k), r_snow)
+            visible = np.nonzero(r_snow < surface[which])[0][:target]
+            snow[which[visible]] = True
+            r[which[visible]] = r_snow[visible]
+        keep = alive & np.isfinite(r)
+        r, dirs_k, label, refl, normal, snow = r[keep], dirs[keep], label[keep], refl[keep], normal[keep], snow[keep]
+        world = pose[:3, 3] + dirs_k * r[:, None]
+        # intensity: reflectivity x incidence x range fall-off, 0..255, with 10 % speckle
+        cos_inc = np.abs(np.einsum("ij,ij->i", normal, dirs_k))
+        intensity = 255.0 * np.clip(refl * (0.15 + 0.85 * cos_inc) / (1.0 + r / 60.0), 0, 1) * rng.uniform(0.9, 1.1, len(r))
+        # accumulated snow: patches of the ground (a fixed noise field over the city) are low-intensity snow
+        ground = ((label == LABELS["road"]) | (label == LABELS["sidewalk"])) & ~snow
+        coverage = SNOW_LEVELS[self.cfg.snow][1]
+        if coverage > 0:
+            snowed = ground & (_value_noise(world[:, 0] / 4.0, world[:, 1] / 4.0, self.cfg.seed) < coverage)
+            intensity[snowed] = rng.uniform(2.0, 8.0, int(snowed.sum()))
+            label[snowed] = ACCUMULATED_SNOW
+        intensity[snow] = rng.uniform(0.0, 2.0, int(snow.sum()))
+        label[snow] = FALLING_SNOW
+        local = (world - pose[:3, 3]) @ pose[:3, :3]
+        return np.c_[local, np.clip(intensity, 0, 255)].astype(np.float32), label.astype(np.uint32)
+
+
+def _value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
+    """Smooth deterministic noise in [0, 1): bilinear interpolation of hashed lattice values."""
+    xi, yi = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    fx, fy = x - xi, y - yi
+    fx, fy = fx * fx * (3 - 2 * fx), fy * fy * (3 - 2 * fy)
+
+    def h(a, b):
+        v = (a * 73856093) ^ (b * 19349663) ^ (seed * 83492791 + 1)
+        v = (v ^ (v >> 13)) * 1274126177
+        return ((v ^ (v >> 16)) & 0xFFFF) / 65536.0
+
+    top = h(xi, yi) * (1 - fx) + h(xi + 1, yi) * fx
+    bottom = h(xi, yi + 1) * (1 - fx) + h(xi + 1, yi + 1) * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _lookup(reflect: list[np.ndarray], gid: np.ndarray, prim: np.ndarray) -> np.ndarray:
+    out = np.empty(len(gid), np.float64)
+    for g in np.unique(gid):
+        sel = gid == g
+        out[sel] = reflect[g][prim[sel]]
+    return out
+
+
+def write_sequence(out: str | Path, cfg: SimConfig, overwrite: bool = False, on_frame=None) -> Path:
+    """Simulate and write a KITTI-layout sequence atomically (temporary folder, then rename)."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out}: already exists and is not empty; choose a new folder or pass --force")
+    sim = Simulator(cfg)
+    staging = out.with_name(f".{out.name}.partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "velodyne").mkdir(parents=True)
+    (staging / "labels").mkdir()
+    try:
+        for i in range(cfg.frames):
+            points, labels = sim.scan(i)
+            points.tofile(staging / "velodyne" / f"{i:06d}.bin")
+            labels.tofile(staging / "labels" / f"{i:06d}.label")
+            if on_frame:
+                on_frame(i + 1, cfg.frames)
+        rel = np.linalg.inv(sim.poses[0]) @ sim.poses  # the first scan's sensor frame is the world
+        from .poses import format_kitti
+
+        (staging / "poses.txt").write_text(format_kitti(rel))
+        (staging / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(cfg.frames)))
+        (staging / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")  # poses are in the LiDAR frame
+        (staging / "simulation.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
+        if out.exists():
+            shutil.rmtree(out)
+        os.replace(staging, out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
+    return out
