@@ -362,6 +362,84 @@ def _read_config_file(path: Path) -> dict:
         raise fail(f"{path}: cannot be parsed ({exc})")
 
 
+@app.command()
+def demo(
+    out: Path = typer.Option(None, "--out", help="New folder for the demo's sequence, model, plot (default: demo-<time>)."),
+    frames: int = typer.Option(60, "--frames", min=5, help="Scans to simulate."),
+    snow: str = typer.Option("heavy", "--snow", help="none | light | heavy"),
+    seed: int = typer.Option(7, "--seed", help="Simulation seed (the shipped model never saw seed 7)."),
+    threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads."),
+) -> None:
+    """Simulate a snowy sequence, export the bundled model, run it on CPU and compare with ICP."""
+    _need_export_extra("demo")
+    import datetime
+
+    from snowlo.cli.demo import run_demo
+
+    out = out or Path(f"demo-{datetime.datetime.now():%Y%m%d-%H%M%S}")
+    run_demo(out, frames, seed, snow, console, threads)
+
+
+@app.command()
+def snow(
+    data: Path = typer.Argument(..., help="A simulated sequence (velodyne/ + labels/ in SemanticKITTI format)."),
+    frames: int = typer.Option(10, "--frames", min=1, help="Scans to evaluate."),
+    as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+) -> None:
+    """Snow filters against the labels: the intensity mask (and its threshold), DROR and DSOR."""
+    import json
+
+    from snowlo.runtime.bench import median_ms
+    from snowlo.runtime.dataset import open_sequence
+    from snowlo.runtime.io import read_scan
+    from snowlo.runtime.simulator import FALLING_SNOW, SENSORS
+    from snowlo.runtime.snow_filters import dror, dsor, mask_filter
+
+    seq = open_sequence(data)
+    label_dir = seq.folder / "labels"
+    if not label_dir.is_dir():
+        raise fail(f"{label_dir}: no labels folder (SemanticKITTI .label files, as 'snowlo simulate' writes)")
+    sim_meta = seq.folder / "simulation.json"
+    sensor = SENSORS[json.loads(sim_meta.read_text())["sensor"]] if sim_meta.is_file() else SENSORS["hdl64"]
+    alpha = 2 * np.pi / sensor.azimuth_steps
+    methods = {
+        "mask 0.005": lambda s: mask_filter(s.intensity, 0.005),
+        "mask 0.01 (paper)": lambda s: mask_filter(s.intensity, 0.01),
+        "mask 0.02": lambda s: mask_filter(s.intensity, 0.02),
+        "DROR": lambda s: dror(s.xyz, alpha),
+        "DSOR": lambda s: dsor(s.xyz),
+    }
+    stats = {name: {"ms": [], "removed": 0, "tp": 0, "snow": 0} for name in methods}
+    for path in seq.scans[:frames]:
+        scan = read_scan(path)
+        label_file = label_dir / (path.stem + ".label")
+        labels = np.fromfile(label_file, dtype=np.uint32) & 0xFFFF
+        if len(labels) != len(scan.xyz):
+            raise fail(f"{label_file}: {len(labels)} labels for {len(scan.xyz)} points")
+        is_snow = labels == FALLING_SNOW
+        for name, fn in methods.items():
+            keep = fn(scan)
+            removed = ~keep
+            stats[name]["ms"].append(median_ms(lambda: fn(scan), 1, warmup=0))
+            stats[name]["removed"] += int(removed.sum())
+            stats[name]["tp"] += int((removed & is_snow).sum())
+            stats[name]["snow"] += int(is_snow.sum())
+    results = {}
+    for name, st in stats.items():
+        precision = st["tp"] / max(st["removed"], 1)
+        recall = st["tp"] / max(st["snow"], 1)
+        results[name] = {"ms_per_frame": float(np.median(st["ms"])), "precision": precision, "recall": recall}
+    if as_json:
+        print(json.dumps(results, indent=2))
+        return
+    table = Table(title=f"falling-snow removal on {min(frames, len(seq.scans))} scans of {seq.name} (label {FALLING_SNOW})")
+    for col in ("method", "ms / frame", "precision", "recall"):
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for name, r in results.items():
+        table.add_row(name, f"{r['ms_per_frame']:.2f}", f"{r['precision']:.3f}", f"{r['recall']:.3f}")
+    console.print(table)
+
+
 def _metrics_table(metrics: dict, title: str) -> Table:
     table = Table(title=title)
     for col in ("t_rel (%)", "r_rel (deg/100 m)", "ATE (m)"):

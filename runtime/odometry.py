@@ -8,6 +8,7 @@ Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line):
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import time
 from dataclasses import dataclass, field
@@ -90,9 +91,18 @@ def session_options(threads: int | None) -> ort.SessionOptions:
 class Odometry:
     """``Odometry(model_dir)``: ``.estimate(source, target)`` for a pair, ``.register(scan)`` streaming."""
 
-    def __init__(self, model_dir: str | Path, threads: int | None = None, preprocess_config: PreprocessConfig | None = None):
+    def __init__(
+        self,
+        model_dir: str | Path,
+        threads: int | None = None,
+        preprocess_config: PreprocessConfig | None = None,
+        use_mask: bool | None = None,
+    ):
+        """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
+        if use_mask is not None:
+            self.config = dataclasses.replace(self.config, use_mask=use_mask)
         self.preprocess_config = preprocess_config or PreprocessConfig(max_range=self.config.range_scale)
         options = session_options(threads)
         self.sessions = {name: GraphSession(self.model_dir.graph_path(name), spec, options) for name, spec in self.model_dir.specs.items()}

@@ -37,3 +37,21 @@ def rng() -> np.random.Generator:
 @pytest.fixture(scope="session")
 def small_cfg() -> ModelConfig:
     return ModelConfig.small()
+
+
+@pytest.fixture(scope="session")
+def exported_small(tmp_path_factory):
+    """(checkpoint, model directory) of a small configuration with lively (non-trivial) scene flow."""
+    import torch
+
+    from snowlo.export import export_model
+    from snowlo.model import SnowLO, save_checkpoint
+
+    root = tmp_path_factory.mktemp("exported_small")
+    torch.manual_seed(0)
+    model = SnowLO(ModelConfig.small())
+    with torch.no_grad():  # the initial flow outputs are near zero; scale them so poses really move
+        for head in model.flow_heads:
+            head.to_flow.weight.mul_(30.0)
+    ckpt = save_checkpoint(model, root / "small.pt")
+    return ckpt, export_model(ckpt, root / "model")

@@ -11,7 +11,6 @@ from pathlib import Path
 import pytest
 import torch
 
-from snowlo.export import export_model
 from snowlo.model import ModelConfig, SnowLO, save_checkpoint
 
 SNOWLO = str(Path(sys.executable).with_name("snowlo"))
@@ -21,14 +20,12 @@ def run(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
     return subprocess.run([SNOWLO, *args], capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    root = tmp_path_factory.mktemp("cli")
-    torch.manual_seed(0)
-    ckpt = save_checkpoint(SnowLO(ModelConfig.small()), root / "a.pt")
+@pytest.fixture
+def exported(exported_small, tmp_path):
+    ckpt, model_dir = exported_small
     torch.manual_seed(1)
-    other = save_checkpoint(SnowLO(ModelConfig.small()), root / "b.pt")
-    return ckpt, other, export_model(ckpt, root / "model")
+    other = save_checkpoint(SnowLO(ModelConfig.small()), tmp_path / "b.pt")
+    return ckpt, other, model_dir
 
 
 def test_help_and_info():

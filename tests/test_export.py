@@ -23,20 +23,16 @@ from snowlo.runtime.odometry import InputError, Odometry
 from snowlo.runtime.synthetic import scene_points, se3, synthetic_frames
 
 
+@pytest.fixture
+def small(exported_small):
+    return exported_small
+
+
 def lively(model: SnowLO) -> SnowLO:
-    """Scale up the near-zero initial flow outputs so that parity is checked on real motion."""
     with torch.no_grad():
         for head in model.flow_heads:
             head.to_flow.weight.mul_(30.0)
     return model
-
-
-@pytest.fixture(scope="module")
-def small(tmp_path_factory):
-    root = tmp_path_factory.mktemp("small")
-    torch.manual_seed(0)
-    ckpt = save_checkpoint(lively(SnowLO(ModelConfig.small())), root / "small.pt")
-    return ckpt, export_model(ckpt, root / "model")
 
 
 def test_model_directory_contents(small):

@@ -1,0 +1,131 @@
+"""Scan readers, the paper's preprocessing, pose files and datasets, on real files."""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from snowlo.runtime.dataset import DatasetError, open_sequence
+from snowlo.runtime.io import Scan, ScanError, list_scans, read_scan
+from snowlo.runtime.poses import PoseFileError, format_kitti, format_tum, read_poses
+from snowlo.runtime.preprocess import PreprocessConfig, PreprocessError, preprocess
+from snowlo.runtime.synthetic import scene_points, se3
+
+
+def _cloud(rng, n=60000):
+    xyz, _ = scene_points(n, rng)
+    return xyz.astype(np.float32), rng.uniform(1, 255, n).astype(np.float32)
+
+
+def test_kitti_bin_round_trip_and_bad_size(tmp_path, rng):
+    xyz, i = _cloud(rng, 1000)
+    np.c_[xyz, i].astype(np.float32).tofile(tmp_path / "a.bin")
+    scan = read_scan(tmp_path / "a.bin")
+    np.testing.assert_array_equal(scan.xyz, xyz)
+    np.testing.assert_array_equal(scan.intensity, i)
+    (tmp_path / "bad.bin").write_bytes(b"\0" * 17)
+    with pytest.raises(ScanError, match=r"bad\.bin: size 17 bytes is not a multiple of 16"):
+        read_scan(tmp_path / "bad.bin")
+
+
+def test_npy_pcd_ply_with_and_without_intensity(tmp_path, rng):
+    xyz, i = _cloud(rng, 500)
+    np.save(tmp_path / "a.npy", np.c_[xyz, i])
+    np.save(tmp_path / "b.npy", xyz)
+    assert read_scan(tmp_path / "a.npy").intensity is not None
+    with pytest.warns(UserWarning, match="no intensity field; the intensity mask is disabled"):
+        assert read_scan(tmp_path / "b.npy").intensity is None
+    np.save(tmp_path / "c.npy", np.zeros((5, 2)))
+    with pytest.raises(ScanError, match=r"c\.npy: expected an N x 3 or N x 4 array"):
+        read_scan(tmp_path / "c.npy")
+    for suffix in (".pcd", ".ply"):
+        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))
+        cloud.point.intensity = o3d.core.Tensor(i[:, None])
+        o3d.t.io.write_point_cloud(str(tmp_path / f"i{suffix}"), cloud)
+        scan = read_scan(tmp_path / f"i{suffix}")
+        np.testing.assert_allclose(scan.intensity, i)
+        plain = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+        o3d.io.write_point_cloud(str(tmp_path / f"p{suffix}"), plain)
+        with pytest.warns(UserWarning):
+            scan = read_scan(tmp_path / f"p{suffix}")
+        assert scan.intensity is None and len(scan.xyz) == 500
+
+
+def test_folder_natural_order_and_empty_folder(tmp_path):
+    for name in ("10.bin", "2.bin", "1.bin", "notes.txt"):
+        (tmp_path / name).write_bytes(b"\0" * 16)
+    assert [p.name for p in list_scans(tmp_path)] == ["1.bin", "2.bin", "10.bin"]
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(ScanError, match="empty: no scans found"):
+        list_scans(empty)
+
+
+def test_preprocess_follows_the_paper(rng):
+    xyz, i = _cloud(rng)
+    far = np.c_[rng.uniform(31, 40, (500, 1)), np.zeros((500, 1)), np.ones((500, 1))].astype(np.float32)
+    scan = Scan(np.r_[xyz, far], np.r_[i, np.full(500, 50, np.float32)])
+    out = preprocess(scan, 4096)
+    assert out.xyz.shape == (4096, 3) and out.xyz.dtype == np.float32 and out.normals.shape == (4096, 3)
+    assert np.linalg.norm(out.xyz, axis=1).max() <= 30.0 + 0.2  # cropped (voxel centres may move a little)
+    a, b, c, d = out.ground_plane
+    assert c > 0.99 and d == pytest.approx(1.7, abs=0.1)  # the scene's ground z = -1.7 + 0.02 x
+    assert (np.abs(out.xyz @ out.ground_plane[:3] + d) >= 0.5 - 0.2).all()  # ground band removed
+    np.testing.assert_allclose(np.linalg.norm(out.normals, axis=1), 1.0, atol=1e-5)
+    assert (np.einsum("ij,ij->i", out.normals, -out.xyz) >= 0).all()  # facing the sensor
+    # facades y = +8 have normals close to -y (towards the sensor at the origin)
+    facade = np.abs(out.xyz[:, 1] - 8.0) < 0.1
+    assert facade.sum() > 20 and np.median(out.normals[facade, 1]) < -0.95
+    again = preprocess(scan, 4096)
+    np.testing.assert_array_equal(out.xyz, again.xyz)  # deterministic
+    np.testing.assert_array_equal(out.normals, again.normals)
+
+
+def test_preprocess_fills_up_small_scans_and_rejects_empty_ones(rng):
+    xyz, i = _cloud(rng, 4000)
+    out = preprocess(Scan(xyz, i), 8192)
+    assert out.padded > 0 and out.xyz.shape == (8192, 3)
+    with pytest.raises(PreprocessError, match="frame7: the scan has no finite points"):
+        preprocess(Scan(np.full((10, 3), np.nan, np.float32), None, name="frame7"), 8192)
+    with pytest.raises(PreprocessError, match="tiny: only"):
+        preprocess(Scan(xyz[::80], i[::80], name="tiny"), 8192, PreprocessConfig())
+
+
+def test_pose_files_are_strict_kitti_and_tum(tmp_path, rng):
+    poses = np.stack([se3(rz=0.1 * k, t=(k, 2 * k, 0.1)) for k in range(5)])
+    (tmp_path / "k.txt").write_text(format_kitti(poses))
+    for line in (tmp_path / "k.txt").read_text().splitlines():
+        assert len(line.split()) == 12 and all(float(v) == float(v) for v in line.split())
+    np.testing.assert_allclose(read_poses(tmp_path / "k.txt"), poses, atol=1e-8)
+    (tmp_path / "t.txt").write_text(format_tum(poses, np.arange(5) / 10))
+    rows = [line.split() for line in (tmp_path / "t.txt").read_text().splitlines()]
+    assert all(len(r) == 8 for r in rows) and [float(r[0]) for r in rows] == [0.0, 0.1, 0.2, 0.3, 0.4]
+    q = np.array([float(v) for v in rows[1][4:]])
+    assert np.linalg.norm(q) == pytest.approx(1.0) and q[2] == pytest.approx(np.sin(0.05), abs=1e-9)  # qz of yaw 0.1
+    np.testing.assert_allclose(read_poses(tmp_path / "t.txt"), poses, atol=1e-8)
+    (tmp_path / "bad.txt").write_text("1 2 3\n")
+    with pytest.raises(PoseFileError, match=r"bad\.txt: lines have \[3\] numbers"):
+        read_poses(tmp_path / "bad.txt")
+
+
+def test_kitti_layout_with_calib_and_gt_count_check(tmp_path, rng):
+    root = tmp_path / "dataset"
+    seq = root / "sequences" / "07"
+    (seq / "velodyne").mkdir(parents=True)
+    for k in range(3):
+        np.zeros((4, 4), np.float32).tofile(seq / "velodyne" / f"{k:06d}.bin")
+    (seq / "times.txt").write_text("0.0\n0.1\n0.2\n")
+    tr = se3(rx=-np.pi / 2, rz=-np.pi / 2, t=(0.27, -0.08, -0.06))
+    (seq / "calib.txt").write_text("P0: " + " ".join(["0"] * 12) + "\nTr: " + " ".join(f"{v:.12g}" for v in tr[:3].reshape(-1)) + "\n")
+    (root / "poses").mkdir()
+    lidar = np.stack([se3(rz=0.05 * k, t=(k, 0, 0)) for k in range(3)])
+    cam = tr @ lidar @ np.linalg.inv(tr)
+    (root / "poses" / "07.txt").write_text(format_kitti(cam))
+    s = open_sequence(seq)
+    assert s.name == "07" and s.gt_file == root / "poses" / "07.txt" and s.timestamp_source == "times.txt"
+    np.testing.assert_allclose(s.calib_tr, tr, atol=1e-9)
+    np.testing.assert_allclose(s.to_gt_frame(lidar), cam, atol=1e-9)  # LiDAR estimates -> camera-0 frame
+    (root / "poses" / "07.txt").write_text(format_kitti(cam[:2]))
+    with pytest.raises(DatasetError, match=r"07\.txt: 2 ground-truth poses for 3 scans"):
+        open_sequence(seq)

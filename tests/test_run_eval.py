@@ -1,0 +1,103 @@
+"""``snowlo run`` / ``eval`` / ``snow`` as a user runs them on a simulated folder of scans."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from snowlo.runtime.poses import format_kitti, read_poses
+from snowlo.runtime.simulator import SimConfig, write_sequence
+
+from .test_cli import run
+
+
+@pytest.fixture(scope="module")
+def sequence(tmp_path_factory):
+    return write_sequence(tmp_path_factory.mktemp("seq") / "snowy", SimConfig(frames=6, snow="heavy", seed=21))
+
+
+def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_path):
+    _, model_dir = exported_small
+    out = tmp_path / "runs"
+    first = run("run", str(model_dir), str(sequence), "--out", str(out), "--threads", "1", "--json")
+    assert first.returncode == 0, first.stderr
+    summary = json.loads(first.stdout)
+    run_dir = out / summary["run_dir"].split("/")[-1]
+    assert summary["frames"] == 6 and set(summary["metrics"]) == {"t_rel_percent", "r_rel_deg_per_100m", "ate_m"}
+    kitti = (run_dir / "poses_kitti.txt").read_text().splitlines()
+    assert len(kitti) == 6 and all(len(line.split()) == 12 for line in kitti)
+    np.testing.assert_allclose(read_poses(run_dir / "poses_kitti.txt")[0], np.eye(4), atol=1e-9)
+    tum = [line.split() for line in (run_dir / "poses_tum.txt").read_text().splitlines()]
+    assert all(len(r) == 8 for r in tum) and [float(r[0]) for r in tum] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
+    header = (run_dir / "timings.csv").read_text().splitlines()[0]
+    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,total_ms"
+    meta = json.loads((run_dir / "metadata.json").read_text())
+    assert meta["timestamps"] == "times.txt" and meta["ground_truth"].endswith("poses.txt")
+    assert (out / "latest").resolve() == run_dir.resolve()
+    second = run("run", str(model_dir), str(sequence), "--out", str(out), "--max-frames", "3", "--start", "2")
+    assert second.returncode == 0, second.stderr
+    runs = sorted(p for p in out.iterdir() if not p.name.startswith(".") and p.name != "latest")
+    assert len(runs) == 2 and (run_dir / "poses_kitti.txt").read_text().splitlines() == kitti  # the first run is untouched
+    assert "frames/s" in second.stdout and "t_rel" in second.stdout
+    assert not list(out.glob(".*partial"))
+
+
+def test_run_without_times_txt_uses_10_hz_and_says_so(sequence, exported_small, tmp_path):
+    _, model_dir = exported_small
+    data = tmp_path / "plain"
+    shutil.copytree(sequence / "velodyne", data)
+    result = run("run", str(model_dir), str(data), "--out", str(tmp_path / "runs"), "--max-frames", "3", "--json")
+    assert result.returncode == 0, result.stderr
+    run_dir = tmp_path / "runs" / "latest"
+    assert json.loads((run_dir / "metadata.json").read_text())["timestamps"].startswith("frame index / 10 Hz")
+    assert json.loads(result.stdout)["metrics"] is None
+
+
+def test_run_bad_inputs_exit_2(exported_small, tmp_path, sequence):
+    _, model_dir = exported_small
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    out = run("run", str(model_dir), str(empty), "--out", str(tmp_path / "runs"))
+    assert out.returncode == 2 and "no scans found" in out.stderr and "Traceback" not in out.stderr
+    mixed = tmp_path / "mixed"
+    shutil.copytree(sequence / "velodyne", mixed)
+    (mixed / "000003.bin").write_bytes(b"\0" * 20)
+    out = run("run", str(model_dir), str(mixed), "--out", str(tmp_path / "runs"))
+    assert out.returncode == 2 and "000003.bin: size 20 bytes is not a multiple of 16" in out.stderr
+    short_gt = tmp_path / "shortgt"
+    shutil.copytree(sequence, short_gt)
+    (short_gt / "poses.txt").write_text("\n".join((short_gt / "poses.txt").read_text().splitlines()[:4]) + "\n")
+    out = run("run", str(model_dir), str(short_gt), "--out", str(tmp_path / "runs"))
+    assert out.returncode == 2 and "poses.txt: 4 ground-truth poses for 6 scans" in out.stderr
+    assert not (tmp_path / "runs").exists() or not any(p for p in (tmp_path / "runs").iterdir() if p.name != "latest")
+
+
+def test_eval_metrics_plot_and_mismatched_counts(tmp_path, sequence):
+    gt = read_poses(sequence / "poses.txt")
+    est = gt.copy()
+    est[:, 0, 3] *= 1.05
+    (tmp_path / "est.txt").write_text(format_kitti(est))
+    plot = tmp_path / "traj.png"
+    out = run("eval", str(sequence / "poses.txt"), str(tmp_path / "est.txt"), "--plot", str(plot), "--json")
+    assert out.returncode == 0, out.stderr
+    metrics = json.loads(out.stdout)
+    assert metrics["ate_m"] > 0 and metrics["frames"] == 6
+    assert plot.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and plot.stat().st_size > 10000
+    again = run("eval", str(sequence / "poses.txt"), str(tmp_path / "est.txt"), "--plot", str(plot))
+    assert again.returncode == 2 and "already exists" in again.stderr
+    (tmp_path / "short.txt").write_text(format_kitti(est[:4]))
+    out = run("eval", str(sequence / "poses.txt"), str(tmp_path / "short.txt"))
+    assert out.returncode == 2 and "short.txt: 4 poses, but the ground truth" in out.stderr
+
+
+def test_snow_command_reports_the_filters(sequence):
+    out = run("snow", str(sequence), "--frames", "2", "--json")
+    assert out.returncode == 0, out.stderr
+    results = json.loads(out.stdout)
+    assert set(results) >= {"mask 0.01 (paper)", "DROR", "DSOR"}
+    mask = results["mask 0.01 (paper)"]
+    assert mask["precision"] > 0.9 and mask["recall"] > 0.9  # snow is 0..2 of 255, the threshold 2.55
+    assert mask["ms_per_frame"] < results["DROR"]["ms_per_frame"]

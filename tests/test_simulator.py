@@ -1,0 +1,97 @@
+"""The LiDAR simulator: ground truth consistent with the scans, snow statistics, determinism."""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+import open3d as o3d
+import pytest
+
+from snowlo.runtime.dataset import open_sequence
+from snowlo.runtime.io import read_scan
+from snowlo.runtime.simulator import ACCUMULATED_SNOW, FALLING_SNOW, SimConfig, Simulator, write_sequence
+from snowlo.runtime.solver import rotation_angle
+
+
+@pytest.fixture(scope="module")
+def clear(tmp_path_factory):
+    return write_sequence(tmp_path_factory.mktemp("sim") / "clear", SimConfig(frames=12, snow="none", seed=3))
+
+
+def test_layout_and_proper_se3_poses(clear):
+    seq = open_sequence(clear)
+    assert len(seq.scans) == 12 and seq.gt_poses.shape == (12, 4, 4) and seq.times is not None
+    np.testing.assert_allclose(seq.gt_poses[0], np.eye(4), atol=1e-12)
+    for p in seq.gt_poses:
+        r = p[:3, :3]
+        np.testing.assert_allclose(r.T @ r, np.eye(3), atol=1e-9)
+        assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-9)
+        np.testing.assert_array_equal(p[3], [0, 0, 0, 1])
+    labels = np.fromfile(clear / "labels" / "000000.label", dtype=np.uint32)
+    assert len(labels) == len(read_scan(seq.scans[0]).xyz)
+    steps = np.linalg.norm(np.diff(seq.gt_poses[:, :3, 3], axis=0), axis=1)
+    assert 0.3 < steps.mean() < 1.2  # 4..11 m/s at 10 Hz
+
+
+def test_icp_between_clear_frames_recovers_ground_truth_motion(clear):
+    seq = open_sequence(clear)
+
+    def cloud(i):
+        xyz = read_scan(seq.scans[i]).xyz.astype(np.float64)
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[np.linalg.norm(xyz, axis=1) < 50])).voxel_down_sample(0.2)
+        pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
+        return pcd
+
+    for i in (0, 5, 10):
+        truth = np.linalg.inv(seq.gt_poses[i]) @ seq.gt_poses[i + 1]  # maps scan i+1 into scan i
+        result = o3d.pipelines.registration.registration_icp(
+            cloud(i + 1), cloud(i), 1.0, np.eye(4), o3d.pipelines.registration.TransformationEstimationPointToPlane()
+        )
+        est = np.asarray(result.transformation)
+        assert np.linalg.norm(est[:3, 3] - truth[:3, 3]) < 0.05, (i, est[:3, 3], truth[:3, 3])
+        assert rotation_angle(est[:3, :3].T @ truth[:3, :3]) < np.deg2rad(0.3)
+
+
+@pytest.mark.parametrize("level,fraction", [("none", 0.0), ("light", 0.015), ("heavy", 0.05)])
+def test_snow_statistics_match_the_level(level, fraction):
+    sim = Simulator(SimConfig(frames=3, snow=level, seed=1))
+    points, labels = sim.scan(1)
+    r = np.linalg.norm(points[:, :3], axis=1)
+    falling = labels == FALLING_SNOW
+    assert falling.mean() == pytest.approx(fraction, abs=0.006)
+    scene = labels < 100
+    assert np.percentile(points[scene, 3], 5) > 2.0  # scene returns are brighter than snow...
+    assert points[:, 3].min() >= 0 and points[:, 3].max() <= 255
+    if level == "none":
+        assert not (labels == ACCUMULATED_SNOW).any()
+        return
+    assert points[falling, 3].max() <= 2.0  # ...which returns 0..2 of 255
+    near = ((r[falling] >= 4) & (r[falling] <= 11)).mean()
+    assert near > 0.6  # dense 4-11 m from the sensor
+    per_metre_near = ((r[falling] >= 4) & (r[falling] <= 11)).sum() / 7
+    per_metre_far = ((r[falling] > 11) & (r[falling] <= 30)).sum() / 19
+    assert per_metre_far < 0.3 * per_metre_near  # and sparser farther out
+    accumulated = labels == ACCUMULATED_SNOW
+    assert accumulated.any() and points[accumulated, 3].max() <= 8.0
+
+
+def test_same_seed_gives_identical_bytes(tmp_path):
+    cfg = SimConfig(frames=3, snow="heavy", seed=11)
+    a, b = write_sequence(tmp_path / "a", cfg), write_sequence(tmp_path / "b", cfg)
+    for name in ("velodyne/000002.bin", "labels/000002.label", "poses.txt", "times.txt", "calib.txt"):
+        assert hashlib.sha256((a / name).read_bytes()).digest() == hashlib.sha256((b / name).read_bytes()).digest(), name
+    c = write_sequence(tmp_path / "c", SimConfig(frames=3, snow="heavy", seed=12))
+    assert (c / "velodyne/000002.bin").read_bytes() != (a / "velodyne/000002.bin").read_bytes()
+    with pytest.raises(FileExistsError, match="already exists"):
+        write_sequence(a, cfg)
+
+
+@pytest.mark.parametrize("sensor,beams", [("vlp32", 32), ("os1-128", 128)])
+def test_other_sensors(sensor, beams):
+    sim = Simulator(SimConfig(frames=1, snow="none", seed=0, sensor=sensor))
+    points, _ = sim.scan(0)
+    elevation = np.degrees(np.arcsin(points[:, 2] / np.linalg.norm(points[:, :3], axis=1)))
+    lo, hi = sim.sensor.elevations_deg
+    assert elevation.min() > lo - 1.0 and elevation.max() < hi + 1.0
+    assert sim.sensor.beams == beams and len(points) > 10000
