@@ -60,51 +60,42 @@ def info() -> None:
 
 @app.command()
 def bench(
-    repeat: int = typer.Option(20, help="Timed repeats per item (the median is printed)."),
-    model: bool = typer.Option(True, help="Also time the torch model's forward pass (needs snowlo[export])."),
+    repeat: int = typer.Option(10, "--repeat", min=1, help="Timed repeats per item (the median is printed)."),
+    model_dir: Path = typer.Option(None, "--model-dir", help="Also time this exported model's onnxruntime graphs."),
+    torch_model: bool = typer.Option(True, "--torch/--no-torch", help="Also time the torch model's forward (needs snowlo[export])."),
+    threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
 ) -> None:
-    """Time the host geometry (FPS, kNN, Moran's I, whole pyramid) and the default model's forward."""
-    import numpy as np
+    """Time preprocessing, host geometry, the torch forward and the deployed graphs (medians)."""
+    import os
 
-    from snowlo.runtime.bench import median_ms
+    from snowlo.runtime.bench import bench_scans, host_rows, median_ms, runtime_rows
     from snowlo.runtime.config import ModelConfig
-    from snowlo.runtime.geometry import build_pyramid, farthest_point_sample, knn, prepare_frame, spherical_morans_i
 
     cfg = ModelConfig()
-    rng = np.random.default_rng(0)
-    n0 = cfg.points_per_level[0]
-    # a LiDAR-like ring of points out to 30 m
-    th, r = rng.uniform(-np.pi, np.pi, n0), 3 + 27 * np.sqrt(rng.uniform(0, 1, n0))
-    xyz = np.c_[r * np.cos(th), r * np.sin(th), rng.uniform(-1.5, 3, n0)].astype(np.float32)
-    normals = rng.normal(size=(n0, 3)).astype(np.float32)
-    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
-    pyramid = build_pyramid(xyz, cfg)
-    rows = [
-        (f"exact FPS {n0} -> {cfg.points_per_level[1]}", median_ms(lambda: farthest_point_sample(xyz, cfg.points_per_level[1]), repeat)),
-        (f"kNN k={cfg.cost_volume_k} {n0} in {n0}", median_ms(lambda: knn(xyz, xyz, cfg.cost_volume_k), repeat)),
-        (f"Moran's I {cfg.points_per_level[3]} patches x {cfg.patch_size}", median_ms(lambda: spherical_morans_i(xyz, pyramid.patch_idx), repeat)),
-        ("whole pyramid (FPS chain + all kNN)", median_ms(lambda: build_pyramid(xyz, cfg), repeat)),
-        ("prepare_frame (pyramid + mask + Moran's I)", median_ms(lambda: prepare_frame(xyz, normals, rng.random(n0), cfg), repeat)),
-    ]
-    extra = []
-    if model:
-        try:
-            import torch
+    with console.status("simulating two scans and timing..."):
+        scans = bench_scans(2)
+        rows = host_rows(scans, cfg, repeat)
+        extra = []
+        if torch_model:
+            try:
+                import torch
 
-            from snowlo.model import FrameInputs, SnowLO
-        except ImportError:
-            err_console.print("[yellow]torch not installed: skipping the model (pip install 'snowlo[export]')[/yellow]")
-        else:
-            torch.manual_seed(0)
-            net = SnowLO(cfg).eval()
-            frame = prepare_frame(xyz, normals, rng.random(n0), cfg)
-            moved = prepare_frame(xyz + np.float32([0.5, 0.0, 0.0]), normals, rng.random(n0), cfg)
-            src, tgt = FrameInputs.from_frames([moved]), FrameInputs.from_frames([frame])
-            with torch.inference_mode():
-                fwd = median_ms(lambda: net(src, tgt), max(3, repeat // 4))
-            rows.append((f"torch forward, default config, 1 pair ({torch.get_num_threads()} threads)", fwd))
-            extra.append(("parameters (default config)", f"{net.parameter_count():,}"))
-    table = Table(title=f"snowlo bench (median of {repeat})")
+                from snowlo.model import FrameInputs, SnowLO
+                from snowlo.runtime.geometry import prepare_frame
+                from snowlo.runtime.preprocess import preprocess
+            except ImportError:
+                err_console.print("[yellow]torch not installed: skipping the torch model (pip install 'snowlo[export]')[/yellow]")
+            else:
+                torch.manual_seed(0)
+                net = SnowLO(cfg).eval()
+                frames = [prepare_frame(p.xyz, p.normals, p.intensity, cfg) for p in (preprocess(s, cfg.points_per_level[0]) for s in scans)]
+                src, tgt = FrameInputs.from_frames([frames[1]]), FrameInputs.from_frames([frames[0]])
+                with torch.inference_mode():
+                    rows.append((f"torch forward, default config, one pair ({torch.get_num_threads()} threads)", median_ms(lambda: net(src, tgt), max(3, repeat // 3))))
+                extra.append(("parameters (default config)", f"{net.parameter_count():,}"))
+        if model_dir is not None:
+            rows += runtime_rows(model_dir, scans, repeat, threads)
+    table = Table(title=f"snowlo bench: median of {repeat}, {os.cpu_count()} cores")
     table.add_column("item")
     table.add_column("ms", justify="right")
     for name, ms in rows:
