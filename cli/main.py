@@ -309,21 +309,17 @@ def train(
 ) -> None:
     """Train the network unsupervised (point-to-plane loss) on scans; a checkpoint each epoch."""
     _need_export_extra("train")
-    import dataclasses
-
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from snowlo.model.train import TrainConfig
     from snowlo.model.train import train as run_training
     from snowlo.runtime.config import ModelConfig
 
-    model_cfg, train_cfg = None, TrainConfig()
+    model_cfg, train_cfg = None, None
     if config is not None:
         tables = _read_config_file(config)
         model_cfg = ModelConfig.from_dict(tables.get("model", {})) if "model" in tables else None
         train_cfg = TrainConfig.from_dict(tables.get("train", {}))
-    if epochs is not None:
-        train_cfg = dataclasses.replace(train_cfg, epochs=epochs)
     columns = (TextColumn("[bold]epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn())
     with Progress(*columns, console=err_console) as progress:
         task = progress.add_task("train", total=None, epoch=1, loss="-")
@@ -337,7 +333,7 @@ def train(
             val_text = f", val t_rel {log.val_t_rel:.2f} % r_rel {log.val_r_rel:.2f} deg/100m ATE {log.val_ate:.2f} m" if val else ""
             progress.console.print(f"epoch {log.epoch}: loss {log.train_loss:.4f}, lr {log.lr:.2g}, {log.seconds:.0f} s{val_text}")
 
-        history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, on_step=on_step, on_epoch=on_epoch)
+        history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, epochs=epochs, on_step=on_step, on_epoch=on_epoch)
     console.print(f"{len(history)} epochs; checkpoints in {out} (last.pt), log {out / 'train_log.csv'}")
 
 

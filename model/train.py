@@ -103,19 +103,23 @@ def train(
     data: Seq[str | Path],
     out_dir: str | Path,
     model_config: ModelConfig | None = None,
-    train_config: TrainConfig = TrainConfig(),
+    train_config: TrainConfig | None = None,
     val_data: str | Path | None = None,
     resume: bool = False,
+    epochs: int | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[EpochLog], None] | None = None,
 ) -> list[EpochLog]:
-    """Train (or resume) into ``out_dir``: last.pt (every epoch), epoch_NNN.pt, train_log.csv."""
+    """Train (or resume) into ``out_dir``: last.pt (every epoch), epoch_NNN.pt, train_log.csv.
+
+    ``resume`` continues from ``out_dir/last.pt`` with the stored training config; ``epochs``
+    (also when not resuming) sets the total number of epochs, e.g. to extend a finished run.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     last = out_dir / "last.pt"
     sequences = [open_sequence(p) for p in data]
     history: list[EpochLog] = []
-    torch.manual_seed(train_config.seed)
     if resume:
         if not last.is_file():
             raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
@@ -123,12 +127,19 @@ def train(
         state = torch.load(last, map_location="cpu", weights_only=True)["meta"]["training"]
         if model_config is not None and model_config != model.config:
             raise ValueError(f"{last}: was trained with a different model config than the one given")
-        train_config = TrainConfig.from_dict(json.loads(state["train_config"]))
+        stored = TrainConfig.from_dict(json.loads(state["train_config"]))
+        if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
+            raise ValueError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
+        train_config = stored
         history = [EpochLog(**row) for row in json.loads(state["history"])]
     else:
         if last.exists():
             raise FileExistsError(f"{last}: a training run already lives in {out_dir}; pass --resume or choose a new --out")
+        train_config = train_config or TrainConfig()
+        torch.manual_seed(train_config.seed)
         model = SnowLO(model_config or ModelConfig())
+    if epochs is not None:
+        train_config = dataclasses.replace(train_config, epochs=epochs)
     cfg = model.config
     model.train()
     optimiser = torch.optim.Adam(model.parameters(), lr=train_config.lr, betas=train_config.betas, weight_decay=train_config.weight_decay)
