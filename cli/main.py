@@ -361,7 +361,7 @@ def demo(
     _need_export_extra("demo")
     import datetime
 
-    from snowlo.cli.demo import run_demo
+    from snowlo.cli.compare import run_demo
 
     out = out or Path(f"demo-{datetime.datetime.now():%Y%m%d-%H%M%S}")
     run_demo(out, frames, seed, snow, console, threads)
@@ -425,6 +425,25 @@ def snow(
     for name, r in results.items():
         table.add_row(name, f"{r['ms_per_frame']:.2f}", f"{r['precision']:.3f}", f"{r['recall']:.3f}")
     console.print(table)
+
+
+@app.command()
+def accuracy(
+    checkpoint: Path = typer.Argument(None, help="Checkpoint to evaluate (default: the bundled one)."),
+    report: Path = typer.Option(Path("docs/accuracy.md"), "--report", help="Markdown file whose results block is rewritten."),
+    data_root: Path = typer.Option(Path("accuracy-data"), "--data", help="Where the evaluation sequences are simulated (reused)."),
+    frames: int = typer.Option(300, "--frames", min=20, help="Scans per sequence."),
+    seed: int = typer.Option(900, "--seed", help="Simulation seed (never one used in training)."),
+    threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads."),
+) -> None:
+    """Regenerate the accuracy report: clear and heavy snow, snowlo (with/without mask) vs ICP and constant velocity."""
+    _need_export_extra("accuracy")
+    from snowlo.cli.compare import bundled_checkpoint, run_accuracy_report
+
+    checkpoint = checkpoint or bundled_checkpoint()
+    if checkpoint is None:
+        raise fail("no checkpoint given and none is bundled with this install")
+    run_accuracy_report(checkpoint, report, data_root, frames, seed, console, threads)
 
 
 def _metrics_table(metrics: dict, title: str) -> Table:

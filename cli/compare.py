@@ -1,0 +1,174 @@
+"""Odometry methods side by side on simulated sequences: the demo and the accuracy report."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+METHODS = ("snowlo (runtime)", "snowlo, mask off", "ICP-po2pl (Open3D)", "constant velocity")
+
+
+@dataclass
+class MethodResult:
+    poses: np.ndarray
+    ms_per_frame: float
+    t_rel: float = float("nan")
+    r_rel: float = float("nan")
+    ate: float = float("nan")
+
+
+def bundled_checkpoint() -> Path | None:
+    """The checkpoint shipped inside the package (snowlo/data/snowlo-sim.pt), if this install has it."""
+    import snowlo
+
+    path = Path(snowlo.__file__).resolve().parent / "data" / "snowlo-sim.pt"
+    return path if path.is_file() else None
+
+
+def checkpoint_or_untrained(out: Path, console: Console) -> Path:
+    ckpt = bundled_checkpoint()
+    if ckpt is not None:
+        return ckpt
+    import torch
+
+    from snowlo.model import ModelConfig, SnowLO, save_checkpoint
+
+    torch.manual_seed(0)
+    console.print(
+        "[bold yellow]note:[/bold yellow] no trained checkpoint is bundled with this install: using a freshly initialised "
+        "model, whose poses are meaningless (near identity). The numbers below show the pipeline, not accuracy."
+    )
+    return save_checkpoint(SnowLO(ModelConfig()), out / "untrained.pt")
+
+
+def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, methods=METHODS) -> tuple[np.ndarray, dict[str, MethodResult], tuple]:
+    """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, lengths)."""
+    from snowlo.runtime.baselines import IcpPointToPlane, constant_velocity
+    from snowlo.runtime.dataset import open_sequence
+    from snowlo.runtime.io import read_scan
+    from snowlo.runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
+    from snowlo.runtime.odometry import Odometry
+
+    seq = open_sequence(seq_dir)
+    scans = [read_scan(p) for p in seq.scans]
+    gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
+    runners = {
+        "snowlo (runtime)": lambda: Odometry(model_dir, threads=threads),
+        "snowlo, mask off": lambda: Odometry(model_dir, threads=threads, use_mask=False),
+        "ICP-po2pl (Open3D)": IcpPointToPlane,
+    }
+    results: dict[str, MethodResult] = {}
+    for name in methods:
+        if name == "constant velocity":
+            results[name] = MethodResult(constant_velocity(gt), 0.0)
+            continue
+        runner = runners[name]()
+        t0 = time.perf_counter()
+        poses = np.stack([runner.register(s) for s in scans])
+        results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
+    lengths = fitting_lengths(gt)
+    for r in results.values():
+        r.t_rel, r.r_rel = kitti_errors(gt, r.poses, lengths)
+        r.ate = absolute_trajectory_error(gt, r.poses)
+    return gt, results, lengths
+
+
+def lengths_label(lengths) -> str:
+    return "KITTI 100..800 m" if lengths[0] == 100 else f"{lengths[0]:.0f}..{lengths[-1]:.0f} m (short sequence)"
+
+
+def results_table(title: str, results: dict[str, MethodResult]) -> Table:
+    table = Table(title=title)
+    for col in ("method", "t_rel (%)", "r_rel (deg/100 m)", "ATE (m)", "ms / frame"):
+        table.add_column(col, justify="left" if col == "method" else "right")
+    for name, r in results.items():
+        table.add_row(name, f"{r.t_rel:.2f}", f"{r.r_rel:.2f}", f"{r.ate:.3f}", f"{r.ms_per_frame:.0f}" if r.ms_per_frame else "-")
+    return table
+
+
+def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, threads: int | None = None) -> dict[str, MethodResult]:
+    from snowlo.export import export_model
+    from snowlo.runtime.plot import plot_trajectories
+    from snowlo.runtime.simulator import SimConfig, write_sequence
+
+    t_demo = time.perf_counter()
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out}: already exists and is not empty; choose a new --out (earlier demos are kept)")
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    seq_dir = write_sequence(out / "sequence", SimConfig(frames=frames, snow=snow, seed=seed))
+    console.print(f"[bold]1/4[/bold] simulated {frames} scans, snow '{snow}', seed {seed} -> {seq_dir} ({time.perf_counter() - t0:.1f} s)")
+    ckpt = checkpoint_or_untrained(out, console)
+    t0 = time.perf_counter()
+    model_dir = export_model(ckpt, out / "model")
+    console.print(f"[bold]2/4[/bold] exported {ckpt.name} -> {model_dir} ({time.perf_counter() - t0:.1f} s)")
+    gt, results, lengths = compare_methods(model_dir, seq_dir, threads)
+    console.print(f"[bold]3/4[/bold] ran the runtime (with and without the intensity mask) and ICP on {frames} scans")
+    plot = plot_trajectories(
+        out / "trajectory.png", gt, {k: v.poses for k, v in results.items() if k != "constant velocity"},
+        title=f"snowlo demo: {frames} scans, '{snow}' snow (top view)",
+    )  # fmt: skip
+    console.print("[bold]4/4[/bold] evaluated against the simulator's ground truth")
+    console.print(results_table(f"{frames} simulated scans in '{snow}' snow, segments {lengths_label(lengths)}", results))
+    console.print(f"plot: {plot}    demo wall time {time.perf_counter() - t_demo:.0f} s")
+    return results
+
+
+REPORT_START, REPORT_END = "<!-- accuracy-results:start -->", "<!-- accuracy-results:end -->"
+
+
+def run_accuracy_report(
+    checkpoint: Path, report: Path, data_root: Path, frames: int, seed: int, console: Console, threads: int | None = None
+) -> dict[str, dict[str, MethodResult]]:
+    """Clear and heavy-snow sequences of one unseen seed (same city and drive, so the snow is the only
+    difference); every method on both; the results block of ``report`` (markdown) rewritten in place."""
+    import datetime
+    import tempfile
+
+    from snowlo.export import export_model
+    from snowlo.runtime.plot import plot_trajectories
+    from snowlo.runtime.simulator import SimConfig, write_sequence
+
+    t_start = time.perf_counter()
+    conditions = {}
+    for snow in ("none", "heavy"):
+        seq_dir = data_root / f"eval-seed{seed}-{snow}-{frames}"
+        if not (seq_dir / "poses.txt").is_file():
+            write_sequence(seq_dir, SimConfig(frames=frames, snow=snow, seed=seed))
+        conditions[snow] = seq_dir
+    with tempfile.TemporaryDirectory() as tmp:
+        model_dir = export_model(checkpoint, Path(tmp) / "model")
+        all_results = {}
+        lines = []
+        for snow, seq_dir in conditions.items():
+            gt, results, lengths = compare_methods(model_dir, seq_dir, threads)
+            all_results[snow] = results
+            label = "clear" if snow == "none" else f"{snow} snow"
+            console.print(results_table(f"{label}: {frames} scans, seed {seed}, segments {lengths_label(lengths)}", results))
+            plot = plot_trajectories(
+                report.parent / f"accuracy-{snow}.png", gt, {k: v.poses for k, v in results.items() if k != "constant velocity"},
+                title=f"{label}, {frames} simulated scans, seed {seed} (top view)",
+            )  # fmt: skip
+            lines += [f"### {label} ({frames} scans, seed {seed}, segments {lengths_label(lengths)})", ""]
+            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame |", "|---|---:|---:|---:|---:|"]
+            for name, r in results.items():
+                lines.append(f"| {name} | {r.t_rel:.2f} | {r.r_rel:.2f} | {r.ate:.2f} | {r.ms_per_frame:.0f} |" if r.ms_per_frame else f"| {name} | {r.t_rel:.2f} | {r.r_rel:.2f} | {r.ate:.2f} | - |")
+            lines += ["", f"![{label}]({plot.name})", ""]
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    lines.append(f"_Generated {stamp} by `snowlo accuracy {checkpoint.name}` in {time.perf_counter() - t_start:.0f} s._")
+    block = "\n".join([REPORT_START, *lines, REPORT_END])
+    text = report.read_text() if report.is_file() else f"# Accuracy\n\n{REPORT_START}\n{REPORT_END}\n"
+    if REPORT_START not in text or REPORT_END not in text:
+        raise ValueError(f"{report}: has no {REPORT_START} ... {REPORT_END} block to fill in")
+    head, rest = text.split(REPORT_START, 1)
+    tail = rest.split(REPORT_END, 1)[1]
+    from snowlo.runtime.files import atomic_write_text
+
+    atomic_write_text(report, head + block + tail, overwrite=True)
+    console.print(f"report: {report}")
+    return all_results
