@@ -141,3 +141,46 @@ def pca_normals(cloud: np.ndarray, idx: np.ndarray, count: np.ndarray) -> np.nda
         out[i, 1] = v[1, 0]
         out[i, 2] = v[2, 0]
     return out
+
+
+@njit(cache=True, nogil=True)
+def morans_i_kernel(xyz: np.ndarray, patches: np.ndarray, eps: float, flat: float) -> np.ndarray:
+    """Spherical Moran's I per patch (see geometry.spherical_morans_i), float64 throughout.
+
+    A loop in numba: the numpy form builds (S, M, M) temporaries, ~10x slower at S = M = 128.
+    """
+    s_count, m = patches.shape
+    out = np.zeros(s_count)
+    r = np.empty(m)
+    th = np.empty(m)
+    ph = np.empty(m)
+    for s in range(s_count):
+        mean = 0.0
+        for k in range(m):
+            p = patches[s, k]
+            x, y, z = xyz[p, 0], xyz[p, 1], xyz[p, 2]
+            r[k] = np.sqrt(x * x + y * y + z * z)
+            th[k] = np.arctan2(y, x)
+            ph[k] = np.arcsin(min(1.0, max(-1.0, z / max(r[k], 1e-12))))
+            mean += r[k]
+        mean /= m
+        den = 0.0
+        for k in range(m):
+            den += (r[k] - mean) ** 2
+        if den < flat:
+            continue
+        num = 0.0
+        wsum = 0.0
+        for k in range(m):  # w_kj = w_jk: sum the pairs j > k once and double
+            for j in range(k + 1, m):
+                d = th[k] - th[j]  # in (-2 pi, 2 pi); wrap to (-pi, pi]
+                if d > np.pi:
+                    d -= 2.0 * np.pi
+                elif d <= -np.pi:
+                    d += 2.0 * np.pi
+                e = ph[k] - ph[j]
+                w = 1.0 / (d * d + e * e + eps)
+                wsum += w
+                num += w * (r[k] - mean) * (r[j] - mean)
+        out[s] = (m / (2.0 * wsum)) * (2.0 * num) / den
+    return out

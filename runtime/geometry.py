@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ._kernels import farthest_point_sample_exact
+from ._kernels import farthest_point_sample_exact, morans_i_kernel
 from .config import ModelConfig
 
 MORANS_EPS = 1e-6  # rad^2, keeps w_kj finite for points at the same angle (DESIGN section 3)
@@ -67,22 +67,9 @@ def spherical_morans_i(xyz: np.ndarray, patches: np.ndarray) -> np.ndarray:
     patches = np.asarray(patches, dtype=np.int64)
     if patches.ndim != 2:
         raise ValueError(f"patches must be (S, M), got shape {patches.shape}")
-    p = xyz[patches]  # (S, M, 3)
-    r = np.linalg.norm(p, axis=-1)
-    theta = np.arctan2(p[..., 1], p[..., 0])
-    phi = np.arcsin(np.clip(p[..., 2] / np.maximum(r, 1e-12), -1.0, 1.0))
-    d_theta = theta[:, :, None] - theta[:, None, :]
-    d_theta = np.pi - np.mod(np.pi - d_theta, 2.0 * np.pi)  # wrap to (-pi, pi]
-    d_phi = phi[:, :, None] - phi[:, None, :]
-    w = 1.0 / (d_theta**2 + d_phi**2 + MORANS_EPS)
-    m = patches.shape[1]
-    w[:, np.arange(m), np.arange(m)] = 0.0
-    dev = r - r.mean(axis=1, keepdims=True)
-    num = np.einsum("sk,skj,sj->s", dev, w, dev)
-    den = (dev**2).sum(axis=1)
-    flat = den < MORANS_FLAT
-    sa = (m / w.sum(axis=(1, 2))) * num / np.where(flat, 1.0, den)
-    return np.where(flat, 0.0, sa).astype(np.float32)
+    if len(patches) and (patches.min() < 0 or patches.max() >= len(xyz)):
+        raise ValueError(f"patch indices outside 0..{len(xyz) - 1}")
+    return morans_i_kernel(np.ascontiguousarray(xyz, dtype=np.float64), patches, MORANS_EPS, MORANS_FLAT).astype(np.float32)
 
 
 @dataclass
