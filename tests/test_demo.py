@@ -1,0 +1,34 @@
+"""The quick start's first command, ``snowlo demo``, and the checkpoint it uses."""
+
+from __future__ import annotations
+
+import pytest
+
+from snowlo.cli.compare import bundled_checkpoint
+from snowlo.model import ModelConfig, read_checkpoint
+
+from .test_cli import run
+
+
+def test_bundled_checkpoint_is_the_default_architecture():
+    ckpt = bundled_checkpoint()
+    if ckpt is None:
+        pytest.skip("this checkout ships no trained checkpoint")
+    assert ckpt.stat().st_size <= 20 * 2**20
+    payload = read_checkpoint(ckpt)
+    assert ModelConfig.from_dict(payload["config"]) == ModelConfig()
+    assert "training" not in payload["meta"]  # shipped without optimiser state
+    assert {"recipe", "epochs"} <= set(payload["meta"])
+
+
+@pytest.mark.slow
+def test_demo_prints_the_table_and_writes_the_plot(tmp_path):
+    out = tmp_path / "demo"
+    result = run("demo", "--out", str(out), "--frames", "6", "--threads", "2", timeout=600)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for method in ("snowlo (runtime)", "snowlo, mask off", "ICP-po2pl (Open3D)", "constant velocity"):
+        assert method in result.stdout
+    assert (out / "trajectory.png").stat().st_size > 10000
+    assert (out / "model" / "manifest.json").is_file() and (out / "sequence" / "poses.txt").is_file()
+    again = run("demo", "--out", str(out), "--frames", "6")
+    assert again.returncode == 2 and "already exists" in again.stderr
