@@ -142,7 +142,8 @@ def export(
 def parity(
     checkpoint: Path = typer.Argument(..., help="The checkpoint the model directory claims to be."),
     model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
-    frames: int = typer.Option(3, "--frames", min=2, help="Synthetic test frames (consecutive pairs are compared)."),
+    frames: int = typer.Option(3, "--frames", min=2, help="Test frames (consecutive pairs are compared)."),
+    data: Path = typer.Option(None, "--data", help="Use the first --frames scans of this folder instead of synthetic frames."),
     json_file: Path = typer.Option(None, "--json", help="Also write the full report as JSON to this new file."),
     force: bool = typer.Option(False, "--force", help="Replace an existing --json file."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
@@ -157,7 +158,7 @@ def parity(
     if json_file is not None and json_file.exists() and not force:
         raise fail(f"{json_file}: already exists; not overwriting it (pass --force)")
     with console.status("running torch and the runtime on the same frames..."):
-        report = check_parity(checkpoint, model_dir, frames=frames, threads=threads)
+        report = check_parity(checkpoint, model_dir, frames=frames, threads=threads, data=data)
     tol = report.tolerances
     for note in report.notes:
         console.print(f"[yellow]note:[/yellow] {note}")

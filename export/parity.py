@@ -75,8 +75,10 @@ def check_parity(
     seed: int = 1,
     threads: int | None = None,
     test_frames: list[Frame] | None = None,
+    data: str | os.PathLike | None = None,
 ) -> ParityReport:
-    """Run both sides on ``frames`` synthetic frames (consecutive pairs) or on ``test_frames``."""
+    """Run both sides on ``frames`` frames (consecutive pairs): synthetic ones, the first scans of
+    ``data`` (a folder of scans), or the given ``test_frames``."""
     model = load_checkpoint(checkpoint_path)
     odometry = Odometry(model_dir, threads=threads)
     tol = odometry.model_dir.tolerances
@@ -87,6 +89,8 @@ def check_parity(
     if model.config != odometry.config:
         report.problems.append(f"model config of {checkpoint_path} differs from the config in {model_dir}/manifest.json")
         return report
+    if test_frames is None and data is not None:
+        test_frames = frames_from_scans(data, model.config, frames)
     if test_frames is None:
         if frames < 2:
             raise ValueError("parity needs at least 2 frames (one pair)")
@@ -103,6 +107,23 @@ def check_parity(
         rows = [n for run in runs for n in run[2] if n.level == level]
         report.neighbours.append(NeighbourDiff(level, sum(n.queries for n in rows), sum(n.differing for n in rows)))
     return report
+
+
+def frames_from_scans(data: str | os.PathLike, config, count: int) -> list[Frame]:
+    """The first ``count`` scans of a folder or KITTI sequence, preprocessed as the runtime does."""
+    from ..runtime.dataset import open_sequence
+    from ..runtime.geometry import prepare_frame
+    from ..runtime.io import read_scan
+    from ..runtime.preprocess import PreprocessConfig, preprocess
+
+    pre_cfg = PreprocessConfig(max_range=config.range_scale)
+    frames = []
+    for path in open_sequence(data).scans[:count]:
+        pre = preprocess(read_scan(path), config.points_per_level[0], pre_cfg)
+        frames.append(prepare_frame(pre.xyz, pre.normals, pre.intensity, config))
+    if len(frames) < 2:
+        raise ValueError(f"{data}: parity needs at least 2 scans")
+    return frames
 
 
 def _compare_pair(model: SnowLO, odometry: Odometry, source: Frame, target: Frame, tol: dict):

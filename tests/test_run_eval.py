@@ -101,3 +101,10 @@ def test_snow_command_reports_the_filters(sequence):
     mask = results["mask 0.01 (paper)"]
     assert mask["precision"] > 0.9 and mask["recall"] > 0.9  # snow is 0..2 of 255, the threshold 2.55
     assert mask["ms_per_frame"] < results["DROR"]["ms_per_frame"]
+
+
+def test_parity_on_scans_of_a_folder(sequence, exported_small):
+    ckpt, model_dir = exported_small
+    out = run("parity", str(ckpt), str(model_dir), "--data", str(sequence), "--frames", "3")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert "over 2 pairs" in out.stdout and "PARITY OK" in out.stdout
