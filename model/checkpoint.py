@@ -12,6 +12,7 @@ import torch
 import snowlo
 
 from ..runtime.config import ModelConfig
+from ..runtime.files import publish_mode
 from .network import SnowLO
 
 CHECKPOINT_FORMAT = "snowlo-checkpoint/1"
@@ -40,6 +41,7 @@ def save_checkpoint(model: SnowLO, path: str | os.PathLike, extra_meta: dict | N
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        publish_mode(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -11,6 +11,13 @@ class OutputExistsError(FileExistsError):
     pass
 
 
+def publish_mode(path: str | os.PathLike) -> None:
+    """mkstemp creates 0600 files; give finished outputs the usual umask-based permissions."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def atomic_write_text(path: str | os.PathLike, text: str, overwrite: bool = False) -> Path:
     """Write ``text`` to ``path`` atomically; refuse to replace an existing file unless ``overwrite``."""
     path = Path(path)
@@ -21,6 +28,7 @@ def atomic_write_text(path: str | os.PathLike, text: str, overwrite: bool = Fals
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        publish_mode(tmp)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
