@@ -17,11 +17,14 @@ import json
 import math
 import os
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
+
+from .poses import format_kitti
 
 # SemanticKITTI label ids (lower 16 bits of a .label entry)
 LABELS = {"car": 10, "road": 40, "sidewalk": 48, "building": 50, "vegetation": 70, "trunk": 71, "pole": 80, "moving-car": 252}
@@ -277,7 +280,7 @@ class Simulator:
         self.static_scene = o3d.t.geometry.RaycastingScene()  # built once; movers get their own scene
         for b in self.city.static.values():
             self.static_scene.add_triangles(b.tensor_mesh())
-        # moving cars: in the other lane of the street the vehicle is on at some frame, either direction
+        # moving cars: oncoming, in the other lane of the street the vehicle is on at some frame
         self.movers = []
         for _ in range(cfg.moving_cars):
             k = int(rng.integers(0, len(self.poses)))
@@ -285,7 +288,7 @@ class Simulator:
             yaw = round(yaw / (math.pi / 2)) * (math.pi / 2)
             left = np.array([-math.sin(yaw), math.cos(yaw)])
             start = self.poses[k, :2, 3] + 3.5 * left
-            heading = yaw + (math.pi if rng.random() < 0.5 else 0.0)
+            heading = yaw + math.pi  # oncoming traffic: it passes the vehicle at frame k
             speed = rng.uniform(4, 10)
             # place it so that it passes frame k's position at frame k
             start = start - speed * 0.1 * k * np.array([math.cos(heading), math.sin(heading)])
@@ -305,18 +308,30 @@ class Simulator:
         refl[valid] = _lookup(self.reflectivity, gid[valid], prim[valid])
         if self.movers:
             cars = _MeshBuilder()
+            origin = rays[0, :3].astype(np.float64)
+            candidates = np.zeros(len(rays), bool)
             for start, heading, speed, r in self.movers:
                 pos = start + speed * 0.1 * frame * np.array([math.cos(heading), math.sin(heading)])
                 _car(cars, pos[0], pos[1], heading, r)
-            scene = o3d.t.geometry.RaycastingScene()
-            scene.add_triangles(cars.tensor_mesh())
-            moving = scene.cast_rays(o3d.core.Tensor(rays))
-            tm = moving["t_hit"].numpy().astype(np.float64)
-            nearer = np.isfinite(tm) & (tm < t)
-            t[nearer] = tm[nearer]
-            label[nearer] = LABELS["moving-car"]
-            refl[nearer] = np.concatenate(cars.reflect)[moving["primitive_ids"].numpy()[nearer]]
-            normal[nearer] = moving["primitive_normals"].numpy()[nearer]
+                # only rays that point into the car's bounding sphere (radius 3 m) can hit it
+                centre = np.array([pos[0], pos[1], 0.9]) - origin
+                dist = np.linalg.norm(centre)
+                if dist > self.sensor.max_range + 3.0:
+                    continue
+                cos_half = math.cos(math.asin(min(1.0, 3.0 / max(dist, 1e-6)))) if dist > 3.0 else -1.0
+                candidates |= rays[:, 3:] @ (centre / max(dist, 1e-6)).astype(np.float32) >= cos_half
+            sel = np.nonzero(candidates)[0]
+            if len(sel):
+                scene = o3d.t.geometry.RaycastingScene()
+                scene.add_triangles(cars.tensor_mesh())
+                moving = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays[sel])))
+                tm = moving["t_hit"].numpy().astype(np.float64)
+                nearer = np.isfinite(tm) & (tm < t[sel])
+                hit_rays = sel[nearer]
+                t[hit_rays] = tm[nearer]
+                label[hit_rays] = LABELS["moving-car"]
+                refl[hit_rays] = np.concatenate(cars.reflect)[moving["primitive_ids"].numpy()[nearer]]
+                normal[hit_rays] = moving["primitive_normals"].numpy()[nearer]
         return t, label, refl, normal
 
     def scan(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
@@ -330,7 +345,7 @@ class Simulator:
         surface = np.where(np.isfinite(t) & (t > 0.5) & (t < self.sensor.max_range), t, np.inf)
         # falling snow: a flake in front of the surface returns first (any ray, sky rays included);
         # 75 % of flakes 4-11 m out, a few closer, the rest thinning out with range
-        r = surface + rng.normal(0, self.sensor.range_noise, len(t))
+        r = surface + rng.normal(0, self.sensor.range_noise, len(t)).astype(np.float32)
         fraction = SNOW_LEVELS[self.cfg.snow][0]
         snow = np.zeros(len(t), bool)
         if fraction > 0:
@@ -354,8 +369,9 @@ class Simulator:
         ground = ((label == LABELS["road"]) | (label == LABELS["sidewalk"])) & ~snow
         coverage = SNOW_LEVELS[self.cfg.snow][1]
         if coverage > 0:
-            snowed = ground & (_value_noise(world[:, 0] / 4.0, world[:, 1] / 4.0, self.cfg.seed) < coverage)
-            intensity[snowed] = rng.uniform(2.0, 8.0, int(snowed.sum()))
+            g = np.nonzero(ground)[0]
+            snowed = g[_value_noise(world[g, 0] / 4.0, world[g, 1] / 4.0, self.cfg.seed) < coverage]
+            intensity[snowed] = rng.uniform(2.0, 8.0, len(snowed))
             label[snowed] = ACCUMULATED_SNOW
         intensity[snow] = rng.uniform(0.0, 2.0, int(snow.sum()))
         label[snow] = FALLING_SNOW
@@ -387,6 +403,11 @@ def _lookup(reflect: list[np.ndarray], gid: np.ndarray, prim: np.ndarray) -> np.
     return out
 
 
+def _write_frame(folder: Path, index: int, points: np.ndarray, labels: np.ndarray) -> None:
+    points.tofile(folder / "velodyne" / f"{index:06d}.bin")
+    labels.tofile(folder / "labels" / f"{index:06d}.label")
+
+
 def write_sequence(out: str | Path, cfg: SimConfig, overwrite: bool = False, on_frame=None) -> Path:
     """Simulate and write a KITTI-layout sequence atomically (temporary folder, then rename)."""
     out = Path(out)
@@ -398,15 +419,15 @@ def write_sequence(out: str | Path, cfg: SimConfig, overwrite: bool = False, on_
     (staging / "velodyne").mkdir(parents=True)
     (staging / "labels").mkdir()
     try:
-        for i in range(cfg.frames):
-            points, labels = sim.scan(i)
-            points.tofile(staging / "velodyne" / f"{i:06d}.bin")
-            labels.tofile(staging / "labels" / f"{i:06d}.label")
-            if on_frame:
-                on_frame(i + 1, cfg.frames)
+        # two frames in flight: numpy and Open3D release the GIL for most of a scan's work, and
+        # every frame draws from its own generator seeded by (seed, frame), so the bytes do not change
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            scans = pool.map(sim.scan, range(cfg.frames))
+            for i, (points, labels) in enumerate(scans):
+                _write_frame(staging, i, points, labels)
+                if on_frame:
+                    on_frame(i + 1, cfg.frames)
         rel = np.linalg.inv(sim.poses[0]) @ sim.poses  # the first scan's sensor frame is the world
-        from .poses import format_kitti
-
         (staging / "poses.txt").write_text(format_kitti(rel))
         (staging / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(cfg.frames)))
         (staging / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")  # poses are in the LiDAR frame
