@@ -276,7 +276,10 @@ class Simulator:
         self.poses = drive(cfg, rng)
         self.directions = beam_directions(self.sensor).astype(np.float32)
         self.labels = [LABELS[k] for k in self.city.static]
-        self.reflectivity = [np.concatenate(b.reflect) for b in self.city.static.values()]
+        per_mesh = [np.concatenate(b.reflect) for b in self.city.static.values()]
+        # one flat reflectivity table: triangle p of mesh g is entry offset[g] + p
+        self.reflectivity = np.concatenate(per_mesh)
+        self.reflect_offset = np.cumsum([0] + [len(r) for r in per_mesh[:-1]]).astype(np.int64)
         self.static_scene = o3d.t.geometry.RaycastingScene()  # built once; movers get their own scene
         for b in self.city.static.values():
             self.static_scene.add_triangles(b.tensor_mesh())
@@ -305,7 +308,7 @@ class Simulator:
         label = np.zeros(len(t), np.uint32)
         refl = np.zeros(len(t))
         label[valid] = np.asarray(self.labels, np.uint32)[gid[valid]]
-        refl[valid] = _lookup(self.reflectivity, gid[valid], prim[valid])
+        refl[valid] = self.reflectivity[self.reflect_offset[gid[valid]] + prim[valid]]
         if self.movers:
             cars = _MeshBuilder()
             origin = rays[0, :3].astype(np.float64)
@@ -393,14 +396,6 @@ def _value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:
     top = h(xi, yi) * (1 - fx) + h(xi + 1, yi) * fx
     bottom = h(xi, yi + 1) * (1 - fx) + h(xi + 1, yi + 1) * fx
     return top * (1 - fy) + bottom * fy
-
-
-def _lookup(reflect: list[np.ndarray], gid: np.ndarray, prim: np.ndarray) -> np.ndarray:
-    out = np.empty(len(gid), np.float64)
-    for g in np.unique(gid):
-        sel = gid == g
-        out[sel] = reflect[g][prim[sel]]
-    return out
 
 
 def _write_frame(folder: Path, index: int, points: np.ndarray, labels: np.ndarray) -> None:
