@@ -24,12 +24,11 @@ app = typer.Typer(
 )
 console = Console()
 err_console = Console(stderr=True, soft_wrap=True)
-state = {"debug": False}
 
 
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors.")) -> None:
-    state["debug"] = debug
+    """(--debug is read by main(), which turns user errors into one line unless it is given.)"""
 
 
 @app.command()

@@ -7,7 +7,6 @@ import time
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 
 from .config import ModelConfig
 from .geometry import build_pyramid, farthest_point_sample, knn, prepare_frame, spherical_morans_i
