@@ -355,7 +355,8 @@ class Simulator:
             n_returns = int((np.isfinite(surface) & alive).sum())
             target = rng.binomial(n_returns, fraction / (1 - fraction))
             k = min(len(t), 3 * target)  # candidates; flakes behind a surface (near ground) are hidden
-            which = rng.choice(len(t), k, replace=False)
+            which = np.unique(rng.integers(0, len(t), k))  # cheaper than choice(replace=False)
+            k = len(which)
             band = rng.random(k)
             r_snow = np.where(band < 0.75, rng.uniform(4.0, 11.0, k), 11.0 + rng.exponential(8.0, k))
             r_snow = np.where(band > 0.96, rng.uniform(1.5, 4.0, k), r_snow)
