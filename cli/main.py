@@ -306,6 +306,7 @@ def train(
     epochs: int = typer.Option(None, "--epochs", min=1, help="Total epochs (overrides the config)."),
     val: Path = typer.Option(None, "--val", help="Held-out sequence with ground truth: t_rel / r_rel each epoch."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
+    init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fine-tuning), e.g. the bundled one."),
 ) -> None:
     """Train the network unsupervised (point-to-plane loss) on scans; a checkpoint each epoch."""
     _need_export_extra("train")
@@ -333,7 +334,7 @@ def train(
             val_text = f", val t_rel {log.val_t_rel:.2f} % r_rel {log.val_r_rel:.2f} deg/100m ATE {log.val_ate:.2f} m" if val else ""
             progress.console.print(f"epoch {log.epoch}: loss {log.train_loss:.4f}, lr {log.lr:.2g}, {log.seconds:.0f} s{val_text}")
 
-        history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, epochs=epochs, on_step=on_step, on_epoch=on_epoch)
+        history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, epochs=epochs, init=init, on_step=on_step, on_epoch=on_epoch)
     console.print(f"{len(history)} epochs; checkpoints in {out} (last.pt), log {out / 'train_log.csv'}")
 
 

@@ -107,6 +107,7 @@ def train(
     val_data: str | Path | None = None,
     resume: bool = False,
     epochs: int | None = None,
+    init: str | Path | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[EpochLog], None] | None = None,
 ) -> list[EpochLog]:
@@ -114,6 +115,7 @@ def train(
 
     ``resume`` continues from ``out_dir/last.pt`` with the stored training config; ``epochs``
     (also when not resuming) sets the total number of epochs, e.g. to extend a finished run.
+    ``init`` starts a new run from a checkpoint's weights and config (fine-tuning).
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -137,7 +139,12 @@ def train(
             raise FileExistsError(f"{last}: a training run already lives in {out_dir}; pass --resume or choose a new --out")
         train_config = train_config or TrainConfig()
         torch.manual_seed(train_config.seed)
-        model = SnowLO(model_config or ModelConfig())
+        if init is not None:
+            model = load_checkpoint(init)
+            if model_config is not None and model_config != model.config:
+                raise ValueError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
+        else:
+            model = SnowLO(model_config or ModelConfig())
     if epochs is not None:
         train_config = dataclasses.replace(train_config, epochs=epochs)
     cfg = model.config
@@ -188,6 +195,7 @@ def train(
                 "train_config": json.dumps(dataclasses.asdict(train_config)),
                 "history": json.dumps([dataclasses.asdict(h) for h in history]),
                 "data": json.dumps([str(p) for p in data]),
+                "init": str(init) if init is not None else "",
             }
         }
         save_checkpoint(model, out_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)

@@ -55,3 +55,16 @@ def test_loss_falls_on_a_small_sequence(data, tmp_path):
     cfg = TrainConfig(epochs=6, batch_size=2, pairs_per_epoch=4, frame_skips=(1,), workers=0, seed=0)
     history = train([seq], tmp_path / "fall", TINY, cfg)
     assert history[-1].train_loss < history[0].train_loss
+
+
+def test_fine_tuning_starts_from_the_given_weights(data, tmp_path):
+    seq, _ = data
+    torch.manual_seed(5)
+    from snowlo.model import SnowLO, save_checkpoint
+
+    start = save_checkpoint(SnowLO(TINY), tmp_path / "start.pt")
+    cfg = dataclasses.replace(FAST, epochs=1, pairs_per_epoch=2, batch_size=1)
+    tuned = train([seq], tmp_path / "tune", None, dataclasses.replace(cfg, lr=0.0, weight_decay=0.0), init=start)
+    a, b = load_checkpoint(start).state_dict(), load_checkpoint(tmp_path / "tune" / "last.pt").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are exactly the initial ones
+    assert len(tuned) == 1
