@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import datetime
 import os
-import tempfile
 from pathlib import Path
 
 import torch
@@ -12,7 +11,7 @@ import torch
 import snowlo
 
 from ..runtime.config import ModelConfig
-from ..runtime.files import publish_mode
+from ..runtime.files import atomic_output
 from .network import SnowLO
 
 CHECKPOINT_FORMAT = "snowlo-checkpoint/1"
@@ -36,16 +35,8 @@ def save_checkpoint(model: SnowLO, path: str | os.PathLike, extra_meta: dict | N
             **(extra_meta or {}),
         },
     }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_output(path, overwrite=True) as tmp:  # checkpoints are replaced on purpose (last.pt)
         torch.save(payload, tmp)
-        publish_mode(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 
