@@ -11,6 +11,8 @@ from rich.console import Console
 from rich.table import Table
 
 METHODS = ("snowlo (runtime)", "snowlo, mask off", "ICP-po2pl (Open3D)", "constant velocity")
+# The report adds the network's raw poses: the motion guard (runtime/motion_guard.py) switched off.
+REPORT_METHODS = ("snowlo (runtime)", "snowlo, mask off", "snowlo, no guard", "snowlo, mask off, no guard", "ICP-po2pl (Open3D)", "constant velocity")
 
 
 @dataclass
@@ -20,6 +22,7 @@ class MethodResult:
     t_rel: float = float("nan")
     r_rel: float = float("nan")
     ate: float = float("nan")
+    replaced: int | None = None  # steps the motion guard replaced (None: no guard)
 
 
 def bundled_checkpoint() -> Path | None:
@@ -60,6 +63,8 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     runners = {
         "snowlo (runtime)": lambda: Odometry(model_dir, threads=threads),
         "snowlo, mask off": lambda: Odometry(model_dir, threads=threads, use_mask=False),
+        "snowlo, no guard": lambda: Odometry(model_dir, threads=threads, motion_limits=None),
+        "snowlo, mask off, no guard": lambda: Odometry(model_dir, threads=threads, use_mask=False, motion_limits=None),
         "ICP-po2pl (Open3D)": IcpPointToPlane,
     }
     results: dict[str, MethodResult] = {}
@@ -68,9 +73,14 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             results[name] = MethodResult(constant_velocity(gt), 0.0)
             continue
         runner = runners[name]()
+        guarded = getattr(runner, "guard", None) is not None
         t0 = time.perf_counter()
-        poses = np.stack([runner.register(s) for s in scans])
-        results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
+        poses, replaced = [], 0
+        for scan in scans:
+            poses.append(runner.register(scan))
+            replaced += bool(guarded and runner.last_replaced)
+        ms = (time.perf_counter() - t0) / len(scans) * 1e3
+        results[name] = MethodResult(np.stack(poses), ms, replaced=replaced if guarded else None)
     lengths = fitting_lengths(gt)
     for r in results.values():
         r.t_rel, r.r_rel = kitti_errors(gt, r.poses, lengths)
@@ -84,11 +94,22 @@ def lengths_label(lengths) -> str:
 
 def results_table(title: str, results: dict[str, MethodResult]) -> Table:
     table = Table(title=title)
-    for col in ("method", "t_rel (%)", "r_rel (deg/100 m)", "ATE (m)", "ms / frame"):
+    for col in ("method", "t_rel (%)", "r_rel (deg/100 m)", "ATE (m)", "ms / frame", "steps replaced"):
         table.add_column(col, justify="left" if col == "method" else "right")
     for name, r in results.items():
-        table.add_row(name, f"{r.t_rel:.2f}", f"{r.r_rel:.2f}", f"{r.ate:.3f}", f"{r.ms_per_frame:.0f}" if r.ms_per_frame else "-")
+        table.add_row(*result_cells(name, r))
     return table
+
+
+def plotted(results: dict[str, MethodResult]) -> dict[str, np.ndarray]:
+    """Trajectories for the plot: the raw-network rows are left out, one wild step would set its scale."""
+    return {k: v.poses for k, v in results.items() if k != "constant velocity" and "no guard" not in k}
+
+
+def result_cells(name: str, r: MethodResult) -> tuple[str, ...]:
+    ms = f"{r.ms_per_frame:.0f}" if r.ms_per_frame else "-"
+    replaced = "-" if r.replaced is None else str(r.replaced)
+    return name, f"{r.t_rel:.2f}", f"{r.r_rel:.2f}", f"{r.ate:.2f}", ms, replaced
 
 
 def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, threads: int | None = None) -> dict[str, MethodResult]:
@@ -110,7 +131,7 @@ def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, thr
     gt, results, lengths = compare_methods(model_dir, seq_dir, threads)
     console.print(f"[bold]3/4[/bold] ran the runtime (with and without the intensity mask) and ICP on {frames} scans")
     plot = plot_trajectories(
-        out / "trajectory.png", gt, {k: v.poses for k, v in results.items() if k != "constant velocity"},
+        out / "trajectory.png", gt, plotted(results),
         title=f"snowlo demo: {frames} scans, '{snow}' snow (top view)",
     )  # fmt: skip
     console.print("[bold]4/4[/bold] evaluated against the simulator's ground truth")
@@ -146,18 +167,17 @@ def run_accuracy_report(
         all_results = {}
         lines = []
         for snow, seq_dir in conditions.items():
-            gt, results, lengths = compare_methods(model_dir, seq_dir, threads)
+            gt, results, lengths = compare_methods(model_dir, seq_dir, threads, REPORT_METHODS)
             all_results[snow] = results
             label = "clear" if snow == "none" else f"{snow} snow"
             console.print(results_table(f"{label}: {frames} scans, seed {seed}, segments {lengths_label(lengths)}", results))
             plot = plot_trajectories(
-                report.parent / f"accuracy-{snow}.png", gt, {k: v.poses for k, v in results.items() if k != "constant velocity"},
+                report.parent / f"accuracy-{snow}.png", gt, plotted(results),
                 title=f"{label}, {frames} simulated scans, seed {seed} (top view)",
             )  # fmt: skip
             lines += [f"### {label} ({frames} scans, seed {seed}, segments {lengths_label(lengths)})", ""]
-            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame |", "|---|---:|---:|---:|---:|"]
-            for name, r in results.items():
-                lines.append(f"| {name} | {r.t_rel:.2f} | {r.r_rel:.2f} | {r.ate:.2f} | {r.ms_per_frame:.0f} |" if r.ms_per_frame else f"| {name} | {r.t_rel:.2f} | {r.r_rel:.2f} | {r.ate:.2f} | - |")
+            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | steps replaced |", "|---|---:|---:|---:|---:|---:|"]
+            lines += ["| " + " | ".join(result_cells(name, r)) + " |" for name, r in results.items()]
             lines += ["", f"![{label}]({plot.name})", ""]
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     lines.append(f"_Generated {stamp} by `snowlo accuracy {checkpoint.name}` in {time.perf_counter() - t_start:.0f} s._")

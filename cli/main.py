@@ -196,6 +196,7 @@ def run(
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
     start: int = typer.Option(0, "--start", min=0, help="First scan index."),
     max_frames: int = typer.Option(None, "--max-frames", min=2, help="At most this many scans."),
+    guard: bool = typer.Option(True, "--guard/--no-guard", help="Replace implausible steps by the previous one and flag them (runtime/motion_guard.py)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
@@ -214,13 +215,14 @@ def run(
             elapsed = time.perf_counter() - t0
             progress.update(task, completed=done, total=total, fps=f"{done / elapsed:.1f}")
 
-        result = run_sequence(model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame)
+        result = run_sequence(model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard)
     stages = {c: float(np.median([row[c] for row in result.timings_ms])) for c in (*TIMING_COLUMNS, "total")}
     summary = {
         "run_dir": str(result.run_dir),
         "frames": len(result.frames),
         "frames_per_second": result.frames_per_second,
         "median_ms": stages,
+        "replaced_steps": {str(k): v for k, v in result.replaced_steps.items()},
         "metrics": result.metrics,
     }
     if as_json:
@@ -232,6 +234,10 @@ def run(
     for name, ms in stages.items():
         table.add_row(name, f"{ms:.1f}")
     console.print(table)
+    if result.replaced_steps:
+        shown = ", ".join(f"{k} ({v})" for k, v in list(result.replaced_steps.items())[:5])
+        more = f" and {len(result.replaced_steps) - 5} more" if len(result.replaced_steps) > 5 else ""
+        console.print(f"[yellow]motion guard:[/yellow] replaced {len(result.replaced_steps)} implausible steps by the previous one: frames {shown}{more} (metadata.json lists all)")
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")

@@ -21,6 +21,7 @@ from .geometry import Frame, knn, prepare_frame
 from .graphs import GraphSpec
 from .io import Scan
 from .manifest import ModelDirError, open_model_dir
+from .motion_guard import MotionGuard, MotionLimits
 from .preprocess import PreprocessConfig, preprocess
 from .solver import solve_point_to_plane, transform_points
 
@@ -97,8 +98,10 @@ class Odometry:
         threads: int | None = None,
         preprocess_config: PreprocessConfig | None = None,
         use_mask: bool | None = None,
+        motion_limits: MotionLimits | None = MotionLimits(),
     ):
-        """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export."""
+        """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
+        ``motion_limits=None`` switches the streaming plausibility guard off (raw network poses)."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
@@ -107,19 +110,27 @@ class Odometry:
         options = session_options(threads)
         self.sessions = {name: GraphSession(self.model_dir.graph_path(name), spec, options) for name, spec in self.model_dir.specs.items()}
         self.timings_ms: dict[str, float] = {}
+        self.guard = MotionGuard(motion_limits) if motion_limits is not None else None
         self.reset()
 
     # ----- streaming -----
     def reset(self) -> None:
         self._previous: EncodedFrame | None = None
         self._world = np.eye(4)
+        self.last_replaced: str | None = None  # why the guard replaced the last step, or None
+        if self.guard is not None:
+            self.guard.reset()
 
     def register(self, scan: Scan) -> np.ndarray:
         """Add the next scan; returns its world pose (the first scan's sensor frame is the world)."""
         current = self.encode(self.prepare(scan))
+        self.last_replaced = None
         if self._previous is not None:
             t0 = time.perf_counter()
-            self._world = self._world @ self.estimate_encoded(current, self._previous).pose
+            step = self.estimate_encoded(current, self._previous).pose
+            if self.guard is not None:  # an implausible step becomes the previous one (motion_guard.py)
+                step, self.last_replaced = self.guard.check(step)
+            self._world = self._world @ step
             self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
@@ -191,4 +202,4 @@ class Odometry:
         return PairResult(pose, level_poses, outputs, neighbours)
 
 
-__all__ = ["EncodedFrame", "GraphSession", "InputError", "ModelDirError", "Odometry", "PairResult", "session_options"]
+__all__ = ["EncodedFrame", "GraphSession", "InputError", "ModelDirError", "MotionLimits", "Odometry", "PairResult", "session_options"]

@@ -36,6 +36,7 @@ class RunResult:
     frames: np.ndarray  # indices of the scans used
     poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
     timings_ms: list[dict[str, float]] = field(default_factory=list)
+    replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
     metrics: dict[str, float] | None = None
     wall_s: float = 0.0
 
@@ -63,6 +64,7 @@ def run_sequence(
     max_frames: int | None = None,
     on_frame: Callable[[int, int], None] | None = None,
     odometry: Odometry | None = None,
+    guard: bool = True,
 ) -> RunResult:
     sequence = open_sequence(data)
     count = len(sequence.scans)
@@ -70,8 +72,8 @@ def run_sequence(
         raise ValueError(f"--start {start} is outside the {count} scans of {data}")
     stop = count if max_frames is None else min(count, start + max_frames)
     frames = np.arange(start, stop)
-    odometry = odometry or Odometry(model_dir, threads=threads)
-    lidar_poses, timings = [], []
+    odometry = odometry or Odometry(model_dir, threads=threads, **({} if guard else {"motion_limits": None}))
+    lidar_poses, timings, replaced = [], [], {}
     t_start = time.perf_counter()
     for i, index in enumerate(frames):
         t0 = time.perf_counter()
@@ -79,6 +81,8 @@ def run_sequence(
         odometry.timings_ms.clear()
         read_ms = (time.perf_counter() - t0) * 1e3
         lidar_poses.append(odometry.register(scan))
+        if odometry.last_replaced:
+            replaced[int(index)] = odometry.last_replaced
         row = {"frame": int(index), "read": read_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in TIMING_COLUMNS[1:]}}
         row["total"] = (time.perf_counter() - t0) * 1e3
         timings.append(row)
@@ -86,17 +90,17 @@ def run_sequence(
             on_frame(i + 1, len(frames))
     wall = time.perf_counter() - t_start
     poses = sequence.to_gt_frame(np.stack(lidar_poses))
-    result = RunResult(Path(), sequence, frames, poses, timings, wall_s=wall)
+    result = RunResult(Path(), sequence, frames, poses, timings, replaced, wall_s=wall)
     if sequence.gt_poses is not None:
         gt = sequence.gt_poses[frames]
         gt = np.linalg.inv(gt[0]) @ gt  # both trajectories start at the identity
         t_rel, r_rel = kitti_errors(gt, poses)
         result.metrics = {"t_rel_percent": t_rel, "r_rel_deg_per_100m": r_rel, "ate_m": absolute_trajectory_error(gt, poses)}
-    result.run_dir = _write_run(Path(out_root), result, model_dir, threads)
+    result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry.guard is not None)
     return result
 
 
-def _write_run(out_root: Path, r: RunResult, model_dir, threads) -> Path:
+def _write_run(out_root: Path, r: RunResult, model_dir, threads, guard: bool) -> Path:
     out_root.mkdir(parents=True, exist_ok=True)
     final = new_run_dir(out_root, r.sequence.name)
     staging = out_root / f".{final.name}.partial"
@@ -121,6 +125,8 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads) -> Path:
         "pose_frame": "camera-0 (KITTI calib.txt Tr)" if r.sequence.calib_tr is not None else "LiDAR (first scan's sensor frame)",
         "ground_truth": str(r.sequence.gt_file) if r.sequence.gt_file else None,
         "frames_per_second": r.frames_per_second,
+        "motion_guard": "off" if not guard else "on",
+        "replaced_steps": {str(k): v for k, v in r.replaced_steps.items()},
         "metrics": r.metrics,
     }
     (staging / "metadata.json").write_text(json.dumps(meta, indent=2) + "\n")

@@ -275,11 +275,12 @@ class Simulator:
         self.city = build_city(cfg, rng)
         self.poses = drive(cfg, rng)
         self.directions = beam_directions(self.sensor).astype(np.float32)
-        self.labels = [LABELS[k] for k in self.city.static]
+        # per geometry id, plus a last entry for misses (Open3D's invalid id): label 0, reflectivity 0
+        self.labels = np.array([LABELS[k] for k in self.city.static] + [0], np.uint32)
         per_mesh = [np.concatenate(b.reflect) for b in self.city.static.values()]
         # one flat reflectivity table: triangle p of mesh g is entry offset[g] + p
-        self.reflectivity = np.concatenate(per_mesh)
-        self.reflect_offset = np.cumsum([0] + [len(r) for r in per_mesh[:-1]]).astype(np.int64)
+        self.reflectivity = np.concatenate([*per_mesh, [0.0]]).astype(np.float32)
+        self.reflect_offset = np.cumsum([0] + [len(r) for r in per_mesh]).astype(np.int64)  # last: the miss entry
         self.static_scene = o3d.t.geometry.RaycastingScene()  # built once; movers get their own scene
         for b in self.city.static.values():
             self.static_scene.add_triangles(b.tensor_mesh())
@@ -297,21 +298,22 @@ class Simulator:
             start = start - speed * 0.1 * k * np.array([math.cos(heading), math.sin(heading)])
             self.movers.append((start, heading, speed, rng.uniform(0.4, 0.9)))
 
-    def _cast(self, frame: int, rays: np.ndarray):
-        """Nearest hit over the static city and this frame's moving cars: t, label, reflectivity, normal."""
+    def _cast(self, frame: int, rays: np.ndarray, directions: np.ndarray):
+        """Nearest hit over the static city and this frame's moving cars: t, label, reflectivity, normal
+        (float32). ``directions`` are the rays' directions in the sensor frame (contiguous)."""
         hit = self.static_scene.cast_rays(o3d.core.Tensor(rays))
-        t = hit["t_hit"].numpy().astype(np.float64)
+        t = hit["t_hit"].numpy()
         gid = hit["geometry_ids"].numpy()
         prim = hit["primitive_ids"].numpy()
         normal = hit["primitive_normals"].numpy()
-        valid = np.isfinite(t)
-        label = np.zeros(len(t), np.uint32)
-        refl = np.zeros(len(t))
-        label[valid] = np.asarray(self.labels, np.uint32)[gid[valid]]
-        refl[valid] = self.reflectivity[self.reflect_offset[gid[valid]] + prim[valid]]
+        geometry = np.minimum(gid, len(self.labels) - 1)  # a miss's id is the largest uint32
+        label = self.labels[geometry]
+        triangle = np.where(np.isfinite(t), self.reflect_offset[geometry] + prim, self.reflect_offset[-1])
+        refl = self.reflectivity[triangle]
         if self.movers:
             cars = _MeshBuilder()
             origin = rays[0, :3].astype(np.float64)
+            to_sensor = self.poses[frame][:3, :3]  # world -> sensor rotation is its transpose
             candidates = np.zeros(len(rays), bool)
             for start, heading, speed, r in self.movers:
                 pos = start + speed * 0.1 * frame * np.array([math.cos(heading), math.sin(heading)])
@@ -322,13 +324,13 @@ class Simulator:
                 if dist > self.sensor.max_range + 3.0:
                     continue
                 cos_half = math.cos(math.asin(min(1.0, 3.0 / max(dist, 1e-6)))) if dist > 3.0 else -1.0
-                candidates |= rays[:, 3:] @ (centre / max(dist, 1e-6)).astype(np.float32) >= cos_half
-            sel = np.nonzero(candidates)[0]
+                candidates |= directions @ (to_sensor.T @ centre / max(dist, 1e-6)).astype(np.float32) >= cos_half
+            sel = np.flatnonzero(candidates)
             if len(sel):
                 scene = o3d.t.geometry.RaycastingScene()
                 scene.add_triangles(cars.tensor_mesh())
                 moving = scene.cast_rays(o3d.core.Tensor(np.ascontiguousarray(rays[sel])))
-                tm = moving["t_hit"].numpy().astype(np.float64)
+                tm = moving["t_hit"].numpy()
                 nearer = np.isfinite(tm) & (tm < t[sel])
                 hit_rays = sel[nearer]
                 t[hit_rays] = tm[nearer]
@@ -338,49 +340,57 @@ class Simulator:
         return t, label, refl, normal
 
     def scan(self, frame: int) -> tuple[np.ndarray, np.ndarray]:
-        """(N, 4) float32 x, y, z, intensity in the sensor frame and (N,) uint32 labels."""
+        """(N, 4) float32 x, y, z, intensity in the sensor frame and (N,) uint32 labels.
+
+        float32 throughout; every step runs over all ~115k rays, and the returns are gathered once at
+        the end (a row gather of 3-vectors costs more than the arithmetic it would save)."""
         rng = np.random.default_rng([self.cfg.seed, frame])
         pose = self.poses[frame]
+        n = len(self.directions)
         dirs = self.directions @ pose[:3, :3].T.astype(np.float32)  # world-frame ray directions
-        rays = np.ascontiguousarray(np.concatenate([np.broadcast_to(pose[:3, 3].astype(np.float32), dirs.shape), dirs], 1))
-        t, label, refl, normal = self._cast(frame, rays)
-        alive = rng.random(len(t)) >= self.sensor.dropout
-        surface = np.where(np.isfinite(t) & (t > 0.5) & (t < self.sensor.max_range), t, np.inf)
+        rays = np.empty((n, 6), np.float32)
+        rays[:, :3], rays[:, 3:] = pose[:3, 3], dirs
+        t, label, refl, normal = self._cast(frame, rays, self.directions)
+        alive = rng.random(n, dtype=np.float32) >= self.sensor.dropout
+        surface = np.where((t > 0.5) & (t < self.sensor.max_range), t, np.float32(np.inf))  # misses are inf
         # falling snow: a flake in front of the surface returns first (any ray, sky rays included);
         # 75 % of flakes 4-11 m out, a few closer, the rest thinning out with range
-        r = surface + rng.normal(0, self.sensor.range_noise, len(t)).astype(np.float32)
+        r = surface.copy()
+        snow = np.zeros(n, bool)
         fraction = SNOW_LEVELS[self.cfg.snow][0]
-        snow = np.zeros(len(t), bool)
         if fraction > 0:
-            n_returns = int((np.isfinite(surface) & alive).sum())
-            target = rng.binomial(n_returns, fraction / (1 - fraction))
-            k = min(len(t), 3 * target)  # candidates; flakes behind a surface (near ground) are hidden
-            which = np.unique(rng.integers(0, len(t), k))  # cheaper than choice(replace=False)
+            target = rng.binomial(np.count_nonzero(np.isfinite(surface) & alive), fraction / (1 - fraction))
+            # 3x candidates: flakes behind a surface (near the ground) are hidden
+            which = np.flatnonzero(rng.random(n, dtype=np.float32) < min(1.0, 3.0 * target / n))
             k = len(which)
-            band = rng.random(k)
+            band = rng.random(k, dtype=np.float32)
             r_snow = np.where(band < 0.75, rng.uniform(4.0, 11.0, k), 11.0 + rng.exponential(8.0, k))
-            r_snow = np.where(band > 0.96, rng.uniform(1.5, 4.0, k), r_snow)
-            visible = np.nonzero(r_snow < surface[which])[0][:target]
+            r_snow = np.where(band > 0.96, rng.uniform(1.5, 4.0, k), r_snow).astype(np.float32)
+            visible = np.flatnonzero(r_snow < surface[which])[:target]
             snow[which[visible]] = True
             r[which[visible]] = r_snow[visible]
-        keep = alive & np.isfinite(r)
-        r, dirs_k, label, refl, normal, snow = r[keep], dirs[keep], label[keep], refl[keep], normal[keep], snow[keep]
-        world = pose[:3, 3] + dirs_k * r[:, None]
+        returns = alive & np.isfinite(r)
+        r = np.where(returns, r + self.sensor.range_noise * rng.standard_normal(n, dtype=np.float32), 0.0).astype(np.float32)
         # intensity: reflectivity x incidence x range fall-off, 0..255, with 10 % speckle
-        cos_inc = np.abs(np.einsum("ij,ij->i", normal, dirs_k))
-        intensity = 255.0 * np.clip(refl * (0.15 + 0.85 * cos_inc) / (1.0 + r / 60.0), 0, 1) * rng.uniform(0.9, 1.1, len(r))
+        cos_inc = np.abs(np.einsum("ij,ij->i", normal, dirs))
+        intensity = 255.0 * np.clip(refl * (0.15 + 0.85 * cos_inc) / (1.0 + r / 60.0), 0, 1)
+        intensity *= rng.uniform(0.9, 1.1, n).astype(np.float32)
         # accumulated snow: patches of the ground (a fixed noise field over the city) are low-intensity snow
-        ground = ((label == LABELS["road"]) | (label == LABELS["sidewalk"])) & ~snow
         coverage = SNOW_LEVELS[self.cfg.snow][1]
         if coverage > 0:
-            g = np.nonzero(ground)[0]
-            snowed = g[_value_noise(world[g, 0] / 4.0, world[g, 1] / 4.0, self.cfg.seed) < coverage]
+            g = np.flatnonzero(((label == LABELS["road"]) | (label == LABELS["sidewalk"])) & ~snow & returns)
+            x, y = pose[0, 3] + dirs[g, 0] * r[g], pose[1, 3] + dirs[g, 1] * r[g]  # world x, y
+            snowed = g[_value_noise(x / 4.0, y / 4.0, self.cfg.seed) < coverage]
             intensity[snowed] = rng.uniform(2.0, 8.0, len(snowed))
             label[snowed] = ACCUMULATED_SNOW
-        intensity[snow] = rng.uniform(0.0, 2.0, int(snow.sum()))
+        intensity[snow] = rng.uniform(0.0, 2.0, np.count_nonzero(snow))
         label[snow] = FALLING_SNOW
-        local = (world - pose[:3, 3]) @ pose[:3, :3]
-        return np.c_[local, np.clip(intensity, 0, 255)].astype(np.float32), label.astype(np.uint32)
+        points = np.empty((n, 4), np.float32)
+        points[:, :3] = self.directions * r[:, None]  # the sensor frame directly
+        points[:, 3] = np.clip(intensity, 0, 255)
+        keep = np.flatnonzero(returns)
+        rows = points.view(np.complex128).reshape(n)[keep]  # one 16-byte gather per return
+        return rows.view(np.float32).reshape(-1, 4), label[keep]
 
 
 def _value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:

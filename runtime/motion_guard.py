@@ -1,0 +1,72 @@
+"""Plausibility check of each frame-to-frame step in streaming odometry (paper silent).
+
+A learned estimator can fail badly on a rare frame (a snow burst, a scene unlike its training data),
+and one such step ruins the rest of the trajectory. A vehicle cannot jump: a step outside the motion
+limits, or too far from the previous accepted step (an acceleration no car makes), is replaced by the
+previous accepted step (constant velocity) and the frame is flagged. After ``max_consecutive``
+replacements in a row the estimate is trusted again if it is within the absolute limits, so that a
+real change of motion (a dropped scan, a hard stop) cannot lock the guard onto an old step.
+
+The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .solver import rotation_angle
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    max_translation_m: float = 5.0  # 50 m/s at 10 Hz
+    max_rotation_deg: float = 20.0  # 200 deg/s yaw rate
+    max_translation_change_m: float = 1.0  # vs the previous step: 100 m/s^2, 10 g, at 10 Hz
+    max_rotation_change_deg: float = 10.0
+    max_consecutive: int = 5  # replacements in a row before the absolute limits alone decide
+
+
+class MotionGuard:
+    """``guard.check(step)`` -> (the step to use, why it was replaced or None)."""
+
+    def __init__(self, limits: MotionLimits = MotionLimits()):
+        self.limits = limits
+        self.reset()
+
+    def reset(self) -> None:
+        self._previous: np.ndarray | None = None
+        self._replaced_in_a_row = 0
+
+    def violation(self, step: np.ndarray) -> str | None:
+        """Why ``step`` is implausible, or None."""
+        lim = self.limits
+        translation, rotation = np.linalg.norm(step[:3, 3]), np.degrees(rotation_angle(step[:3, :3]))
+        if not np.all(np.isfinite(step)):
+            return "non-finite pose"
+        if translation > lim.max_translation_m:
+            return f"translation {translation:.3g} m > {lim.max_translation_m:g} m"
+        if rotation > lim.max_rotation_deg:
+            return f"rotation {rotation:.3g} deg > {lim.max_rotation_deg:g} deg"
+        if self._previous is None or self._replaced_in_a_row >= lim.max_consecutive:
+            return None
+        change = np.linalg.inv(self._previous) @ step
+        dt, dr = np.linalg.norm(step[:3, 3] - self._previous[:3, 3]), np.degrees(rotation_angle(change[:3, :3]))
+        if dt > lim.max_translation_change_m:
+            return f"translation change {dt:.3g} m > {lim.max_translation_change_m:g} m"
+        if dr > lim.max_rotation_change_deg:
+            return f"rotation change {dr:.3g} deg > {lim.max_rotation_change_deg:g} deg"
+        return None
+
+    def check(self, step: np.ndarray) -> tuple[np.ndarray, str | None]:
+        reason = self.violation(step)
+        if reason is None:
+            self._previous, self._replaced_in_a_row = step, 0
+            return step, None
+        self._replaced_in_a_row += 1
+        fallback = np.eye(4) if self._previous is None else self._previous  # constant velocity
+        return fallback.copy(), reason
+
+
+__all__ = ["MotionGuard", "MotionLimits"]

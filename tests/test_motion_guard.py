@@ -1,0 +1,75 @@
+"""The streaming plausibility guard: steps the test chose, accepted or replaced for the stated reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from snowlo.runtime.motion_guard import MotionGuard, MotionLimits
+from snowlo.runtime.solver import euler_zyx_to_matrix
+
+
+def step(tx: float, yaw_deg: float = 0.0) -> np.ndarray:
+    t = np.eye(4)
+    t[:3, :3] = euler_zyx_to_matrix(0.0, 0.0, np.radians(yaw_deg))
+    t[0, 3] = tx
+    return t
+
+
+def test_plausible_steps_pass_unchanged():
+    guard = MotionGuard()
+    for s in (step(1.0), step(1.3, 2.0), step(1.1, -1.0), step(0.4, 0.5)):
+        used, reason = guard.check(s)
+        assert reason is None and used is s
+
+
+@pytest.mark.parametrize(
+    "wild, words",
+    [
+        (step(7700.0), "translation 7.7e+03 m > 5 m"),
+        (step(1.0, 45.0), "rotation 45 deg > 20 deg"),
+        (step(2.5), "translation change 1.5 m > 1 m"),
+        (step(1.0, 12.0), "rotation change 12 deg > 10 deg"),
+        (np.full((4, 4), np.nan), "non-finite pose"),
+    ],
+)
+def test_an_implausible_step_becomes_the_previous_one(wild, words):
+    guard = MotionGuard()
+    guard.check(step(1.0))
+    used, reason = guard.check(wild)
+    assert reason == words
+    np.testing.assert_array_equal(used, step(1.0))
+    used, reason = guard.check(step(1.1))  # the next plausible step is compared with the last accepted one
+    assert reason is None and used[0, 3] == 1.1
+
+
+def test_first_step_implausible_gives_identity():
+    used, reason = MotionGuard().check(step(100.0))
+    assert reason.startswith("translation") and np.array_equal(used, np.eye(4))
+
+
+def test_guard_does_not_lock_onto_an_old_motion():
+    guard = MotionGuard(MotionLimits(max_consecutive=3))
+    guard.check(step(0.2))
+    reasons = [guard.check(step(2.0))[1] for _ in range(4)]  # a real jump in speed (a dropped scan, say)
+    assert [r is not None for r in reasons] == [True, True, True, False]
+    assert guard.check(step(2.1))[1] is None  # compared with the newly accepted 2.0 m step
+
+
+def test_odometry_applies_the_guard_and_says_why(exported_small, tmp_path):
+    from snowlo.runtime.io import Scan
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.simulator import SimConfig, Simulator
+
+    _, model_dir = exported_small
+    sim = Simulator(SimConfig(frames=3, seed=4))
+    scans = [Scan(points[:, :3], points[:, 3]) for points, _ in map(sim.scan, range(3))]
+    free = Odometry(model_dir, threads=1, motion_limits=None)
+    raw = [free.register(s) for s in scans]
+    assert free.last_replaced is None and not np.allclose(raw[1], np.eye(4), atol=1e-4)  # the network moves
+    strict = Odometry(model_dir, threads=1, motion_limits=MotionLimits(max_translation_m=1e-6))
+    guarded = [strict.register(s) for s in scans]
+    assert strict.last_replaced.startswith("translation") and "> 1e-06 m" in strict.last_replaced
+    np.testing.assert_array_equal(guarded[2], np.eye(4))  # every step replaced, none accepted before: identity
+    strict.reset()
+    assert strict.last_replaced is None
