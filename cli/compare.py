@@ -10,9 +10,18 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-METHODS = ("snowlo (runtime)", "snowlo, mask off", "ICP-po2pl (Open3D)", "constant velocity")
-# The report adds the network's raw poses: the motion guard (runtime/motion_guard.py) switched off.
-REPORT_METHODS = ("snowlo (runtime)", "snowlo, mask off", "snowlo, no guard", "snowlo, mask off, no guard", "ICP-po2pl (Open3D)", "constant velocity")
+# snowlo rows: (intensity mask, ground alignment (runtime/ground.py), motion guard (runtime/motion_guard.py)).
+# The deployment's steps after the network only post-process its step, so every row that shares the
+# mask setting replays one network run: the network runs at most twice per sequence.
+SNOWLO_VARIANTS = {
+    "snowlo (runtime)": (True, True, True),
+    "snowlo, mask off": (False, True, True),
+    "network + ground alignment": (True, True, False),
+    "network only": (True, False, False),
+    "network only, mask off": (False, False, False),
+}
+METHODS = ("snowlo (runtime)", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
+REPORT_METHODS = (*SNOWLO_VARIANTS, "ICP-po2pl (Open3D)", "constant velocity")
 
 
 @dataclass
@@ -23,6 +32,7 @@ class MethodResult:
     r_rel: float = float("nan")
     ate: float = float("nan")
     replaced: int | None = None  # steps the motion guard replaced (None: no guard)
+    aligned: int | None = None  # steps whose z, roll, pitch came from the ground planes (None: off)
 
 
 def bundled_checkpoint() -> Path | None:
@@ -53,39 +63,53 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, lengths)."""
     from snowlo.runtime.baselines import IcpPointToPlane, constant_velocity
     from snowlo.runtime.dataset import open_sequence
+    from snowlo.runtime.ground import GroundAlignment
     from snowlo.runtime.io import read_scan
     from snowlo.runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
-    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.motion_guard import MotionLimits
+    from snowlo.runtime.odometry import Odometry, StepPostprocess
 
     seq = open_sequence(seq_dir)
     scans = [read_scan(p) for p in seq.scans]
     gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
-    runners = {
-        "snowlo (runtime)": lambda: Odometry(model_dir, threads=threads),
-        "snowlo, mask off": lambda: Odometry(model_dir, threads=threads, use_mask=False),
-        "snowlo, no guard": lambda: Odometry(model_dir, threads=threads, motion_limits=None),
-        "snowlo, mask off, no guard": lambda: Odometry(model_dir, threads=threads, use_mask=False, motion_limits=None),
-        "ICP-po2pl (Open3D)": IcpPointToPlane,
-    }
     results: dict[str, MethodResult] = {}
+    network: dict[bool, tuple[list, float]] = {}  # use_mask -> (step records, ms per frame)
     for name in methods:
         if name == "constant velocity":
             results[name] = MethodResult(constant_velocity(gt), 0.0)
-            continue
-        runner = runners[name]()
-        guarded = getattr(runner, "guard", None) is not None
-        t0 = time.perf_counter()
-        poses, replaced = [], 0
-        for scan in scans:
-            poses.append(runner.register(scan))
-            replaced += bool(guarded and runner.last_replaced)
-        ms = (time.perf_counter() - t0) / len(scans) * 1e3
-        results[name] = MethodResult(np.stack(poses), ms, replaced=replaced if guarded else None)
+        elif name == "ICP-po2pl (Open3D)":
+            icp, t0 = IcpPointToPlane(), time.perf_counter()
+            poses = np.stack([icp.register(s) for s in scans])
+            results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
+        else:
+            mask, ground, guard = SNOWLO_VARIANTS[name]
+            if mask not in network:
+                odometry, t0, records = Odometry(model_dir, threads=threads, use_mask=mask), time.perf_counter(), []
+                for scan in scans:
+                    odometry.register(scan)
+                    records.append(odometry.last)
+                network[mask] = records[1:], (time.perf_counter() - t0) / len(scans) * 1e3
+            records, ms = network[mask]
+            post = StepPostprocess(GroundAlignment() if ground else None, MotionLimits() if guard else None)
+            steps = [post(r.raw, *r.planes) for r in records]
+            poses = _compose([s.step for s in steps])
+            results[name] = MethodResult(
+                poses, ms,
+                replaced=sum(s.replaced is not None for s in steps) if guard else None,
+                aligned=sum(s.ground_aligned for s in steps) if ground else None,
+            )  # fmt: skip
     lengths = fitting_lengths(gt)
     for r in results.values():
         r.t_rel, r.r_rel = kitti_errors(gt, r.poses, lengths)
         r.ate = absolute_trajectory_error(gt, r.poses)
     return gt, results, lengths
+
+
+def _compose(steps: list[np.ndarray]) -> np.ndarray:
+    poses = [np.eye(4)]
+    for step in steps:
+        poses.append(poses[-1] @ step)
+    return np.stack(poses)
 
 
 def lengths_label(lengths) -> str:
@@ -94,7 +118,7 @@ def lengths_label(lengths) -> str:
 
 def results_table(title: str, results: dict[str, MethodResult]) -> Table:
     table = Table(title=title)
-    for col in ("method", "t_rel (%)", "r_rel (deg/100 m)", "ATE (m)", "ms / frame", "steps replaced"):
+    for col in ("method", "t_rel (%)", "r_rel (deg/100 m)", "ATE (m)", "ms / frame", "ground-aligned", "guard-replaced"):
         table.add_column(col, justify="left" if col == "method" else "right")
     for name, r in results.items():
         table.add_row(*result_cells(name, r))
@@ -102,14 +126,15 @@ def results_table(title: str, results: dict[str, MethodResult]) -> Table:
 
 
 def plotted(results: dict[str, MethodResult]) -> dict[str, np.ndarray]:
-    """Trajectories for the plot: the raw-network rows are left out, one wild step would set its scale."""
-    return {k: v.poses for k, v in results.items() if k != "constant velocity" and "no guard" not in k}
+    """Trajectories for the plot: the network-only rows are left out, one wild step would set its scale."""
+    return {k: v.poses for k, v in results.items() if k != "constant velocity" and not k.startswith("network")}
 
 
 def result_cells(name: str, r: MethodResult) -> tuple[str, ...]:
     ms = f"{r.ms_per_frame:.0f}" if r.ms_per_frame else "-"
+    aligned = "-" if r.aligned is None else str(r.aligned)
     replaced = "-" if r.replaced is None else str(r.replaced)
-    return name, f"{r.t_rel:.2f}", f"{r.r_rel:.2f}", f"{r.ate:.2f}", ms, replaced
+    return name, f"{r.t_rel:.2f}", f"{r.r_rel:.2f}", f"{r.ate:.2f}", ms, aligned, replaced
 
 
 def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, threads: int | None = None) -> dict[str, MethodResult]:
@@ -129,7 +154,7 @@ def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, thr
     model_dir = export_model(ckpt, out / "model")
     console.print(f"[bold]2/4[/bold] exported {ckpt.name} -> {model_dir} ({time.perf_counter() - t0:.1f} s)")
     gt, results, lengths = compare_methods(model_dir, seq_dir, threads)
-    console.print(f"[bold]3/4[/bold] ran the runtime (with and without the intensity mask) and ICP on {frames} scans")
+    console.print(f"[bold]3/4[/bold] ran the runtime (with and without the intensity mask, and the network alone) and ICP on {frames} scans")
     plot = plot_trajectories(
         out / "trajectory.png", gt, plotted(results),
         title=f"snowlo demo: {frames} scans, '{snow}' snow (top view)",
@@ -176,7 +201,7 @@ def run_accuracy_report(
                 title=f"{label}, {frames} simulated scans, seed {seed} (top view)",
             )  # fmt: skip
             lines += [f"### {label} ({frames} scans, seed {seed}, segments {lengths_label(lengths)})", ""]
-            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | steps replaced |", "|---|---:|---:|---:|---:|---:|"]
+            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | ground-aligned | guard-replaced |", "|---|---:|---:|---:|---:|---:|---:|"]
             lines += ["| " + " | ".join(result_cells(name, r)) + " |" for name, r in results.items()]
             lines += ["", f"![{label}]({plot.name})", ""]
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

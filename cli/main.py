@@ -197,6 +197,9 @@ def run(
     start: int = typer.Option(0, "--start", min=0, help="First scan index."),
     max_frames: int = typer.Option(None, "--max-frames", min=2, help="At most this many scans."),
     guard: bool = typer.Option(True, "--guard/--no-guard", help="Replace implausible steps by the previous one and flag them (runtime/motion_guard.py)."),
+    ground_alignment: bool = typer.Option(
+        True, "--ground-alignment/--no-ground-alignment", help="Take each step's z, roll and pitch from the two scans' ground planes (runtime/ground.py)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
@@ -215,13 +218,14 @@ def run(
             elapsed = time.perf_counter() - t0
             progress.update(task, completed=done, total=total, fps=f"{done / elapsed:.1f}")
 
-        result = run_sequence(model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard)
+        result = run_sequence(model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard, ground_alignment=ground_alignment)
     stages = {c: float(np.median([row[c] for row in result.timings_ms])) for c in (*TIMING_COLUMNS, "total")}
     summary = {
         "run_dir": str(result.run_dir),
         "frames": len(result.frames),
         "frames_per_second": result.frames_per_second,
         "median_ms": stages,
+        "ground_aligned_steps": result.ground_aligned_steps,
         "replaced_steps": {str(k): v for k, v in result.replaced_steps.items()},
         "metrics": result.metrics,
     }

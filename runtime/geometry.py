@@ -123,6 +123,7 @@ class Frame:
     mask: np.ndarray  # (N0,) float32, 1 = keep (intensity mask, or all ones when disabled)
     morans_i: np.ndarray  # (N3,) float32, spherical Moran's I of each superpoint patch
     pyramid: Pyramid
+    ground_plane: np.ndarray | None = None  # (4,) from preprocessing, for the runtime's ground alignment
 
     def level_xyz(self, level: int) -> np.ndarray:
         return self.xyz[self.pyramid.level_points[level]]

@@ -24,7 +24,7 @@ class MotionLimits:
     max_translation_m: float = 5.0  # 50 m/s at 10 Hz
     max_rotation_deg: float = 20.0  # 200 deg/s yaw rate
     max_translation_change_m: float = 1.0  # vs the previous step: 100 m/s^2, 10 g, at 10 Hz
-    max_rotation_change_deg: float = 10.0
+    max_rotation_change_deg: float = 3.0  # a car's yaw rate changes by well under 1 deg per frame
     max_consecutive: int = 5  # replacements in a row before the absolute limits alone decide
 
 

@@ -4,6 +4,8 @@ Per frame:  preprocess -> pyramid, mask, Moran's I (host) -> encoder graph (feat
 Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line):
     warp P_l by the current pose -> kNN of warped P_l in Q_l (host) -> flow-head graph l
     -> D_l = P_l + SF_l -> weighted point-to-plane solve (float64) -> T = dT_l T
+Then (deployment, not the network: ``estimate_encoded`` alone is what parity compares):
+    z, roll, pitch from the two ground planes (ground.py) -> streaming: plausibility guard (motion_guard.py)
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ import onnxruntime as ort
 
 from .geometry import Frame, knn, prepare_frame
 from .graphs import GraphSpec
+from .ground import GroundAlignment, align_to_ground
 from .io import Scan
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
@@ -78,6 +81,42 @@ class PairResult:
     knn: dict[int, np.ndarray]  # level -> (N_l, k) cost-volume neighbours used
 
 
+@dataclass
+class StepRecord:
+    """What ``register`` did with the last scan's step (None fields for the first scan)."""
+
+    raw: np.ndarray | None = None  # the network's step (estimate_encoded)
+    step: np.ndarray | None = None  # the step used
+    planes: tuple = (None, None)  # (source, target) ground planes
+    ground_aligned: bool = False
+    replaced: str | None = None  # why the motion guard replaced the step, or None
+
+
+class StepPostprocess:
+    """The deployment's steps after the network: ground alignment (ground.py), then, streaming, the
+    motion guard (motion_guard.py). Either can be None (off); both None leaves the network's step."""
+
+    def __init__(self, ground_alignment: GroundAlignment | None = GroundAlignment(), motion_limits: MotionLimits | None = MotionLimits()):
+        self.ground_alignment = ground_alignment
+        self.guard = MotionGuard(motion_limits) if motion_limits is not None else None
+
+    def reset(self) -> None:
+        if self.guard is not None:
+            self.guard.reset()
+
+    def align(self, raw: np.ndarray, source_plane, target_plane) -> tuple[np.ndarray, bool]:
+        if self.ground_alignment is None:
+            return raw, False
+        return align_to_ground(raw, source_plane, target_plane, self.ground_alignment)
+
+    def __call__(self, raw: np.ndarray, source_plane, target_plane) -> StepRecord:
+        step, aligned = self.align(raw, source_plane, target_plane)
+        replaced = None
+        if self.guard is not None:  # an implausible step becomes the previous one
+            step, replaced = self.guard.check(step)
+        return StepRecord(raw, step, (source_plane, target_plane), aligned, replaced)
+
+
 def session_options(threads: int | None) -> ort.SessionOptions:
     """Explicit threading: ``threads`` intra-op threads (None: all cores), sequential execution."""
     opts = ort.SessionOptions()
@@ -99,9 +138,11 @@ class Odometry:
         preprocess_config: PreprocessConfig | None = None,
         use_mask: bool | None = None,
         motion_limits: MotionLimits | None = MotionLimits(),
+        ground_alignment: GroundAlignment | None = GroundAlignment(),
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
-        ``motion_limits=None`` switches the streaming plausibility guard off (raw network poses)."""
+        ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); ``motion_limits=None``
+        switches the streaming plausibility guard off (motion_guard.py). Both None: the network's poses."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
@@ -110,27 +151,25 @@ class Odometry:
         options = session_options(threads)
         self.sessions = {name: GraphSession(self.model_dir.graph_path(name), spec, options) for name, spec in self.model_dir.specs.items()}
         self.timings_ms: dict[str, float] = {}
-        self.guard = MotionGuard(motion_limits) if motion_limits is not None else None
+        self.postprocess = StepPostprocess(ground_alignment, motion_limits)
         self.reset()
 
     # ----- streaming -----
     def reset(self) -> None:
         self._previous: EncodedFrame | None = None
         self._world = np.eye(4)
-        self.last_replaced: str | None = None  # why the guard replaced the last step, or None
-        if self.guard is not None:
-            self.guard.reset()
+        self.last = StepRecord()
+        self.postprocess.reset()
 
     def register(self, scan: Scan) -> np.ndarray:
         """Add the next scan; returns its world pose (the first scan's sensor frame is the world)."""
         current = self.encode(self.prepare(scan))
-        self.last_replaced = None
+        self.last = StepRecord()
         if self._previous is not None:
             t0 = time.perf_counter()
-            step = self.estimate_encoded(current, self._previous).pose
-            if self.guard is not None:  # an implausible step becomes the previous one (motion_guard.py)
-                step, self.last_replaced = self.guard.check(step)
-            self._world = self._world @ step
+            raw = self.estimate_encoded(current, self._previous).pose
+            self.last = self.postprocess(raw, current.frame.ground_plane, self._previous.frame.ground_plane)
+            self._world = self._world @ self.last.step
             self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
@@ -138,7 +177,8 @@ class Odometry:
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
         """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
-        return self.estimate_encoded(self.encode(self.prepare(source)), self.encode(self.prepare(target))).pose
+        src, tgt = self.encode(self.prepare(source)), self.encode(self.prepare(target))
+        return self.postprocess.align(self.estimate_encoded(src, tgt).pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
 
     # ----- steps -----
     def prepare(self, scan: Scan) -> Frame:
@@ -146,6 +186,7 @@ class Odometry:
         pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
         t1 = time.perf_counter()
         frame = prepare_frame(pre.xyz, pre.normals, pre.intensity, self.config)
+        frame.ground_plane = pre.ground_plane
         self.timings_ms.update(preprocess=(t1 - t0) * 1e3, pyramid=(time.perf_counter() - t1) * 1e3)
         return frame
 
@@ -202,4 +243,4 @@ class Odometry:
         return PairResult(pose, level_poses, outputs, neighbours)
 
 
-__all__ = ["EncodedFrame", "GraphSession", "InputError", "ModelDirError", "MotionLimits", "Odometry", "PairResult", "session_options"]
+__all__ = ["EncodedFrame", "GraphSession", "GroundAlignment", "InputError", "ModelDirError", "MotionLimits", "Odometry", "StepPostprocess", "StepRecord", "PairResult", "session_options"]

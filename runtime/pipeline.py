@@ -7,6 +7,7 @@ written under a hidden temporary name and renamed when complete; ``latest`` then
 from __future__ import annotations
 
 import csv
+import dataclasses
 import datetime
 import io
 import json
@@ -37,6 +38,7 @@ class RunResult:
     poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
     timings_ms: list[dict[str, float]] = field(default_factory=list)
     replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
+    ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
     metrics: dict[str, float] | None = None
     wall_s: float = 0.0
 
@@ -65,6 +67,7 @@ def run_sequence(
     on_frame: Callable[[int, int], None] | None = None,
     odometry: Odometry | None = None,
     guard: bool = True,
+    ground_alignment: bool = True,
 ) -> RunResult:
     sequence = open_sequence(data)
     count = len(sequence.scans)
@@ -72,8 +75,10 @@ def run_sequence(
         raise ValueError(f"--start {start} is outside the {count} scans of {data}")
     stop = count if max_frames is None else min(count, start + max_frames)
     frames = np.arange(start, stop)
-    odometry = odometry or Odometry(model_dir, threads=threads, **({} if guard else {"motion_limits": None}))
-    lidar_poses, timings, replaced = [], [], {}
+    if odometry is None:
+        switches = {**({} if guard else {"motion_limits": None}), **({} if ground_alignment else {"ground_alignment": None})}
+        odometry = Odometry(model_dir, threads=threads, **switches)
+    lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     for i, index in enumerate(frames):
         t0 = time.perf_counter()
@@ -81,8 +86,9 @@ def run_sequence(
         odometry.timings_ms.clear()
         read_ms = (time.perf_counter() - t0) * 1e3
         lidar_poses.append(odometry.register(scan))
-        if odometry.last_replaced:
-            replaced[int(index)] = odometry.last_replaced
+        if odometry.last.replaced:
+            replaced[int(index)] = odometry.last.replaced
+        aligned += odometry.last.ground_aligned
         row = {"frame": int(index), "read": read_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in TIMING_COLUMNS[1:]}}
         row["total"] = (time.perf_counter() - t0) * 1e3
         timings.append(row)
@@ -90,17 +96,17 @@ def run_sequence(
             on_frame(i + 1, len(frames))
     wall = time.perf_counter() - t_start
     poses = sequence.to_gt_frame(np.stack(lidar_poses))
-    result = RunResult(Path(), sequence, frames, poses, timings, replaced, wall_s=wall)
+    result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall)
     if sequence.gt_poses is not None:
         gt = sequence.gt_poses[frames]
         gt = np.linalg.inv(gt[0]) @ gt  # both trajectories start at the identity
         t_rel, r_rel = kitti_errors(gt, poses)
         result.metrics = {"t_rel_percent": t_rel, "r_rel_deg_per_100m": r_rel, "ate_m": absolute_trajectory_error(gt, poses)}
-    result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry.guard is not None)
+    result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry.postprocess)
     return result
 
 
-def _write_run(out_root: Path, r: RunResult, model_dir, threads, guard: bool) -> Path:
+def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
     out_root.mkdir(parents=True, exist_ok=True)
     final = new_run_dir(out_root, r.sequence.name)
     staging = out_root / f".{final.name}.partial"
@@ -125,7 +131,9 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads, guard: bool) ->
         "pose_frame": "camera-0 (KITTI calib.txt Tr)" if r.sequence.calib_tr is not None else "LiDAR (first scan's sensor frame)",
         "ground_truth": str(r.sequence.gt_file) if r.sequence.gt_file else None,
         "frames_per_second": r.frames_per_second,
-        "motion_guard": "off" if not guard else "on",
+        "ground_alignment": dataclasses.asdict(post.ground_alignment) if post.ground_alignment else "off",
+        "ground_aligned_steps": r.ground_aligned_steps,
+        "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",
         "replaced_steps": {str(k): v for k, v in r.replaced_steps.items()},
         "metrics": r.metrics,
     }

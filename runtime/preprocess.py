@@ -19,6 +19,7 @@ import open3d as o3d
 from pykdtree.kdtree import KDTree
 
 from ._kernels import pca_normals
+from .ground import GroundFit, fit_ground
 from .io import Scan
 
 
@@ -33,12 +34,8 @@ class PreprocessConfig:
     voxel_size: float = 0.2  # m
     normal_radius: float = 4.0  # m, hybrid search radius
     normal_max_nn: int = 50
-    # ground fit: RANSAC on a coarse copy of the cloud, plane normal within this angle of +z
-    ground_fit_voxel: float = 1.0
-    ground_fit_threshold: float = 0.2
-    ground_fit_iterations: int = 60
-    ground_max_tilt_deg: float = 20.0
-    seed: int = 0  # RANSAC and sampling seeds: the same scan gives the same frame
+    ground_fit: GroundFit = GroundFit()  # RANSAC, then least squares (runtime/ground.py)
+    seed: int = 0  # sampling seed: the same scan gives the same frame
     min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
 
 
@@ -48,7 +45,7 @@ class Preprocessed:
     normals: np.ndarray  # (N0, 3) float32, unit, facing the sensor
     intensity: np.ndarray | None  # (N0,) float32 or None
     padded: int  # how many of the N0 points are raw points filled in (fewer than N0 voxels)
-    ground_plane: np.ndarray | None  # (4,) a, b, c, d with a x + b y + c z + d = 0, or None
+    ground_plane: np.ndarray | None  # (4,) a, b, c, d with a x + b y + c z + d = 0 (normal up), or None
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -74,7 +71,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     keep = np.einsum("ij,ij->i", raw, raw) <= cfg.max_range**2
     lap("crop")
     # ground removal
-    plane = _fit_ground(raw[keep], cfg)
+    plane = fit_ground(raw[keep], cfg.ground_fit)
     if plane is not None:
         keep &= np.abs(raw @ plane[:3] + plane[3]) >= cfg.ground_band
     lap("ground")
@@ -132,27 +129,3 @@ def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max
     flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
     normals[flip] *= -1
     return normals / np.linalg.norm(normals, axis=1, keepdims=True)
-
-
-def _fit_ground(points: np.ndarray, cfg: PreprocessConfig) -> np.ndarray | None:
-    """RANSAC plane on a coarse copy, accepted only if near-horizontal and below the sensor."""
-    if len(points) < 3:
-        return None
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
-    coarse = cloud.voxel_down_sample(cfg.ground_fit_voxel)
-    # candidates: the lower part of the cloud, so facades cannot win
-    pts = np.asarray(coarse.points)
-    low = pts[pts[:, 2] < np.percentile(pts[:, 2], 40)] if len(pts) > 10 else pts
-    if len(low) < 3:
-        return None
-    o3d.utility.random.seed(cfg.seed)
-    plane, inliers = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(low)).segment_plane(
-        cfg.ground_fit_threshold, 3, cfg.ground_fit_iterations
-    )
-    plane = np.asarray(plane, dtype=np.float64)
-    plane /= np.linalg.norm(plane[:3])
-    if plane[2] < 0:
-        plane = -plane
-    if np.degrees(np.arccos(min(1.0, plane[2]))) > cfg.ground_max_tilt_deg or plane[3] < 0 or len(inliers) < 3:
-        return None  # not a ground plane below the sensor (d > 0 <=> origin above the plane)
-    return plane

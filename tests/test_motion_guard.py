@@ -18,7 +18,7 @@ def step(tx: float, yaw_deg: float = 0.0) -> np.ndarray:
 
 def test_plausible_steps_pass_unchanged():
     guard = MotionGuard()
-    for s in (step(1.0), step(1.3, 2.0), step(1.1, -1.0), step(0.4, 0.5)):
+    for s in (step(1.0), step(1.3, 2.0), step(1.1, -0.5), step(0.4, 0.5)):
         used, reason = guard.check(s)
         assert reason is None and used is s
 
@@ -29,7 +29,7 @@ def test_plausible_steps_pass_unchanged():
         (step(7700.0), "translation 7.7e+03 m > 5 m"),
         (step(1.0, 45.0), "rotation 45 deg > 20 deg"),
         (step(2.5), "translation change 1.5 m > 1 m"),
-        (step(1.0, 12.0), "rotation change 12 deg > 10 deg"),
+        (step(1.0, 4.0), "rotation change 4 deg > 3 deg"),
         (np.full((4, 4), np.nan), "non-finite pose"),
     ],
 )
@@ -64,12 +64,12 @@ def test_odometry_applies_the_guard_and_says_why(exported_small, tmp_path):
     _, model_dir = exported_small
     sim = Simulator(SimConfig(frames=3, seed=4))
     scans = [Scan(points[:, :3], points[:, 3]) for points, _ in map(sim.scan, range(3))]
-    free = Odometry(model_dir, threads=1, motion_limits=None)
+    free = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None)
     raw = [free.register(s) for s in scans]
-    assert free.last_replaced is None and not np.allclose(raw[1], np.eye(4), atol=1e-4)  # the network moves
-    strict = Odometry(model_dir, threads=1, motion_limits=MotionLimits(max_translation_m=1e-6))
+    assert free.last.replaced is None and not np.allclose(raw[1], np.eye(4), atol=1e-4)  # the network moves
+    strict = Odometry(model_dir, threads=1, motion_limits=MotionLimits(max_translation_m=1e-6), ground_alignment=None)
     guarded = [strict.register(s) for s in scans]
-    assert strict.last_replaced.startswith("translation") and "> 1e-06 m" in strict.last_replaced
+    assert strict.last.replaced.startswith("translation") and "> 1e-06 m" in strict.last.replaced
     np.testing.assert_array_equal(guarded[2], np.eye(4))  # every step replaced, none accepted before: identity
     strict.reset()
-    assert strict.last_replaced is None
+    assert strict.last.replaced is None

@@ -36,6 +36,9 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,total_ms"
     meta = json.loads((run_dir / "metadata.json").read_text())
     assert meta["timestamps"] == "times.txt" and meta["ground_truth"].endswith("poses.txt")
+    assert meta["ground_alignment"]["max_rotation_deg"] == 3.0 and meta["motion_guard"]["max_translation_m"] == 5.0
+    assert 0 < meta["ground_aligned_steps"] <= 5 and summary["ground_aligned_steps"] == meta["ground_aligned_steps"]
+    assert set(meta["replaced_steps"]) <= {str(i) for i in range(1, 6)}
     assert (out / "latest").resolve() == run_dir.resolve()
     second = run("run", str(model_dir), str(sequence), "--out", str(out), "--max-frames", "3", "--start", "2")
     assert second.returncode == 0, second.stderr
@@ -43,6 +46,16 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     assert len(runs) == 2 and (run_dir / "poses_kitti.txt").read_text().splitlines() == kitti  # the first run is untouched
     assert "frames/s" in second.stdout and "t_rel" in second.stdout
     assert not list(out.glob(".*partial"))
+
+
+def test_run_switches_off_the_deployment_steps(sequence, exported_small, tmp_path):
+    _, model_dir = exported_small
+    out = tmp_path / "runs"
+    plain = run("run", str(model_dir), str(sequence), "--out", str(out), "--max-frames", "3", "--no-guard", "--no-ground-alignment", "--json")
+    assert plain.returncode == 0, plain.stderr
+    meta = json.loads((out / "latest" / "metadata.json").read_text())
+    assert meta["ground_alignment"] == "off" and meta["motion_guard"] == "off"
+    assert meta["ground_aligned_steps"] == 0 and meta["replaced_steps"] == {}
 
 
 def test_run_without_times_txt_uses_10_hz_and_says_so(sequence, exported_small, tmp_path):
