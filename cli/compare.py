@@ -117,9 +117,10 @@ def lengths_label(lengths) -> str:
 
 
 def results_table(title: str, results: dict[str, MethodResult]) -> Table:
-    table = Table(title=title)
-    for col in ("method", "t_rel (%)", "r_rel (deg/100 m)", "ATE (m)", "ms / frame", "ground-aligned", "guard-replaced"):
-        table.add_column(col, justify="left" if col == "method" else "right")
+    caption = "aligned: steps whose z, roll, pitch came from the ground planes; replaced: steps the motion guard replaced"
+    table = Table(title=title, caption=caption)
+    for col in ("method", "t_rel %", "r_rel deg/100m", "ATE m", "ms/frame", "aligned", "replaced"):
+        table.add_column(col, justify="left" if col == "method" else "right", no_wrap=col == "method")
     for name, r in results.items():
         table.add_row(*result_cells(name, r))
     return table
@@ -201,7 +202,7 @@ def run_accuracy_report(
                 title=f"{label}, {frames} simulated scans, seed {seed} (top view)",
             )  # fmt: skip
             lines += [f"### {label} ({frames} scans, seed {seed}, segments {lengths_label(lengths)})", ""]
-            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | ground-aligned | guard-replaced |", "|---|---:|---:|---:|---:|---:|---:|"]
+            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | ground-aligned steps | guard-replaced steps |", "|---|---:|---:|---:|---:|---:|---:|"]
             lines += ["| " + " | ".join(result_cells(name, r)) + " |" for name, r in results.items()]
             lines += ["", f"![{label}]({plot.name})", ""]
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")

@@ -6,6 +6,7 @@ Errors the user can fix print one line and exit 2; ``--debug`` shows the traceba
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -23,6 +24,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 console = Console()
+if not console.is_terminal and "COLUMNS" not in os.environ:
+    console = Console(width=120)  # piped into a log or a CI job: wide tables rather than wrapped cells
 err_console = Console(stderr=True, soft_wrap=True)
 
 

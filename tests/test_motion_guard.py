@@ -73,3 +73,28 @@ def test_odometry_applies_the_guard_and_says_why(exported_small, tmp_path):
     np.testing.assert_array_equal(guarded[2], np.eye(4))  # every step replaced, none accepted before: identity
     strict.reset()
     assert strict.last.replaced is None
+
+
+def test_replaying_the_network_steps_gives_the_streamed_poses(exported_small):
+    """compare_methods replays one network run through other post-processing settings; that replay
+    must be what streaming with those settings gives."""
+    from snowlo.runtime.io import Scan
+    from snowlo.runtime.odometry import Odometry, StepPostprocess
+    from snowlo.runtime.simulator import SimConfig, Simulator
+
+    _, model_dir = exported_small
+    sim = Simulator(SimConfig(frames=4, seed=8))
+    scans = [Scan(points[:, :3], points[:, 3]) for points, _ in map(sim.scan, range(4))]
+    tight = MotionLimits(max_translation_change_m=0.05)  # so that the guard has work to do
+    streamed = Odometry(model_dir, threads=1, motion_limits=tight)
+    poses = [streamed.register(s) for s in scans]
+    recorder = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None)
+    records = []
+    for s in scans:
+        recorder.register(s)
+        records.append(recorder.last)
+    post = StepPostprocess(motion_limits=tight)
+    world = np.eye(4)
+    for pose, record in zip(poses[1:], records[1:]):
+        world = world @ post(record.raw, *record.planes).step
+        np.testing.assert_allclose(world, pose, atol=1e-12)
