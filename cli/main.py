@@ -344,7 +344,12 @@ def train(
 
         def on_epoch(log) -> None:
             state["epoch"] = log.epoch + 1
-            val_text = f", val t_rel {log.val_t_rel:.2f} % r_rel {log.val_r_rel:.2f} deg/100m ATE {log.val_ate:.2f} m" if val else ""
+            val_text = (
+                f", val t_rel {log.val_t_rel:.2f} % r_rel {log.val_r_rel:.2f} deg/100m ATE {log.val_ate:.2f} m"
+                f" (ground-aligned: {log.val_aligned_t_rel:.2f} % {log.val_aligned_r_rel:.2f} deg/100m {log.val_aligned_ate:.2f} m)"
+                if val
+                else ""
+            )
             progress.console.print(f"epoch {log.epoch}: loss {log.train_loss:.4f}, lr {log.lr:.2g}, {log.seconds:.0f} s{val_text}")
 
         history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, epochs=epochs, init=init, on_step=on_step, on_epoch=on_epoch)

@@ -29,6 +29,7 @@ from ..runtime.geometry import Frame, prepare_frame
 from ..runtime.io import read_scan
 from ..runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
 from ..runtime.preprocess import PreprocessConfig, preprocess
+from ..runtime.ground import align_to_ground
 from .checkpoint import load_checkpoint, save_checkpoint
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
@@ -76,7 +77,9 @@ class PairDataset(Dataset):
     def frame(self, seq: int, index: int) -> Frame:
         scan = read_scan(self.sequences[seq].scans[index])
         pre = preprocess(scan, self.cfg.points_per_level[0], self.pre)
-        return prepare_frame(pre.xyz, pre.normals, pre.intensity, self.cfg)
+        frame = prepare_frame(pre.xyz, pre.normals, pre.intensity, self.cfg)
+        frame.ground_plane = pre.ground_plane
+        return frame
 
     def __getitem__(self, i: int) -> tuple[Frame, Frame]:
         seq, src, tgt = self.pairs[i]
@@ -96,6 +99,10 @@ class EpochLog:
     val_t_rel: float = float("nan")
     val_r_rel: float = float("nan")
     val_ate: float = float("nan")
+    # the same with the runtime's ground alignment (runtime/ground.py), as deployed
+    val_aligned_t_rel: float = float("nan")
+    val_aligned_r_rel: float = float("nan")
+    val_aligned_ate: float = float("nan")
     step_losses: list[float] = field(default_factory=list)
 
 
@@ -185,7 +192,9 @@ def train(
         scheduler.step()
         log = EpochLog(epoch + 1, float(np.mean(losses)), lr, time.perf_counter() - t0, step_losses=losses)
         if val_seq is not None:
-            log.val_t_rel, log.val_r_rel, log.val_ate = validate(model, val_seq)
+            network, aligned = validate(model, val_seq)
+            log.val_t_rel, log.val_r_rel, log.val_ate = network
+            log.val_aligned_t_rel, log.val_aligned_r_rel, log.val_aligned_ate = aligned
             model.train()
         history.append(log)
         meta = {
@@ -207,30 +216,40 @@ def train(
 
 
 @torch.no_grad()
-def validate(model: SnowLO, sequence: Sequence, max_frames: int | None = None) -> tuple[float, float, float]:
-    """(t_rel %, r_rel deg/100 m, ATE m) of the torch model over a sequence with ground truth."""
+def validate(model: SnowLO, sequence: Sequence, max_frames: int | None = None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """(t_rel %, r_rel deg/100 m, ATE m) of the torch model over a sequence with ground truth: the
+    network's poses, and the same with the runtime's ground alignment of z, roll and pitch."""
     if sequence.gt_poses is None:
         raise ValueError(f"{sequence.folder}: validation needs ground truth (poses.txt)")
     model.eval()
     data = PairDataset([sequence], model.config)
     n = len(sequence.scans) if max_frames is None else min(max_frames, len(sequence.scans))
     frames = [data.frame(0, i) for i in range(n)]
-    poses = [np.eye(4)]
+    steps = []
     for older, newer in zip(frames, frames[1:]):
-        rel = model(FrameInputs.from_frames([newer]), FrameInputs.from_frames([older])).pose[0].numpy()
-        poses.append(poses[-1] @ rel)
-    est = sequence.to_gt_frame(np.stack(poses))
+        steps.append(model(FrameInputs.from_frames([newer]), FrameInputs.from_frames([older])).pose[0].numpy())
+    aligned = [align_to_ground(step, newer.ground_plane, older.ground_plane)[0] for step, older, newer in zip(steps, frames, frames[1:])]
     gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses[:n]
-    t_rel, r_rel = kitti_errors(gt, est, fitting_lengths(gt))
-    return t_rel, r_rel, absolute_trajectory_error(gt, est)
+    lengths = fitting_lengths(gt)
+
+    def errors(chosen: list[np.ndarray]) -> tuple[float, float, float]:
+        poses = [np.eye(4)]
+        for step in chosen:
+            poses.append(poses[-1] @ step)
+        est = sequence.to_gt_frame(np.stack(poses))
+        return (*kitti_errors(gt, est, lengths), absolute_trajectory_error(gt, est))
+
+    return errors(steps), errors(aligned)
 
 
 def _write_log(path: Path, history: list[EpochLog]) -> None:
     buf = io.StringIO()
     w = csv.writer(buf)
-    w.writerow(["epoch", "train_loss", "lr", "seconds", "val_t_rel_percent", "val_r_rel_deg_per_100m", "val_ate_m"])
+    val = ("val_t_rel", "val_r_rel", "val_ate", "val_aligned_t_rel", "val_aligned_r_rel", "val_aligned_ate")
+    units = ("_percent", "_deg_per_100m", "_m") * 2
+    w.writerow(["epoch", "train_loss", "lr", "seconds", *(v + u for v, u in zip(val, units))])
     for h in history:
-        w.writerow([h.epoch, f"{h.train_loss:.6f}", f"{h.lr:.3g}", f"{h.seconds:.1f}", f"{h.val_t_rel:.4f}", f"{h.val_r_rel:.4f}", f"{h.val_ate:.4f}"])
+        w.writerow([h.epoch, f"{h.train_loss:.6f}", f"{h.lr:.3g}", f"{h.seconds:.1f}", *(f"{getattr(h, v):.4f}" for v in val)])
     atomic_write_text(path, buf.getvalue(), overwrite=True)
 
 

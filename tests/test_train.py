@@ -28,7 +28,7 @@ def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
     seq, val = data
     full = train([seq], tmp_path / "full", TINY, FAST, val_data=val)
     assert [h.epoch for h in full] == [1, 2] and all(len(h.step_losses) == 2 for h in full)
-    assert all(h.val_ate == h.val_ate for h in full)  # validation ran (not NaN)
+    assert all(h.val_ate == h.val_ate and h.val_aligned_ate == h.val_aligned_ate for h in full)  # validation ran (not NaN)
     first = train([seq], tmp_path / "split", TINY, dataclasses.replace(FAST, epochs=1))
     resumed = train([seq], tmp_path / "split", resume=True, epochs=2)
     assert [h.step_losses for h in resumed] == [h.step_losses for h in full]  # the same loss curve, bit for bit
@@ -38,7 +38,7 @@ def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
     for name in ("epoch_001.pt", "epoch_002.pt", "last.pt", "train_log.csv"):
         assert (tmp_path / "split" / name).exists()
     log = (tmp_path / "full" / "train_log.csv").read_text().splitlines()
-    assert log[0].startswith("epoch,train_loss,lr") and len(log) == 3
+    assert log[0].startswith("epoch,train_loss,lr") and log[0].endswith(",val_aligned_r_rel_deg_per_100m,val_aligned_ate_m") and len(log) == 3
 
 
 def test_training_refuses_to_reuse_a_run_folder(data, tmp_path):
