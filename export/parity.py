@@ -116,7 +116,7 @@ def frames_from_scans(data: str | os.PathLike, config, count: int) -> list[Frame
     from ..runtime.io import read_scan
     from ..runtime.preprocess import PreprocessConfig, preprocess
 
-    pre_cfg = PreprocessConfig(max_range=config.range_scale)
+    pre_cfg = PreprocessConfig.for_model(config)
     frames = []
     for path in open_sequence(data).scans[:count]:
         pre = preprocess(read_scan(path), config.points_per_level[0], pre_cfg)

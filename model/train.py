@@ -66,7 +66,7 @@ class PairDataset(Dataset):
     def __init__(self, sequences: Seq[Sequence], model_config: ModelConfig, skips: Seq[int] = (1,), preprocess_config: PreprocessConfig | None = None):
         self.sequences = list(sequences)
         self.cfg = model_config
-        self.pre = preprocess_config or PreprocessConfig(max_range=model_config.range_scale)
+        self.pre = preprocess_config or PreprocessConfig.for_model(model_config)
         self.pairs = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq.scans) - s)]
         if not self.pairs:
             raise ValueError("no frame pairs: every sequence needs at least 2 scans")

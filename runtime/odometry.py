@@ -147,7 +147,7 @@ class Odometry:
         self.config = self.model_dir.config
         if use_mask is not None:
             self.config = dataclasses.replace(self.config, use_mask=use_mask)
-        self.preprocess_config = preprocess_config or PreprocessConfig(max_range=self.config.range_scale)
+        self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
         options = session_options(threads)
         self.sessions = {name: GraphSession(self.model_dir.graph_path(name), spec, options) for name, spec in self.model_dir.specs.items()}
         self.timings_ms: dict[str, float] = {}

@@ -19,6 +19,7 @@ import open3d as o3d
 from pykdtree.kdtree import KDTree
 
 from ._kernels import pca_normals
+from .config import ModelConfig
 from .ground import GroundFit, fit_ground
 from .io import Scan
 
@@ -35,6 +36,16 @@ class PreprocessConfig:
     normal_radius: float = 4.0  # m, hybrid search radius
     normal_max_nn: int = 50
     ground_fit: GroundFit = GroundFit()  # RANSAC, then least squares (runtime/ground.py)
+    # drop the points the intensity mask would zero (I < ratio * max I of the cropped scan) before
+    # voxelisation, so that they do not take places among the N0 points (None: keep them)
+    drop_below_mask: float | None = None
+
+    @classmethod
+    def for_model(cls, config: ModelConfig, **overrides) -> "PreprocessConfig":
+        """What training, export parity and the runtime use for a model: its crop radius, and with the
+        mask on, the masked points dropped before voxelisation (docs/paper-silent.md)."""
+        drop = config.mask_ratio if config.use_mask else None
+        return cls(**{"max_range": config.range_scale, "drop_below_mask": drop, **overrides})
     seed: int = 0  # sampling seed: the same scan gives the same frame
     min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
 
@@ -75,6 +86,8 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     if plane is not None:
         keep &= np.abs(raw @ plane[:3] + plane[3]) >= cfg.ground_band
     lap("ground")
+    if cfg.drop_below_mask is not None and intensity is not None and keep.any():
+        keep &= intensity >= cfg.drop_below_mask * intensity[keep].max()
     if not keep.any():
         raise PreprocessError(f"{scan.name}: no points left after cropping at {cfg.max_range} m and ground removal")
     # voxelise (Open3D averages positions and, through the colour channel, intensities)

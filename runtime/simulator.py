@@ -27,7 +27,10 @@ import open3d as o3d
 from .poses import format_kitti
 
 # SemanticKITTI label ids (lower 16 bits of a .label entry)
-LABELS = {"car": 10, "road": 40, "sidewalk": 48, "building": 50, "vegetation": 70, "trunk": 71, "pole": 80, "moving-car": 252}
+LABELS = {"car": 10, "road": 40, "sidewalk": 48, "building": 50, "vegetation": 70, "trunk": 71, "pole": 80, "traffic-sign": 81, "moving-car": 252}
+# retroreflective sheeting returns far more than any diffuse surface: signs saturate the 0..255 scale,
+# as in real scans, which is what puts the paper's tau = 0.01 max(I) at ~2.55 (above the 0..2 of snow)
+RETROREFLECTIVE = 5.0
 FALLING_SNOW = 110
 ACCUMULATED_SNOW = 111
 
@@ -130,7 +133,7 @@ class City:
 
 
 def build_city(cfg: SimConfig, rng: np.random.Generator, extent: int = 8) -> City:
-    b = {name: _MeshBuilder() for name in ("road", "sidewalk", "building", "pole", "trunk", "vegetation", "car")}
+    b = {name: _MeshBuilder() for name in ("road", "sidewalk", "building", "pole", "traffic-sign", "trunk", "vegetation", "car")}
     size = cfg.block * extent
     half_w = cfg.street_width / 2
     b["road"].box((-size, -size, -0.2), (2 * size, 2 * size, 0.0), 0.12)
@@ -176,6 +179,10 @@ def build_city(cfg: SimConfig, rng: np.random.Generator, extent: int = 8) -> Cit
                 kind = rng.random()
                 if kind < 0.35:
                     b["pole"].cylinder(px, py, 0.15, 0.12, rng.uniform(4, 8), 0.55)
+                    # a 0.6 m sign at 2.3 m, facing along the street (so approaching traffic sees it)
+                    half = (0.02, 0.3, 0.3) if edge < 2 else (0.3, 0.02, 0.3)
+                    centre = np.array([px, py, 2.3])
+                    b["traffic-sign"].box(centre - half, centre + half, RETROREFLECTIVE)
                 elif kind < 0.6:  # a bush
                     b["vegetation"].sphere((px, py, 0.6), rng.uniform(0.5, 1.0), 0.2)
                 else:

@@ -129,3 +129,21 @@ def test_kitti_layout_with_calib_and_gt_count_check(tmp_path, rng):
     (root / "poses" / "07.txt").write_text(format_kitti(cam[:2]))
     with pytest.raises(DatasetError, match=r"07\.txt: 2 ground-truth poses for 3 scans"):
         open_sequence(seq)
+
+
+def test_masked_points_are_dropped_before_voxelisation(rng):
+    """Snow-like points (isolated, intensity 0..2 of 255) would each keep a voxel of their own; with the
+    model's mask on they are dropped first, so none of the N0 points is one of them."""
+    from snowlo.runtime.config import ModelConfig
+
+    xyz, i = _cloud(rng)
+    flakes = rng.normal(size=(3000, 3))
+    flakes = (flakes / np.linalg.norm(flakes, axis=1, keepdims=True) * rng.uniform(4, 11, (3000, 1))).astype(np.float32)
+    flakes[:, 2] = np.abs(flakes[:, 2])  # above the ground
+    scan = Scan(np.r_[xyz, flakes], np.r_[i, rng.uniform(0, 2, 3000).astype(np.float32)])
+    kept = preprocess(scan, 4096, PreprocessConfig.for_model(ModelConfig()))
+    plain = preprocess(scan, 4096, PreprocessConfig.for_model(ModelConfig(use_mask=False)))
+    tau = 0.01 * 255
+    assert kept.intensity.min() >= tau * 0.99  # voxel averages of kept points only
+    assert (plain.intensity < tau).mean() > 0.1  # kept without the drop: far more than their 5 % of the raw cloud
+    assert PreprocessConfig.for_model(ModelConfig(use_mask=False)).drop_below_mask is None
