@@ -1,6 +1,7 @@
 """A LiDAR simulator with snow and exact ground truth, on Open3D's RaycastingScene.
 
-    city      a Manhattan grid: roads, kerbs, building blocks, poles, trees, parked and moving cars
+    city      a Manhattan grid: roads, kerbs, building blocks, poles with retroreflective signs, trees,
+              parked and moving cars
     drive     a 10 Hz vehicle trajectory along the streets with 90-degree turns and speed changes
     sensor    the chosen beam pattern (hdl64 / vlp32 / os1-128), range noise and dropouts
     intensity reflectivity x |cos incidence| x range fall-off, on the sensor's 0..255 scale

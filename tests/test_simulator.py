@@ -74,6 +74,10 @@ def test_snow_statistics_match_the_level(level, fraction):
     assert per_metre_far < 0.3 * per_metre_near  # and sparser farther out
     accumulated = labels == ACCUMULATED_SNOW
     assert accumulated.any() and points[accumulated, 3].max() <= 8.0
+    # retroreflective signs saturate the scale, as in real scans: the paper's tau = 0.01 max(I) then
+    # lies above every flake's 0..2
+    assert points[labels == 81, 3].max() == pytest.approx(255.0) and points[r <= 30, 3].max() == pytest.approx(255.0)
+    assert (points[falling, 3] < 0.01 * points[r <= 30, 3].max()).all()
 
 
 def test_same_seed_gives_identical_bytes(tmp_path):
