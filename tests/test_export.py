@@ -194,7 +194,7 @@ def test_runtime_runs_where_torch_cannot_be_imported(small, tmp_path):
 
 def test_streaming_register_runs_the_encoder_once_per_frame(small):
     _, model_dir = small
-    odo = Odometry(model_dir, threads=1)
+    odo = Odometry(model_dir, threads=1, motion_limits=None)  # the guard needs history that estimate() has not
     rng = np.random.default_rng(3)
     from snowlo.runtime import Scan
 
