@@ -247,6 +247,8 @@ def run(
         console.print(f"[yellow]motion guard:[/yellow] replaced {len(result.replaced_steps)} implausible steps by the previous one: frames {shown}{more} (metadata.json lists all)")
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
+        if np.isnan(result.metrics["t_rel_percent"]):
+            console.print(SHORT_PATH_NOTE)
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
 
 
@@ -283,7 +285,7 @@ def evaluate(
         return
     console.print(_metrics_table(metrics, f"{est} vs {gt}"))
     if np.isnan(t_rel):
-        console.print("[yellow]t_rel / r_rel: the path is shorter than 100 m, the shortest KITTI segment[/yellow]")
+        console.print(SHORT_PATH_NOTE)
     if plot is not None:
         console.print(f"plot: {plot}")
 
@@ -463,6 +465,9 @@ def accuracy(
     if checkpoint is None:
         raise fail("no checkpoint given and none is bundled with this install")
     run_accuracy_report(checkpoint, report, data_root, frames, seed, console, threads)
+
+
+SHORT_PATH_NOTE = "[yellow]t_rel / r_rel: the path is shorter than 100 m, the shortest KITTI segment[/yellow]"
 
 
 def _metrics_table(metrics: dict, title: str) -> Table:
