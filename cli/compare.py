@@ -68,6 +68,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     from snowlo.runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry, StepPostprocess
+    from snowlo.runtime.poses import compose_steps
 
     seq = open_sequence(seq_dir)
     scans = [read_scan(p) for p in seq.scans]
@@ -84,7 +85,9 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         else:
             mask, ground, guard = SNOWLO_VARIANTS[name]
             if mask not in network:
-                odometry, t0, records = Odometry(model_dir, threads=threads, use_mask=mask), time.perf_counter(), []
+                # the network's steps only: every row's post-processing is replayed below
+                odometry = Odometry(model_dir, threads=threads, use_mask=mask, motion_limits=None, ground_alignment=None)
+                t0, records = time.perf_counter(), []
                 for scan in scans:
                     odometry.register(scan)
                     records.append(odometry.last)
@@ -92,7 +95,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             records, ms = network[mask]
             post = StepPostprocess(GroundAlignment() if ground else None, MotionLimits() if guard else None)
             steps = [post(r.raw, *r.planes) for r in records]
-            poses = _compose([s.step for s in steps])
+            poses = compose_steps([s.step for s in steps])
             results[name] = MethodResult(
                 poses, ms,
                 replaced=sum(s.replaced is not None for s in steps) if guard else None,
@@ -103,13 +106,6 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         r.t_rel, r.r_rel = kitti_errors(gt, r.poses, lengths)
         r.ate = absolute_trajectory_error(gt, r.poses)
     return gt, results, lengths
-
-
-def _compose(steps: list[np.ndarray]) -> np.ndarray:
-    poses = [np.eye(4)]
-    for step in steps:
-        poses.append(poses[-1] @ step)
-    return np.stack(poses)
 
 
 def lengths_label(lengths) -> str:

@@ -26,10 +26,11 @@ from ..runtime.config import ModelConfig
 from ..runtime.dataset import Sequence, open_sequence
 from ..runtime.files import atomic_write_text
 from ..runtime.geometry import Frame, prepare_frame
+from ..runtime.ground import align_to_ground
 from ..runtime.io import read_scan
 from ..runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
+from ..runtime.poses import compose_steps
 from ..runtime.preprocess import PreprocessConfig, preprocess
-from ..runtime.ground import align_to_ground
 from .checkpoint import load_checkpoint, save_checkpoint
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
@@ -233,10 +234,7 @@ def validate(model: SnowLO, sequence: Sequence, max_frames: int | None = None) -
     lengths = fitting_lengths(gt)
 
     def errors(chosen: list[np.ndarray]) -> tuple[float, float, float]:
-        poses = [np.eye(4)]
-        for step in chosen:
-            poses.append(poses[-1] @ step)
-        est = sequence.to_gt_frame(np.stack(poses))
+        est = sequence.to_gt_frame(compose_steps(chosen))
         return (*kitti_errors(gt, est, lengths), absolute_trajectory_error(gt, est))
 
     return errors(steps), errors(aligned)

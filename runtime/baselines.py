@@ -6,6 +6,7 @@ import numpy as np
 import open3d as o3d
 
 from .io import Scan
+from .poses import compose_steps
 
 
 class IcpPointToPlane:
@@ -51,7 +52,4 @@ class IcpPointToPlane:
 def constant_velocity(gt_poses: np.ndarray) -> np.ndarray:
     """The trajectory that repeats the first ground-truth step forever (a lower bar than any odometry)."""
     step = np.linalg.inv(gt_poses[0]) @ gt_poses[1]
-    out = [np.eye(4)]
-    for _ in range(len(gt_poses) - 1):
-        out.append(out[-1] @ step)
-    return np.stack(out)
+    return compose_steps([step] * (len(gt_poses) - 1))

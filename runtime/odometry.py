@@ -243,4 +243,4 @@ class Odometry:
         return PairResult(pose, level_poses, outputs, neighbours)
 
 
-__all__ = ["EncodedFrame", "GraphSession", "GroundAlignment", "InputError", "ModelDirError", "MotionLimits", "Odometry", "StepPostprocess", "StepRecord", "PairResult", "session_options"]
+__all__ = ["EncodedFrame", "GraphSession", "GroundAlignment", "InputError", "ModelDirError", "MotionLimits", "Odometry", "PairResult", "StepPostprocess", "StepRecord", "session_options"]

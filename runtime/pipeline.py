@@ -24,7 +24,7 @@ import snowlo
 from .dataset import Sequence, open_sequence
 from .io import read_scan
 from .metrics import absolute_trajectory_error, kitti_errors
-from .odometry import Odometry
+from .odometry import GroundAlignment, MotionLimits, Odometry
 from .poses import format_kitti, format_tum
 
 TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose")
@@ -76,8 +76,8 @@ def run_sequence(
     stop = count if max_frames is None else min(count, start + max_frames)
     frames = np.arange(start, stop)
     if odometry is None:
-        switches = {**({} if guard else {"motion_limits": None}), **({} if ground_alignment else {"ground_alignment": None})}
-        odometry = Odometry(model_dir, threads=threads, **switches)
+        limits, alignment = MotionLimits() if guard else None, GroundAlignment() if ground_alignment else None
+        odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment)
     lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     for i, index in enumerate(frames):

@@ -1,4 +1,4 @@
-"""Pose files: KITTI (12 numbers per line, 3x4 row-major) and TUM (t tx ty tz qx qy qz qw)."""
+"""Pose files: KITTI (12 numbers per line, 3x4 row-major) and TUM (t tx ty tz qx qy qz qw); step composition."""
 
 from __future__ import annotations
 
@@ -10,6 +10,14 @@ from scipy.spatial.transform import Rotation
 
 class PoseFileError(ValueError):
     pass
+
+
+def compose_steps(steps) -> np.ndarray:
+    """(N + 1, 4, 4) world poses from N frame-to-frame steps, starting at the identity."""
+    poses = [np.eye(4)]
+    for step in steps:
+        poses.append(poses[-1] @ step)
+    return np.stack(poses)
 
 
 def format_kitti(poses: np.ndarray) -> str:
