@@ -2,7 +2,7 @@
 
 Every graph is declared once in ``snowlo.runtime.graphs`` (names, dtypes, symbolic shapes); here each
 is traced with torch.export (dynamo) at opset 18 with its point counts dynamic, renamed to the
-spec's symbols, stamped with the config hash, checked (onnx.checker full check, strict shape
+spec's symbols, stripped of the tracer's per-node stack traces (so exports are reproducible), stamped with the config hash, checked (onnx.checker full check, strict shape
 inference) and validated against torch on the example inputs before the directory is published.
 The directory appears atomically: it is written under a temporary name and renamed at the end.
 """
@@ -76,6 +76,7 @@ def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: 
             verbose=False,
         )
     model = program.model_proto
+    _drop_trace_metadata(model)
     _rename_symbolic_dims(model, spec)
     meta = {"snowlo_config_hash": config_hash, "snowlo_graph": spec.name, "snowlo_version": snowlo.__version__}
     for key, value in meta.items():
@@ -155,6 +156,14 @@ def _publish(staging: Path, out_dir: Path) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(staging, out_dir)
+
+
+def _drop_trace_metadata(model: onnx.ModelProto) -> None:
+    """Drop what the dynamo exporter records per node and value (Python stack traces with this
+    install's absolute paths, FX node text): it changes nothing the graph computes, and without it
+    two exports of one checkpoint are the same bytes wherever snowlo is installed."""
+    for item in list(model.graph.node) + list(model.graph.value_info) + list(model.graph.input) + list(model.graph.output):
+        del item.metadata_props[:]
 
 
 def _rename_symbolic_dims(model: onnx.ModelProto, spec: GraphSpec) -> None:

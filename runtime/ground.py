@@ -49,10 +49,9 @@ def fit_ground(points: np.ndarray, cfg: GroundFit = GroundFit()) -> np.ndarray |
     low = coarse[coarse[:, 2] < np.percentile(coarse[:, 2], 40)] if len(coarse) > 10 else coarse  # facades cannot win
     if len(low) < 3:
         return None
-    o3d.utility.random.seed(cfg.seed)
-    plane, inliers = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(low)).segment_plane(cfg.threshold, 3, cfg.iterations)
-    plane = _upwards(np.asarray(plane, dtype=np.float64))
-    if not _is_ground(plane, cfg) or len(inliers) < 3:
+    rng = np.random.default_rng(cfg.seed)
+    plane, support = ransac_plane(low, cfg.threshold, cfg.iterations, rng)
+    if plane is None or not _is_ground(plane, cfg) or support < 3:
         return None
     if cfg.refine_steps == 0:
         return plane
@@ -60,10 +59,9 @@ def fit_ground(points: np.ndarray, cfg: GroundFit = GroundFit()) -> np.ndarray |
     candidates = strided[np.abs(strided @ plane[:3] + plane[3]) < cfg.candidate_band]
     if len(candidates) < cfg.min_inliers:
         return plane
-    sample = candidates[np.random.default_rng(cfg.seed).integers(0, len(candidates), min(len(candidates), cfg.fine_max_points))]
-    fine, _ = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample)).segment_plane(cfg.fine_threshold, 3, cfg.fine_iterations)
-    fine = _upwards(np.asarray(fine, dtype=np.float64))
-    if not _is_ground(fine, cfg):
+    sample = candidates[rng.integers(0, len(candidates), min(len(candidates), cfg.fine_max_points))]
+    fine, _ = ransac_plane(sample, cfg.fine_threshold, cfg.fine_iterations, rng)
+    if fine is None or not _is_ground(fine, cfg):
         return plane
     for _ in range(cfg.refine_steps):
         near = candidates[np.abs(candidates @ fine[:3] + fine[3]) < cfg.fine_threshold]
@@ -77,6 +75,28 @@ def fit_ground(points: np.ndarray, cfg: GroundFit = GroundFit()) -> np.ndarray |
             break
         fine = refined
     return fine
+
+
+def ransac_plane(points: np.ndarray, threshold: float, iterations: int, rng: np.random.Generator) -> tuple[np.ndarray | None, int]:
+    """(the plane, upward, through the 3 sampled points with most points within threshold; its count).
+
+    Written here rather than Open3D's ``segment_plane``: that one runs its iterations in parallel and,
+    seeded or not, returns slightly different planes from run to run (isl-org/Open3D#7270), and a
+    1e-6 change of the ground plane moves points across the ground band, so the same scans gave
+    different trajectories. All iterations are scored at once: a few ms per scan.
+    """
+    triples = points[rng.integers(0, len(points), (iterations, 3))]  # (k, 3 points, xyz)
+    normals = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    lengths = np.linalg.norm(normals, axis=1)
+    valid = lengths > 1e-9  # collinear or repeated samples span no plane
+    if not valid.any():
+        return None, 0
+    normals = normals[valid] / lengths[valid, None]
+    offsets = -np.einsum("kj,kj->k", normals, triples[valid, 0])
+    distances = points.astype(np.float32) @ normals.T.astype(np.float32) + offsets.astype(np.float32)  # float32: only counted
+    support = (np.abs(distances) < threshold).sum(axis=0)
+    best = int(np.argmax(support))  # the first of equals: deterministic
+    return _upwards(np.r_[normals[best], offsets[best]]), int(support[best])
 
 
 def _upwards(plane: np.ndarray) -> np.ndarray:
@@ -126,4 +146,4 @@ def rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * k_cross + (1.0 - np.cos(angle)) * k_cross @ k_cross
 
 
-__all__ = ["GroundAlignment", "GroundFit", "align_to_ground", "fit_ground", "rotation_between"]
+__all__ = ["GroundAlignment", "GroundFit", "align_to_ground", "fit_ground", "ransac_plane", "rotation_between"]

@@ -64,6 +64,16 @@ def test_export_refuses_to_overwrite_and_names_the_folder(small, tmp_path):
         export_model(ckpt, model_dir)
 
 
+def test_export_is_reproducible(small, tmp_path):
+    # the same checkpoint gives the same graph bytes (the tracer's stack traces, which hold the
+    # install's paths, are dropped); only the manifest's creation time differs
+    ckpt, model_dir = small
+    again = export_model(ckpt, tmp_path / "again")
+    first, second = (json.loads((d / "manifest.json").read_text()) for d in (model_dir, again))
+    assert {n: g["sha256"] for n, g in first["graphs"].items()} == {n: g["sha256"] for n, g in second["graphs"].items()}
+    assert not any(node.metadata_props for node in onnx.load(again / "encoder.onnx").graph.node)
+
+
 def test_parity_small_config_at_two_point_counts(small):
     ckpt, model_dir = small
     report = check_parity(ckpt, model_dir, frames=3)
@@ -214,6 +224,9 @@ def test_streaming_register_runs_the_encoder_once_per_frame(small):
     for i, rel in enumerate(pairwise):
         want = want @ rel
         np.testing.assert_allclose(worlds[i + 1], want, atol=1e-9)
+    # and a second run over the same scans gives the same poses, bit for bit
+    again = Odometry(model_dir, threads=1, motion_limits=None)
+    np.testing.assert_array_equal(np.array([again.register(s) for s in scans]), np.array(worlds))
 
 
 @pytest.mark.slow

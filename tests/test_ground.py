@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from snowlo.runtime.ground import GroundAlignment, GroundFit, align_to_ground, fit_ground, rotation_between
+from snowlo.runtime.ground import GroundAlignment, GroundFit, align_to_ground, fit_ground, ransac_plane, rotation_between
 from snowlo.runtime.solver import euler_zyx_to_matrix, rotation_angle
 
 
@@ -38,6 +38,25 @@ def test_fit_ground_refines_ransac_to_the_road(street):
     assert refined[2] > 0 and refined[3] > 0 and np.linalg.norm(refined[:3]) == pytest.approx(1.0)
     assert angle_deg(refined[:3], normal) < 0.05 and refined[3] == pytest.approx(d, abs=0.01)  # the road, not the sidewalk
     assert angle_deg(refined[:3], normal) <= angle_deg(ransac[:3], normal)
+
+
+def test_fit_ground_is_the_same_every_time(street):
+    # one scan, one plane: a plane that moved by 1e-6 between runs moved points across the ground band
+    points, _, _ = street
+    first = fit_ground(points)
+    for _ in range(8):
+        np.testing.assert_array_equal(fit_ground(points), first)
+
+
+def test_ransac_plane_finds_the_plane_the_test_chose(rng):
+    plane = np.array([0.6, 0.0, 0.8, 2.0])
+    on = rng.normal(size=(600, 3)) * 5
+    on -= np.outer(on @ plane[:3] + plane[3], plane[:3])  # project onto the plane
+    points = np.r_[on, rng.uniform(-10, 10, (400, 3))]
+    found, support = ransac_plane(points, 0.01, 50, np.random.default_rng(0))
+    np.testing.assert_allclose(found, plane, atol=1e-9)
+    assert 600 <= support < 620
+    assert ransac_plane(np.zeros((5, 3)), 0.1, 10, np.random.default_rng(0)) == (None, 0)
 
 
 def test_fit_ground_finds_none_without_a_floor(rng):
