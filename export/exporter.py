@@ -2,8 +2,9 @@
 
 Every graph is declared once in ``snowlo.runtime.graphs`` (names, dtypes, symbolic shapes); here each
 is traced with torch.export (dynamo) at opset 18 with its point counts dynamic, renamed to the
-spec's symbols, stripped of the tracer's per-node stack traces (so exports are reproducible), stamped with the config hash, checked (onnx.checker full check, strict shape
-inference) and validated against torch on the example inputs before the directory is published.
+spec's symbols, stripped of the tracer's per-node stack traces (so exports are reproducible),
+stamped with the config hash, checked (onnx.checker full check, strict shape inference) and
+validated against torch on the example inputs before the directory is published.
 The directory appears atomically: it is written under a temporary name and renamed at the end.
 """
 

@@ -39,6 +39,8 @@ class PreprocessConfig:
     # drop the points the intensity mask would zero (I < ratio * max I of the cropped scan) before
     # voxelisation, so that they do not take places among the N0 points (None: keep them)
     drop_below_mask: float | None = None
+    seed: int = 0  # sampling seed: the same scan gives the same frame
+    min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
 
     @classmethod
     def for_model(cls, config: ModelConfig, **overrides) -> "PreprocessConfig":
@@ -46,8 +48,6 @@ class PreprocessConfig:
         mask on, the masked points dropped before voxelisation (docs/paper-silent.md)."""
         drop = config.mask_ratio if config.use_mask else None
         return cls(**{"max_range": config.range_scale, "drop_below_mask": drop, **overrides})
-    seed: int = 0  # sampling seed: the same scan gives the same frame
-    min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
 
 
 @dataclass
