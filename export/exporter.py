@@ -29,11 +29,16 @@ import snowlo
 from ..model import FrameInputs, SnowLO, load_checkpoint
 from ..model.checkpoint import CheckpointError
 from ..runtime.graphs import ENCODER_INPUTS, GraphSpec, graph_specs
+from ..runtime.odometry import session_options
 from ..runtime.manifest import DEFAULT_TOLERANCES, MANIFEST_FORMAT, MANIFEST_NAME, sha256_file
 from ..runtime.synthetic import synthetic_frames
 from .validate import compare_outputs, failures
 
 OPSET = 18
+# Weights smaller than this are exported as 0. A trained network can leave whole tensors decayed to
+# float32 denormals (~1e-37), which change no output at any tolerance but make every MatMul that
+# touches them several times slower on CPUs that trap to microcode for denormal arithmetic.
+FLUSH_BELOW = 1e-30
 
 
 class ExportError(ValueError):
@@ -98,6 +103,7 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
         raise ExportError(f"{out_dir}: already exists and is not empty; choose a new folder or pass --force to replace it")
     model = load_checkpoint(checkpoint_path)
+    flushed = flush_tiny_weights(model, FLUSH_BELOW)
     cfg = model.config
     config_hash = cfg.config_hash()
     examples = example_inputs(model, seed)
@@ -127,6 +133,7 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
             "config_hash": config_hash,
             "graphs": graphs,
             "parity_tolerances": dict(DEFAULT_TOLERANCES),
+            "flushed_weights": {"below": FLUSH_BELOW, "count": sum(flushed.values()), "tensors": flushed},
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
         _publish(staging, out_dir)
@@ -136,9 +143,23 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
     return out_dir
 
 
+def flush_tiny_weights(model: torch.nn.Module, below: float) -> dict[str, int]:
+    """Set every parameter and buffer entry with 0 < |w| < ``below`` to 0; returns the count per tensor."""
+    counts = {}
+    with torch.no_grad():
+        for name, tensor in list(model.named_parameters()) + list(model.named_buffers()):
+            if not tensor.is_floating_point():
+                continue
+            tiny = (tensor.abs() < below) & (tensor != 0)
+            if tiny.any():
+                counts[name] = int(tiny.sum())
+                tensor[tiny] = 0.0
+    return counts
+
+
 def _self_check(path: Path, spec: GraphSpec, module: torch.nn.Module, args: tuple[torch.Tensor, ...]) -> None:
     """onnxruntime vs torch on the example inputs, with the default tolerances."""
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(str(path), session_options(None), providers=["CPUExecutionProvider"])
     got = dict(zip(spec.output_names, session.run(None, {n: a.numpy() for n, a in zip(spec.input_names, args)})))
     with torch.no_grad():
         want = {n: t.numpy() for n, t in zip(spec.output_names, module(*args))}
@@ -196,4 +217,4 @@ class _quiet_exporter:
         return False
 
 
-__all__ = ["CheckpointError", "ExportError", "OPSET", "example_inputs", "export_model"]
+__all__ = ["CheckpointError", "ExportError", "FLUSH_BELOW", "OPSET", "example_inputs", "export_model", "flush_tiny_weights"]

@@ -1,7 +1,7 @@
 """Small building blocks shared by the network: gathers, MLPs, attention, PointConv, IDW up-sampling.
 
 Layout is channels-last everywhere: points are (B, N, C); grouped neighbourhoods are (B, N, k, C).
-Every op here exports to plain ONNX (GatherElements, MatMul, Softmax, ScatterElements).
+Every op here exports to plain ONNX (Gather, MatMul, Softmax, ScatterElements).
 """
 
 from __future__ import annotations
@@ -13,10 +13,15 @@ from torch import nn
 
 
 def gather(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """values (B, N, C), index (B, ...) int64 -> (B, ..., C): values[b, index[b, ...]]."""
-    batch, channels = values.shape[0], values.shape[-1]
-    flat = index.reshape(batch, -1, 1).expand(-1, -1, channels)
-    return torch.gather(values, 1, flat).reshape(*index.shape, channels)
+    """values (B, N, C), index (B, ...) int64 -> (B, ..., C): values[b, index[b, ...]].
+
+    A row gather on the flattened (B*N, C) tensor (ONNX Gather on axis 0): expanding the index to
+    every channel for GatherElements made the gathers half of a flow head's time.
+    """
+    batch, points, channels = values.shape[0], values.shape[1], values.shape[-1]
+    offsets = torch.arange(batch, device=index.device).reshape(batch, *([1] * (index.dim() - 1))) * points
+    rows = (index + offsets).reshape(-1)
+    return values.reshape(batch * points, channels).index_select(0, rows).reshape(*index.shape, channels)
 
 
 def gather_scalar(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
@@ -58,22 +63,28 @@ class MLP(nn.Sequential):
 
 
 class PointConv(nn.Module):
-    """PointConv (Wu et al. 2019) in its efficient form: out = Linear(sum_k f_k WeightNet(rel_k)^T).
+    """PointConv (Wu et al. 2019) in its efficient form: out = Linear(sum_k [f_k, rel_k] WeightNet(rel_k)^T).
 
     ``features`` (B, N, k, C_in) are neighbour features, ``rel`` (B, N, k, 3) neighbour minus centre.
-    The relative position is appended to the features, as in PointConv.
+    The relative position is appended to the features, as in PointConv; the sum over k is taken for
+    the two parts apart and ``linear``'s weight split to match, which is the same map without
+    materialising the (B, N, k, C_in + 3) concatenation.
     """
 
     def __init__(self, in_channels: int, out_channels: int, weightnet_width: int, slope: float):
         super().__init__()
+        self.in_channels = in_channels
         self.weightnet = MLP((3, 8, weightnet_width), slope)
         self.linear = nn.Linear((in_channels + 3) * weightnet_width, out_channels)
         self.act = nn.LeakyReLU(slope)
 
     def forward(self, features: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
-        f = torch.cat([features, rel], dim=-1).transpose(-1, -2)  # (B, N, C+3, k)
-        agg = torch.matmul(f, self.weightnet(rel))  # (B, N, C+3, W)
-        return self.act(self.linear(agg.flatten(-2)))
+        mixing = self.weightnet(rel)  # (B, N, k, W)
+        width = mixing.shape[-1]
+        w_features, w_rel = self.linear.weight.split([self.in_channels * width, 3 * width], dim=1)
+        agg_features = torch.matmul(features.transpose(-1, -2), mixing).flatten(-2)  # (B, N, C_in * W)
+        agg_rel = torch.matmul(rel.transpose(-1, -2), mixing).flatten(-2)  # (B, N, 3 * W)
+        return self.act(nn.functional.linear(agg_features, w_features, self.linear.bias) + nn.functional.linear(agg_rel, w_rel))
 
 
 def upsample_idw(fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor, up_idx: torch.Tensor, values: torch.Tensor) -> torch.Tensor:

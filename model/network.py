@@ -171,18 +171,30 @@ class Encoder(nn.Module):
 
 
 class CostVolume(nn.Module):
-    """PointPWC-style cost volume: for each warped P_l point, its k nearest Q_l points."""
+    """PointPWC-style cost volume: for each warped P_l point, its k nearest Q_l points.
 
-    def __init__(self, channels: int, weightnet_width: int, slope: float):
+    cost = sum_k WeightNet(q_k - p) * MLP([F_p, F_qk, q_k - p]). The MLP's first layer is linear in
+    its three parts, so it is applied to F_p once per source point and to F_q once per target point
+    before the gather (its weight split by columns): the same map, without the (B, N, k, 2C + 3)
+    concatenation or a matrix product over it.
+    """
+
+    def __init__(self, channels: int, slope: float):
         super().__init__()
+        self.channels = channels
         self.mlp = MLP((2 * channels + 3, channels, channels), slope)
         self.weightnet = MLP((3, 8, channels), slope)
 
     def forward(self, source_xyz, source_features, target_xyz, target_features, knn_idx):
         rel = gather(target_xyz, knn_idx) - source_xyz.unsqueeze(2)  # (B, N, k, 3)
-        k = knn_idx.shape[-1]
-        pairs = torch.cat([source_features.unsqueeze(2).expand(-1, -1, k, -1), gather(target_features, knn_idx), rel], -1)
-        return (self.weightnet(rel) * self.mlp(pairs)).sum(dim=2)
+        first = self.mlp[0]
+        w_source, w_target, w_rel = first.weight.split([self.channels, self.channels, 3], dim=1)
+        source_part = nn.functional.linear(source_features, w_source, first.bias).unsqueeze(2)  # (B, N, 1, C)
+        target_part = gather(nn.functional.linear(target_features, w_target), knn_idx)  # (B, N, k, C)
+        hidden = source_part + target_part + nn.functional.linear(rel, w_rel)
+        for layer in list(self.mlp)[1:]:
+            hidden = layer(hidden)
+        return (self.weightnet(rel) * hidden).sum(dim=2)
 
 
 class FlowHead(nn.Module):
@@ -193,7 +205,7 @@ class FlowHead(nn.Module):
         c, f = cfg.feature_widths[level], cfg.flow_widths[level]
         self.has_coarse = level < 3
         coarse = 3 + cfg.flow_widths[level + 1] if self.has_coarse else 0
-        self.cost_volume = CostVolume(c, cfg.weightnet_width, cfg.leaky_slope)
+        self.cost_volume = CostVolume(c, cfg.leaky_slope)
         self.pointconv = PointConv(2 * c + coarse, f, cfg.weightnet_width, cfg.leaky_slope)
         self.mlp = MLP((f, f), cfg.leaky_slope)
         self.to_flow = nn.Linear(f, 3)

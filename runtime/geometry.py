@@ -2,7 +2,7 @@
 
 Used by training (the model's data pipeline), export, parity and the deployed runtime alike, so the
 torch model and the ONNX graphs are always fed the very same indices (DESIGN sections 2, 3, 6).
-numpy + scipy + numba only; never torch.
+numpy + pykdtree + numba only; never torch.
 """
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+from pykdtree.kdtree import KDTree
 
 from ._kernels import farthest_point_sample_exact, morans_i_kernel
 from .config import ModelConfig
@@ -33,17 +33,32 @@ def farthest_point_sample(xyz: np.ndarray, m: int, start: int = 0) -> np.ndarray
     return farthest_point_sample_exact(xyz, m, start)
 
 
+class KnnIndex:
+    """A kd-tree over fixed reference points, built once and queried many times.
+
+    pykdtree (OpenMP over the queries) answers 8192 x 8192, k = 16 in well under scipy cKDTree's
+    time here (``snowlo bench`` prints both). Float32 distances, as the torch search.
+    """
+
+    def __init__(self, ref: np.ndarray):
+        self.ref = np.ascontiguousarray(_points(ref, "ref"), dtype=np.float32)
+        self.tree = KDTree(self.ref, leafsize=16)
+
+    def query(self, query: np.ndarray, k: int) -> np.ndarray:
+        """(len(query), k) int64 indices into the reference points, nearest first."""
+        query = np.ascontiguousarray(_points(query, "query"), dtype=np.float32)
+        if not 1 <= k <= len(self.ref):
+            raise ValueError(f"k={k} needs 1..{len(self.ref)} reference points")
+        _, idx = self.tree.query(query, k=k)
+        return np.asarray(idx, dtype=np.int64).reshape(len(query), k)
+
+
 def knn(ref: np.ndarray, query: np.ndarray, k: int) -> np.ndarray:
     """Indices into ``ref`` of the ``k`` nearest points of each query point, nearest first.
 
     Returns (len(query), k) int64. A query point that is also in ``ref`` finds itself first.
     """
-    ref = _points(ref, "ref")
-    query = _points(query, "query")
-    if not 1 <= k <= len(ref):
-        raise ValueError(f"k={k} needs 1..{len(ref)} reference points")
-    _, idx = cKDTree(ref).query(query, k=k)
-    return np.asarray(idx, dtype=np.int64).reshape(len(query), k)
+    return KnnIndex(ref).query(query, k)
 
 
 def intensity_mask(intensity: np.ndarray, ratio: float = 0.01) -> np.ndarray:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
-from .geometry import Frame, knn, prepare_frame
+from .geometry import Frame, KnnIndex, prepare_frame
 from .graphs import GraphSpec
 from .ground import GroundAlignment, align_to_ground
 from .io import Scan
@@ -71,6 +71,13 @@ class EncodedFrame:
     weights: list[np.ndarray]  # (1, N_l) float32 per level
     xyz: list[np.ndarray] = field(default_factory=list)  # (N_l, 3) float32 per level
     normals: list[np.ndarray] = field(default_factory=list)
+    _indexes: dict[int, KnnIndex] = field(default_factory=dict, repr=False)
+
+    def index(self, level: int) -> KnnIndex:
+        """kd-tree of the level's points, built on first use: kept while the frame is the next target."""
+        if level not in self._indexes:
+            self._indexes[level] = KnnIndex(self.xyz[level])
+        return self._indexes[level]
 
 
 @dataclass
@@ -118,13 +125,20 @@ class StepPostprocess:
 
 
 def session_options(threads: int | None) -> ort.SessionOptions:
-    """Explicit threading: ``threads`` intra-op threads (None: all cores), sequential execution."""
+    """Explicit threading: ``threads`` intra-op threads (None: all cores), sequential execution, denormals as 0."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads) if threads else (os.cpu_count() or 1)
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.log_severity_level = 3
+    # flush denormals to zero: they change no output at the parity tolerances, but a MatMul whose
+    # operands hold them runs several times slower on x86 (trained attention weights decay to them)
+    opts.add_session_config_entry("session.set_denormal_as_zero", "1")
+    # no busy-waiting between runs: each graph has its own pool, and a pool that spins after its run
+    # takes the cores from the next graph's pool and from the host kNN (flow heads 2-4x slower)
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
     return opts
 
 
@@ -214,7 +228,7 @@ class Odometry:
             warped = transform_points(pose, source.xyz[l].astype(np.float64))  # P_l^warp
             normals = source.normals[l].astype(np.float64) @ pose[:3, :3].T
             warped32 = warped.astype(np.float32)
-            neighbours[l] = knn(target.xyz[l], warped32, self.config.cost_volume_k)
+            neighbours[l] = target.index(l).query(warped32, self.config.cost_volume_k)
             head = self.sessions[f"flow_head{l}"]
             out = head.run(
                 {

@@ -58,6 +58,30 @@ def test_model_directory_contents(small):
     assert "n0" in manifest["graphs"]["encoder"]["inputs"][0]["dims"]
 
 
+def test_graphs_gather_rows_and_tiny_weights_export_as_zero(tmp_path):
+    # rows are gathered with Gather (no GatherElements over an index expanded to every channel), and
+    # weights that decayed to denormals are written as 0 and counted in the manifest
+    torch.manual_seed(0)
+    model = SnowLO(ModelConfig.small())
+    with torch.no_grad():
+        model.encoder.ppwp.mpwp.w_q2.weight.fill_(2.8e-37)
+        model.flow_heads[0].to_flow.weight[0, 0] = 1e-33
+    ckpt = save_checkpoint(model, tmp_path / "decayed.pt")
+    model_dir = export_model(ckpt, tmp_path / "model")
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    flushed = manifest["flushed_weights"]
+    expected = {"encoder.ppwp.mpwp.w_q2.weight": model.encoder.ppwp.mpwp.w_q2.weight.numel(), "flow_heads.0.to_flow.weight": 1}
+    assert flushed["tensors"] == expected and flushed["count"] == sum(expected.values()) and flushed["below"] == 1e-30
+    for name in manifest["graphs"]:
+        graph = onnx.load(model_dir / f"{name}.onnx")
+        ops = {node.op_type for node in graph.graph.node}
+        assert "GatherElements" not in ops and "Gather" in ops, name
+        for init in graph.graph.initializer:
+            values = np.abs(onnx.numpy_helper.to_array(init))
+            assert not ((values > 0) & (values < 1e-30)).any(), (name, init.name)
+    assert check_parity(ckpt, model_dir, frames=2).ok  # the checkpoint as it is vs the flushed graphs
+
+
 def test_export_refuses_to_overwrite_and_names_the_folder(small, tmp_path):
     ckpt, model_dir = small
     with pytest.raises(ExportError, match=str(model_dir) + ".*already exists"):
