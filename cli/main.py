@@ -63,56 +63,55 @@ def info() -> None:
 @app.command()
 def bench(
     repeat: int = typer.Option(10, "--repeat", min=1, help="Timed repeats per item (the median is printed)."),
-    model_dir: Path = typer.Option(None, "--model-dir", help="Also time this exported model's onnxruntime graphs."),
-    torch_model: bool = typer.Option(True, "--torch/--no-torch", help="Also time the torch model's forward (needs snowlo[export])."),
+    model_dir: Path = typer.Option(None, "--model-dir", help="Time this model directory (default: the bundled checkpoint, exported to a temporary folder)."),
+    data: Path = typer.Option(None, "--data", help="Time on the first --scans scans of this folder instead of simulated ones."),
+    scans: int = typer.Option(6, "--scans", min=2, help="Consecutive scans to stream over."),
+    torch_model: bool = typer.Option(True, "--torch/--no-torch", help="Also time the torch eager forward of the same checkpoint (needs snowlo[export])."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
+    as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
 ) -> None:
-    """Time preprocessing, host geometry, the torch forward and the deployed graphs (medians)."""
-    import os
+    """Median time of every stage of a deployed frame, beside Open3D ICP-po2pl and torch on the same scans."""
+    import json
+    import tempfile
 
-    from snowlo.runtime.bench import bench_scans, host_rows, median_ms, runtime_rows
-    from snowlo.runtime.config import ModelConfig
+    from snowlo.evaluation.bench import folder_scans, run_bench, simulated_scans
+    from snowlo.evaluation.compare import bundled_checkpoint
 
-    cfg = ModelConfig()
-    with console.status("simulating two scans and timing..."):
-        scans = bench_scans(2)
-        rows = host_rows(scans, cfg, repeat)
-        extra = []
-        if torch_model:
-            try:
-                import torch
+    checkpoint = bundled_checkpoint() if torch_model or model_dir is None else None
+    with tempfile.TemporaryDirectory() as tmp, console.status("timing (medians)..."):
+        chosen = folder_scans(data, scans) if data else simulated_scans(scans)
+        source = f"{len(chosen)} scans of {data}" if data else f"{len(chosen)} simulated hdl64 scans"
+        if model_dir is None and checkpoint is not None and _has_export_extra():
+            from snowlo.export import export_model
 
-                from snowlo.model import FrameInputs, SnowLO
-                from snowlo.runtime.geometry import prepare_frame
-                from snowlo.runtime.preprocess import preprocess
-            except ImportError:
-                err_console.print("[yellow]torch not installed: skipping the torch model (pip install 'snowlo[export]')[/yellow]")
-            else:
-                torch.manual_seed(0)
-                net = SnowLO(cfg).eval()
-                frames = [prepare_frame(p.xyz, p.normals, p.intensity, cfg) for p in (preprocess(s, cfg.points_per_level[0]) for s in scans)]
-                src, tgt = FrameInputs.from_frames([frames[1]]), FrameInputs.from_frames([frames[0]])
-                with torch.inference_mode():
-                    rows.append((f"torch forward, default config, one pair ({torch.get_num_threads()} threads)", median_ms(lambda: net(src, tgt), max(3, repeat // 3))))
-                extra.append(("parameters (default config)", f"{net.parameter_count():,}"))
-        if model_dir is not None:
-            rows += runtime_rows(model_dir, scans, repeat, threads)
-    table = Table(title=f"snowlo bench: median of {repeat}, {os.cpu_count()} cores")
+            model_dir = export_model(checkpoint, Path(tmp) / "model")
+        report = run_bench(model_dir, chosen, source, repeat, threads, checkpoint if torch_model and _has_export_extra() else None)
+    if as_json:
+        print(json.dumps(report.to_dict(), indent=2))
+        return
+    table = Table(title=f"snowlo bench: {source} ({report.points // 1000}k points), median of {repeat}, {os.cpu_count()} cores")
     table.add_column("item")
     table.add_column("ms", justify="right")
-    for name, ms in rows:
-        table.add_row(name, f"{ms:.2f}")
-    for name, value in extra:
-        table.add_row(name, value)
+    for name, ms in report.rows:
+        table.add_row(name, f"{ms:.1f}")
+    for name, ratio in report.ratios:
+        table.add_row(f"[bold]{name}[/bold]", f"{ratio:.2f}x")
+    table.add_row("peak RSS of this process (MB)", f"{report.peak_rss_mb:.0f}")
     console.print(table)
+
+
+def _has_export_extra() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(name) is not None for name in ("torch", "onnx"))
 
 
 def _need_export_extra(command: str):
     try:
-        import torch  # noqa: F401
         import onnx  # noqa: F401
+        import torch  # noqa: F401
     except ImportError as exc:
-        raise fail(f"'snowlo {command}' needs torch and onnx ({exc.name} is missing): pip install 'snowlo[export]'")
+        raise fail(f"'snowlo {command}' needs torch and onnx ({exc.name} is missing): pip install 'snowlo[export]'") from None
 
 
 @app.command()
@@ -221,7 +220,9 @@ def run(
             elapsed = time.perf_counter() - t0
             progress.update(task, completed=done, total=total, fps=f"{done / elapsed:.1f}")
 
-        result = run_sequence(model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard, ground_alignment=ground_alignment)
+        result = run_sequence(
+            model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard, ground_alignment=ground_alignment
+        )
     stages = {c: float(np.median([row[c] for row in result.timings_ms])) for c in (*TIMING_COLUMNS, "total")}
     summary = {
         "run_dir": str(result.run_dir),
@@ -244,11 +245,10 @@ def run(
     if result.replaced_steps:
         shown = ", ".join(f"{k} ({v})" for k, v in list(result.replaced_steps.items())[:5])
         more = f" and {len(result.replaced_steps) - 5} more" if len(result.replaced_steps) > 5 else ""
-        console.print(f"[yellow]motion guard:[/yellow] replaced {len(result.replaced_steps)} implausible steps by the previous one: frames {shown}{more} (metadata.json lists all)")
+        count = len(result.replaced_steps)
+        console.print(f"[yellow]motion guard:[/yellow] replaced {count} implausible steps by the previous one: frames {shown}{more} (metadata.json lists all)")
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
-        if np.isnan(result.metrics["t_rel_percent"]):
-            console.print(SHORT_PATH_NOTE)
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
 
 
@@ -263,8 +263,7 @@ def evaluate(
     """KITTI t_rel (%), r_rel (deg/100 m) and ATE (m, SE(3)-aligned RMSE) of EST against GT."""
     import json
 
-    from snowlo.runtime.metrics import absolute_trajectory_error, kitti_errors
-    from snowlo.runtime.plot import plot_trajectories
+    from snowlo.runtime.metrics import evaluate_trajectory
     from snowlo.runtime.poses import read_poses
 
     gt_poses, est_poses = read_poses(gt), read_poses(est)
@@ -272,20 +271,15 @@ def evaluate(
         raise fail(f"{est}: {len(est_poses)} poses, but the ground truth {gt} has {len(gt_poses)}")
     if plot is not None and plot.exists() and not force:
         raise fail(f"{plot}: already exists; not overwriting it (pass --force)")
-    gt_poses = np.linalg.inv(gt_poses[0]) @ gt_poses
-    est_poses = np.linalg.inv(est_poses[0]) @ est_poses
-    t_rel, r_rel = kitti_errors(gt_poses, est_poses)
-    metrics = {"t_rel_percent": t_rel, "r_rel_deg_per_100m": r_rel, "ate_m": absolute_trajectory_error(gt_poses, est_poses), "frames": len(gt_poses)}
+    metrics = {**evaluate_trajectory(gt_poses, est_poses).to_dict(), "frames": len(gt_poses)}
     if plot is not None:
-        extent = np.ptp(gt_poses[:, :3, 3], axis=0)
-        a, b = sorted(np.argsort(extent)[-2:])  # the ground plane: LiDAR x-y, KITTI camera x-z
-        plot_trajectories(plot, gt_poses, {est.name: est_poses}, title=f"{est.name}: t_rel {t_rel:.2f} %, ATE {metrics['ate_m']:.2f} m", axes=(int(a), int(b)))
+        from snowlo.evaluation.plot import plot_top_view
+
+        plot_top_view(plot, gt_poses, {est.name: est_poses}, title=f"{est.name}: t_rel {metrics['t_rel_percent']:.2f} %, ATE {metrics['ate_m']:.2f} m")
     if as_json:
         print(json.dumps(metrics, indent=2))
         return
     console.print(_metrics_table(metrics, f"{est} vs {gt}"))
-    if np.isnan(t_rel):
-        console.print(SHORT_PATH_NOTE)
     if plot is not None:
         console.print(f"plot: {plot}")
 
@@ -302,7 +296,7 @@ def simulate(
     """Simulate a LiDAR sequence in a procedural city, with snow, exact poses and per-point labels."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
-    from snowlo.runtime.simulator import SimConfig, write_sequence
+    from snowlo.sim.simulator import SimConfig, write_sequence
 
     cfg = SimConfig(frames=frames, snow=snow, seed=seed, sensor=sensor)
     t0 = time.perf_counter()
@@ -329,12 +323,12 @@ def train(
 
     from snowlo.model.train import TrainConfig
     from snowlo.model.train import train as run_training
-    from snowlo.runtime.config import ModelConfig
+    from snowlo.runtime.config import ModelConfig, read_config_file
 
     model_cfg, train_cfg = None, None
     if config is not None:
-        tables = _read_config_file(config)
-        model_cfg = ModelConfig.from_dict(tables.get("model", {})) if "model" in tables else None
+        tables = read_config_file(config)
+        model_cfg = ModelConfig.from_dict(tables["model"]) if "model" in tables else None
         train_cfg = TrainConfig.from_dict(tables.get("train", {}))
     columns = (TextColumn("[bold]epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn())
     with Progress(*columns, console=err_console) as progress:
@@ -358,18 +352,6 @@ def train(
     console.print(f"{len(history)} epochs; checkpoints in {out} (last.pt), log {out / 'train_log.csv'}")
 
 
-def _read_config_file(path: Path) -> dict:
-    import json
-    import tomllib
-
-    if not path.is_file():
-        raise fail(f"{path}: no such config file")
-    try:
-        return tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
-    except (ValueError, tomllib.TOMLDecodeError) as exc:
-        raise fail(f"{path}: cannot be parsed ({exc})")
-
-
 @app.command()
 def demo(
     out: Path = typer.Option(None, "--out", help="New folder for the demo's sequence, model, plot (default: demo-<time>)."),
@@ -382,7 +364,7 @@ def demo(
     _need_export_extra("demo")
     import datetime
 
-    from snowlo.cli.compare import run_demo
+    from snowlo.evaluation.compare import run_demo
 
     out = out or Path(f"demo-{datetime.datetime.now():%Y%m%d-%H%M%S}")
     run_demo(out, frames, seed, snow, console, threads)
@@ -397,54 +379,18 @@ def snow(
     """Snow filters against the labels: the intensity mask (and its threshold), DROR and DSOR."""
     import json
 
-    from snowlo.runtime.bench import median_ms
-    from snowlo.runtime.dataset import open_sequence
-    from snowlo.runtime.io import read_scan
-    from snowlo.runtime.simulator import FALLING_SNOW, SENSORS
-    from snowlo.runtime.snow_filters import dror, dsor, mask_filter
+    from snowlo.evaluation.snow_filters import score_snow_filters
+    from snowlo.sim.simulator import FALLING_SNOW
 
-    seq = open_sequence(data)
-    label_dir = seq.folder / "labels"
-    if not label_dir.is_dir():
-        raise fail(f"{label_dir}: no labels folder (SemanticKITTI .label files, as 'snowlo simulate' writes)")
-    sim_meta = seq.folder / "simulation.json"
-    sensor = SENSORS[json.loads(sim_meta.read_text())["sensor"]] if sim_meta.is_file() else SENSORS["hdl64"]
-    alpha = 2 * np.pi / sensor.azimuth_steps
-    methods = {
-        "mask 0.005": lambda s: mask_filter(s.intensity, 0.005),
-        "mask 0.01 (paper)": lambda s: mask_filter(s.intensity, 0.01),
-        "mask 0.02": lambda s: mask_filter(s.intensity, 0.02),
-        "DROR": lambda s: dror(s.xyz, alpha),
-        "DSOR": lambda s: dsor(s.xyz),
-    }
-    stats = {name: {"ms": [], "removed": 0, "tp": 0, "snow": 0} for name in methods}
-    for path in seq.scans[:frames]:
-        scan = read_scan(path)
-        label_file = label_dir / (path.stem + ".label")
-        labels = np.fromfile(label_file, dtype=np.uint32) & 0xFFFF
-        if len(labels) != len(scan.xyz):
-            raise fail(f"{label_file}: {len(labels)} labels for {len(scan.xyz)} points")
-        is_snow = labels == FALLING_SNOW
-        for name, fn in methods.items():
-            keep = fn(scan)
-            removed = ~keep
-            stats[name]["ms"].append(median_ms(lambda: fn(scan), 1, warmup=0))
-            stats[name]["removed"] += int(removed.sum())
-            stats[name]["tp"] += int((removed & is_snow).sum())
-            stats[name]["snow"] += int(is_snow.sum())
-    results = {}
-    for name, st in stats.items():
-        precision = st["tp"] / max(st["removed"], 1)
-        recall = st["tp"] / max(st["snow"], 1)
-        results[name] = {"ms_per_frame": float(np.median(st["ms"])), "precision": precision, "recall": recall}
+    name, used, scores = score_snow_filters(data, frames)
     if as_json:
-        print(json.dumps(results, indent=2))
+        print(json.dumps({k: vars(v) for k, v in scores.items()}, indent=2))
         return
-    table = Table(title=f"falling-snow removal on {min(frames, len(seq.scans))} scans of {seq.name} (label {FALLING_SNOW})")
+    table = Table(title=f"falling-snow removal on {used} scans of {name} (label {FALLING_SNOW})")
     for col in ("method", "ms / frame", "precision", "recall"):
         table.add_column(col, justify="left" if col == "method" else "right")
-    for name, r in results.items():
-        table.add_row(name, f"{r['ms_per_frame']:.2f}", f"{r['precision']:.3f}", f"{r['recall']:.3f}")
+    for method, r in scores.items():
+        table.add_row(method, f"{r.ms_per_frame:.2f}", f"{r.precision:.3f}", f"{r.recall:.3f}")
     console.print(table)
 
 
@@ -459,7 +405,7 @@ def accuracy(
 ) -> None:
     """Regenerate the accuracy report: clear and heavy snow, snowlo (with/without mask) vs ICP and constant velocity."""
     _need_export_extra("accuracy")
-    from snowlo.cli.compare import bundled_checkpoint, run_accuracy_report
+    from snowlo.evaluation.compare import bundled_checkpoint, run_accuracy_report
 
     checkpoint = checkpoint or bundled_checkpoint()
     if checkpoint is None:
@@ -467,11 +413,8 @@ def accuracy(
     run_accuracy_report(checkpoint, report, data_root, frames, seed, console, threads)
 
 
-SHORT_PATH_NOTE = "[yellow]t_rel / r_rel: the path is shorter than 100 m, the shortest KITTI segment[/yellow]"
-
-
 def _metrics_table(metrics: dict, title: str) -> Table:
-    table = Table(title=title)
+    table = Table(title=title, caption=f"segments: {metrics['segments']}")
     for col in ("t_rel (%)", "r_rel (deg/100 m)", "ATE (m)"):
         table.add_column(col, justify="right")
     table.add_row(f"{metrics['t_rel_percent']:.3f}", f"{metrics['r_rel_deg_per_100m']:.3f}", f"{metrics['ate_m']:.3f}")
@@ -488,7 +431,7 @@ def print_error(message: str) -> None:
     err_console.print(message, markup=False, highlight=False)
 
 
-def fail(message: str, code: int = 2) -> "typer.Exit":
+def fail(message: str, code: int = 2) -> typer.Exit:
     print_error(message)
     return typer.Exit(code)
 

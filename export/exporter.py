@@ -14,8 +14,6 @@ import datetime
 import json
 import logging
 import os
-import shutil
-import tempfile
 import warnings
 from pathlib import Path
 
@@ -28,10 +26,11 @@ import snowlo
 
 from ..model import FrameInputs, SnowLO, load_checkpoint
 from ..model.checkpoint import CheckpointError
+from ..runtime.files import atomic_directory
 from ..runtime.graphs import ENCODER_INPUTS, GraphSpec, graph_specs
-from ..runtime.odometry import session_options
 from ..runtime.manifest import DEFAULT_TOLERANCES, MANIFEST_FORMAT, MANIFEST_NAME, sha256_file
-from ..runtime.synthetic import synthetic_frames
+from ..runtime.odometry import session_options
+from ..sim.synthetic import synthetic_frames
 from .validate import compare_outputs, failures
 
 OPSET = 18
@@ -100,16 +99,14 @@ def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: 
 def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike, *, overwrite: bool = False, seed: int = 0) -> Path:
     """Export a checkpoint to a model directory (DESIGN section 5). Returns the directory."""
     checkpoint_path, out_dir = Path(checkpoint_path), Path(out_dir)
-    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:
+    if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:  # before the slow part
         raise ExportError(f"{out_dir}: already exists and is not empty; choose a new folder or pass --force to replace it")
     model = load_checkpoint(checkpoint_path)
     flushed = flush_tiny_weights(model, FLUSH_BELOW)
     cfg = model.config
     config_hash = cfg.config_hash()
     examples = example_inputs(model, seed)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with atomic_directory(out_dir, overwrite) as staging:
         graphs = {}
         for spec in graph_specs(cfg):
             path = staging / spec.file
@@ -127,7 +124,7 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
             "torch_version": str(torch.__version__),
             "onnx_version": onnx.__version__,
             "opset": OPSET,
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             "checkpoint": {"file": checkpoint_path.name, "sha256": sha256_file(checkpoint_path)},
             "config": cfg.to_dict(),
             "config_hash": config_hash,
@@ -136,10 +133,6 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
             "flushed_weights": {"below": FLUSH_BELOW, "count": sum(flushed.values()), "tensors": flushed},
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")
-        _publish(staging, out_dir)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return out_dir
 
 
@@ -167,17 +160,6 @@ def _self_check(path: Path, spec: GraphSpec, module: torch.nn.Module, args: tupl
     bad = failures(diffs)
     if bad:
         raise ExportError(f"{path}: onnxruntime disagrees with torch: " + "; ".join(d.describe() for d in bad))
-
-
-def _publish(staging: Path, out_dir: Path) -> None:
-    if out_dir.exists():  # --force: swap the old directory out only once the new one is complete
-        old = out_dir.with_name(f".{out_dir.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(out_dir, old)
-        os.replace(staging, out_dir)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(staging, out_dir)
 
 
 def _drop_trace_metadata(model: onnx.ModelProto) -> None:

@@ -21,7 +21,7 @@ from ..runtime.geometry import Frame, knn
 from ..runtime.manifest import sha256_file
 from ..runtime.odometry import Odometry
 from ..runtime.solver import rotation_angle, transform_points
-from ..runtime.synthetic import synthetic_frames
+from ..sim.synthetic import synthetic_frames
 from .validate import OutputDiff, compare_outputs
 
 
@@ -112,15 +112,10 @@ def check_parity(
 def frames_from_scans(data: str | os.PathLike, config, count: int) -> list[Frame]:
     """The first ``count`` scans of a folder or KITTI sequence, preprocessed as the runtime does."""
     from ..runtime.dataset import open_sequence
-    from ..runtime.geometry import prepare_frame
     from ..runtime.io import read_scan
-    from ..runtime.preprocess import PreprocessConfig, preprocess
+    from ..runtime.preprocess import frame_from_scan
 
-    pre_cfg = PreprocessConfig.for_model(config)
-    frames = []
-    for path in open_sequence(data).scans[:count]:
-        pre = preprocess(read_scan(path), config.points_per_level[0], pre_cfg)
-        frames.append(prepare_frame(pre.xyz, pre.normals, pre.intensity, config))
+    frames = [frame_from_scan(read_scan(path), config) for path in open_sequence(data).scans[:count]]
     if len(frames) < 2:
         raise ValueError(f"{data}: parity needs at least 2 scans")
     return frames

@@ -23,9 +23,7 @@ class OutputDiff:
         return f"{self.name}: max abs {self.max_abs:.3g}, max rel {self.max_rel:.3g}"
 
 
-def compare_outputs(
-    reference: dict[str, np.ndarray], candidate: dict[str, np.ndarray], atol: float, rtol: float, prefix: str = ""
-) -> list[OutputDiff]:
+def compare_outputs(reference: dict[str, np.ndarray], candidate: dict[str, np.ndarray], atol: float, rtol: float, prefix: str = "") -> list[OutputDiff]:
     """Per output: ok iff shapes and dtypes match and |c - r| <= atol + rtol |r| everywhere."""
     diffs = []
     for name, ref in reference.items():

@@ -31,7 +31,7 @@ def save_checkpoint(model: SnowLO, path: str | os.PathLike, extra_meta: dict | N
         "meta": {
             "snowlo_version": snowlo.__version__,
             "torch_version": str(torch.__version__),
-            "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+            "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
             **(extra_meta or {}),
         },
     }

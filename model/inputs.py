@@ -6,8 +6,8 @@ the ONNX graphs and the deployed runtime are fed exactly the same indices.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -40,7 +40,7 @@ class FrameInputs:
     flow_idx3: torch.Tensor  # (B, N3, k_f) into l3
 
     @classmethod
-    def from_frames(cls, frames: Sequence[Frame]) -> "FrameInputs":
+    def from_frames(cls, frames: Sequence[Frame]) -> FrameInputs:
         """Stack prepared frames (same point counts) into one batch."""
         arrays = [frame.arrays() for frame in frames]
         return cls(**{f.name: torch.from_numpy(np.stack([a[f.name] for a in arrays])) for f in fields(cls)})

@@ -97,7 +97,8 @@ def upsample_idw(fine_xyz: torch.Tensor, coarse_xyz: torch.Tensor, up_idx: torch
 
 
 def init_weights(module: nn.Module) -> None:
-    """Kaiming-uniform for LeakyReLU(0.1) nets, zero biases: deterministic under torch.manual_seed."""
+    """PyTorch's own nn.Linear default (Kaiming-uniform with a = sqrt(5), i.e. bound 1/sqrt(fan_in)) with
+    zero biases, applied explicitly so that it is deterministic under torch.manual_seed."""
     for m in module.modules():
         if isinstance(m, (nn.Linear, nn.Conv1d, nn.Conv2d)):
             nn.init.kaiming_uniform_(m.weight, a=math.sqrt(5))

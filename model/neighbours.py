@@ -1,7 +1,7 @@
 """Pluggable neighbour search for the warp-dependent kNN inside ``forward`` (cost volume, loss).
 
 ``TorchKnn`` (default) is exact brute force on tensors; ``HostKnn`` calls the runtime's
-``geometry.knn`` (scipy kd-tree), i.e. exactly what the deployed runtime does. Parity checks that
+``geometry.knn`` (pykdtree), i.e. exactly what the deployed runtime does. Parity checks that
 both give the same neighbour sets on the test frames. Indices carry no gradient.
 """
 

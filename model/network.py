@@ -28,7 +28,6 @@ from .neighbours import NeighbourSearch, TorchKnn
 from .solver import rotate_vectors, solve_point_to_plane, transform_points
 
 
-
 class NonLocalBlock(nn.Module):
     """Non-local (self-attention) block at l0 with a residual connection.
 
@@ -60,9 +59,7 @@ class FeaturePyramid(nn.Module):
         self.non_local = NonLocalBlock(c1, cfg.nonlocal_width, cfg.nonlocal_variant)
         self.lift = MLP((c1, cfg.feature_widths[0]), cfg.leaky_slope)
         widths = cfg.feature_widths
-        self.down = nn.ModuleList(
-            PointConv(widths[l - 1], widths[l], cfg.weightnet_width, cfg.leaky_slope) for l in (1, 2, 3)
-        )
+        self.down = nn.ModuleList(PointConv(widths[l - 1], widths[l], cfg.weightnet_width, cfg.leaky_slope) for l in (1, 2, 3))
 
     def forward(self, xyz: list[torch.Tensor], normals: torch.Tensor, group_idx: list[torch.Tensor], superpoint_idx: torch.Tensor) -> list[torch.Tensor]:
         features = [self.lift(self.non_local(self.input_conv(normals), superpoint_idx))]
@@ -101,9 +98,7 @@ class MPWP(nn.Module):
         pre = (dk, *cfg.prepool_widths)
         self.pre_pool = nn.Sequential(*_conv_stack(nn.Conv2d, pre, cfg.leaky_slope))
         post = (2 * pre[-1], *cfg.postpool_widths)
-        self.post_pool = nn.Sequential(
-            *_conv_stack(nn.Conv1d, post, cfg.leaky_slope), nn.Conv1d(post[-1], 1, 1), nn.Sigmoid()
-        )
+        self.post_pool = nn.Sequential(*_conv_stack(nn.Conv1d, post, cfg.leaky_slope), nn.Conv1d(post[-1], 1, 1), nn.Sigmoid())
 
     def forward(self, point_features: torch.Tensor, intensity: torch.Tensor, distance: torch.Tensor, patch_idx: torch.Tensor) -> torch.Tensor:
         f2 = gather(point_features, patch_idx)  # F_2 (B, S, M, C)

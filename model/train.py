@@ -11,26 +11,26 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import io
 import json
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from io import StringIO
 from pathlib import Path
-from typing import Callable, Sequence as Seq
 
 import numpy as np
 import torch
 from torch.utils.data import DataLoader, Dataset
 
-from ..runtime.config import ModelConfig
-from ..runtime.dataset import Sequence, open_sequence
+from ..runtime.config import ModelConfig, config_from_dict
+from ..runtime.dataset import ScanSequence, open_sequence
 from ..runtime.files import atomic_write_text
-from ..runtime.geometry import Frame, prepare_frame
+from ..runtime.geometry import Frame
 from ..runtime.ground import align_to_ground
 from ..runtime.io import read_scan
-from ..runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
+from ..runtime.metrics import evaluate_trajectory
 from ..runtime.poses import compose_steps
-from ..runtime.preprocess import PreprocessConfig, preprocess
+from ..runtime.preprocess import PreprocessConfig, frame_from_scan
 from .checkpoint import load_checkpoint, save_checkpoint
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
@@ -53,18 +53,16 @@ class TrainConfig:
     grad_clip: float = 10.0  # max gradient norm: the SVD solve can give rare gradient spikes
 
     @classmethod
-    def from_dict(cls, data: dict) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"unknown TrainConfig fields: {', '.join(unknown)}")
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    def from_dict(cls, data: dict) -> TrainConfig:
+        return config_from_dict(cls, data)
 
 
 class PairDataset(Dataset):
     """(source = newer frame t + s, target = older frame t) pairs from one or more sequences."""
 
-    def __init__(self, sequences: Seq[Sequence], model_config: ModelConfig, skips: Seq[int] = (1,), preprocess_config: PreprocessConfig | None = None):
+    def __init__(
+        self, sequences: Sequence[ScanSequence], model_config: ModelConfig, skips: Sequence[int] = (1,), preprocess_config: PreprocessConfig | None = None
+    ):
         self.sequences = list(sequences)
         self.cfg = model_config
         self.pre = preprocess_config or PreprocessConfig.for_model(model_config)
@@ -76,11 +74,7 @@ class PairDataset(Dataset):
         return len(self.pairs)
 
     def frame(self, seq: int, index: int) -> Frame:
-        scan = read_scan(self.sequences[seq].scans[index])
-        pre = preprocess(scan, self.cfg.points_per_level[0], self.pre)
-        frame = prepare_frame(pre.xyz, pre.normals, pre.intensity, self.cfg)
-        frame.ground_plane = pre.ground_plane
-        return frame
+        return frame_from_scan(read_scan(self.sequences[seq].scans[index]), self.cfg, self.pre)
 
     def __getitem__(self, i: int) -> tuple[Frame, Frame]:
         seq, src, tgt = self.pairs[i]
@@ -108,7 +102,7 @@ class EpochLog:
 
 
 def train(
-    data: Seq[str | Path],
+    data: Sequence[str | Path],
     out_dir: str | Path,
     model_config: ModelConfig | None = None,
     train_config: TrainConfig | None = None,
@@ -217,7 +211,7 @@ def train(
 
 
 @torch.no_grad()
-def validate(model: SnowLO, sequence: Sequence, max_frames: int | None = None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+def validate(model: SnowLO, sequence: ScanSequence, max_frames: int | None = None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     """(t_rel %, r_rel deg/100 m, ATE m) of the torch model over a sequence with ground truth: the
     network's poses, and the same with the runtime's ground alignment of z, roll and pitch."""
     if sequence.gt_poses is None:
@@ -230,18 +224,17 @@ def validate(model: SnowLO, sequence: Sequence, max_frames: int | None = None) -
     for older, newer in zip(frames, frames[1:]):
         steps.append(model(FrameInputs.from_frames([newer]), FrameInputs.from_frames([older])).pose[0].numpy())
     aligned = [align_to_ground(step, newer.ground_plane, older.ground_plane)[0] for step, older, newer in zip(steps, frames, frames[1:])]
-    gt = np.linalg.inv(sequence.gt_poses[0]) @ sequence.gt_poses[:n]
-    lengths = fitting_lengths(gt)
+    gt = sequence.gt_poses[:n]
 
     def errors(chosen: list[np.ndarray]) -> tuple[float, float, float]:
-        est = sequence.to_gt_frame(compose_steps(chosen))
-        return (*kitti_errors(gt, est, lengths), absolute_trajectory_error(gt, est))
+        m = evaluate_trajectory(gt, sequence.to_gt_frame(compose_steps(chosen)))
+        return m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
 
     return errors(steps), errors(aligned)
 
 
 def _write_log(path: Path, history: list[EpochLog]) -> None:
-    buf = io.StringIO()
+    buf = StringIO()
     w = csv.writer(buf)
     val = ("val_t_rel", "val_r_rel", "val_ate", "val_aligned_t_rel", "val_aligned_r_rel", "val_aligned_ate")
     units = ("_percent", "_deg_per_100m", "_m") * 2

@@ -1,6 +1,6 @@
-"""Torch-free deployment runtime: numpy + onnxruntime (+ scipy, numba, open3d for geometry and I/O).
+"""What the vehicle runs: numpy + onnxruntime (+ scipy, numba, pykdtree, open3d for geometry and I/O).
 
-Never imports torch (a test proves it). ``Odometry`` is loaded on first use, so that importing the
+Never imports torch, nor the simulator or the evaluation code (a test proves it). ``Odometry`` is loaded on first use, so that importing the
 geometry (as the torch model's data pipeline does) does not pull in onnxruntime and Open3D.
 """
 

@@ -11,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import tomllib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 NonLocalVariant = Literal["global", "superpoint", "none"]
@@ -66,13 +68,8 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ValueError(f"unknown ModelConfig fields: {', '.join(unknown)}")
-        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**values)
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        return config_from_dict(cls, data)
 
     def config_hash(self) -> str:
         """sha256 of the canonical JSON form; stamped into every exported graph."""
@@ -80,7 +77,7 @@ class ModelConfig:
         return hashlib.sha256(text.encode()).hexdigest()
 
     @classmethod
-    def small(cls, **overrides: Any) -> "ModelConfig":
+    def small(cls, **overrides: Any) -> ModelConfig:
         """A tiny configuration for fast tests (same structure, fewer points and channels)."""
         base = dict(
             points_per_level=(512, 128, 64, 16),
@@ -102,9 +99,33 @@ class ModelConfig:
         return cls(**base)
 
 
+def config_from_dict(cls: type, data: dict[str, Any]):
+    """A config dataclass from a dict (JSON / TOML: lists become tuples); unknown fields are an error."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{cls.__name__}: expected a table of fields, got {type(data).__name__}")
+    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} fields: {', '.join(unknown)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The tables of a JSON or TOML config file (``--config``); errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"{path}: no such config file")
+    try:
+        tables = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:  # tomllib.TOMLDecodeError and json's errors are ValueErrors
+        raise ValueError(f"{path}: cannot be parsed ({exc})") from None
+    if not isinstance(tables, dict):
+        raise ValueError(f"{path}: expected tables of settings, got {type(tables).__name__}")
+    return tables
+
+
 def config_field_table() -> list[tuple[str, Any]]:
     """(name, default) of every field, for ``snowlo info``."""
     return [(f.name, f.default) for f in dataclasses.fields(ModelConfig)]
 
 
-__all__ = ["ModelConfig", "NonLocalVariant", "config_field_table"]
+__all__ = ["ModelConfig", "NonLocalVariant", "config_field_table", "config_from_dict", "read_config_file"]

@@ -25,7 +25,7 @@ class DatasetError(ValueError):
 
 
 @dataclass
-class Sequence:
+class ScanSequence:
     name: str
     folder: Path  # the sequence folder (holds poses.txt / times.txt / calib.txt when present)
     scans: list[Path]
@@ -48,7 +48,7 @@ class Sequence:
         return self.times[indices] if self.times is not None else indices / 10.0
 
 
-def open_sequence(path: str | Path) -> Sequence:
+def open_sequence(path: str | Path) -> ScanSequence:
     path = Path(path)
     if not path.exists():
         raise DatasetError(f"{path}: no such folder")
@@ -58,7 +58,7 @@ def open_sequence(path: str | Path) -> Sequence:
     folder = path.parent if path.name == "velodyne" else path
     scans = list_scans(scan_dir)
     _check_bin_sizes(scans)
-    seq = Sequence(folder.name, folder, scans)
+    seq = ScanSequence(folder.name, folder, scans)
     calib = folder / "calib.txt"
     if calib.is_file():
         seq.calib_tr = read_calib_tr(calib)

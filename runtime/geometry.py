@@ -166,9 +166,7 @@ class Frame:
         return out
 
 
-def prepare_frame(
-    xyz: np.ndarray, normals: np.ndarray, intensity: np.ndarray | None, config: ModelConfig
-) -> Frame:
+def prepare_frame(xyz: np.ndarray, normals: np.ndarray, intensity: np.ndarray | None, config: ModelConfig) -> Frame:
     """Host side of one frame: pyramid indices, intensity mask and per-patch Moran's I.
 
     ``intensity=None`` (a scan without an intensity field) disables the mask: every point is kept.

@@ -73,9 +73,7 @@ def encoder_spec(cfg: ModelConfig) -> GraphSpec:
         _i("group_idx3", b, n(3), kg),
         _i("patch_idx", b, n(3), cfg.patch_size),
     )
-    outputs = tuple(_f(f"features{l}", b, n(l), cfg.feature_widths[l]) for l in range(4)) + tuple(
-        _f(f"weights{l}", b, n(l)) for l in range(4)
-    )
+    outputs = tuple(_f(f"features{l}", b, n(l), cfg.feature_widths[l]) for l in range(4)) + tuple(_f(f"weights{l}", b, n(l)) for l in range(4))
     return GraphSpec("encoder", inputs, outputs)
 
 

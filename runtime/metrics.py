@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 KITTI_LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)  # m, the devkit's segment lengths
@@ -74,6 +76,33 @@ def absolute_trajectory_error(gt_poses: np.ndarray, est_poses: np.ndarray) -> fl
     align = umeyama_se3(est[:, :3, 3], gt[:, :3, 3])
     moved = est[:, :3, 3] @ align[:3, :3].T + align[:3, 3]
     return float(np.sqrt(np.mean(np.sum((moved - gt[:, :3, 3]) ** 2, axis=1))))
+
+
+@dataclass(frozen=True)
+class TrajectoryMetrics:
+    t_rel_percent: float
+    r_rel_deg_per_100m: float
+    ate_m: float
+    segment_lengths: tuple[float, ...]  # the KITTI lengths, or fitting_lengths' shorter ones
+
+    @property
+    def segments(self) -> str:
+        first, last = self.segment_lengths[0], self.segment_lengths[-1]
+        return "KITTI 100..800 m" if tuple(self.segment_lengths) == KITTI_LENGTHS else f"{first:.0f}..{last:.0f} m (path under 100 m)"
+
+    def to_dict(self) -> dict:
+        return {"t_rel_percent": self.t_rel_percent, "r_rel_deg_per_100m": self.r_rel_deg_per_100m, "ate_m": self.ate_m, "segments": self.segments}
+
+
+def evaluate_trajectory(gt_poses: np.ndarray, est_poses: np.ndarray) -> TrajectoryMetrics:
+    """The one trajectory evaluation of every command: both trajectories start at the identity; KITTI
+    t_rel / r_rel over ``fitting_lengths`` (the devkit's segments, or shorter ones on paths under
+    100 m, so that the same poses give the same numbers everywhere); ATE after SE(3) alignment."""
+    gt, est = _check(gt_poses, est_poses)
+    gt, est = np.linalg.inv(gt[0]) @ gt, np.linalg.inv(est[0]) @ est
+    lengths = fitting_lengths(gt)
+    t_rel, r_rel = kitti_errors(gt, est, lengths)
+    return TrajectoryMetrics(t_rel, r_rel, absolute_trajectory_error(gt, est), tuple(float(x) for x in lengths))
 
 
 def _check(gt: np.ndarray, est: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

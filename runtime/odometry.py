@@ -13,19 +13,20 @@ from __future__ import annotations
 import dataclasses
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 
-from .geometry import Frame, KnnIndex, prepare_frame
+from .geometry import Frame, KnnIndex
 from .graphs import GraphSpec
 from .ground import GroundAlignment, align_to_ground
 from .io import Scan
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
-from .preprocess import PreprocessConfig, preprocess
+from .preprocess import PreprocessConfig, frame_from_scan, preprocess
 from .solver import solve_point_to_plane, transform_points
 
 _NP_DTYPES = {"float32": np.float32, "int64": np.int64}
@@ -41,6 +42,7 @@ class GraphSession:
     def __init__(self, path: Path, spec: GraphSpec, options: ort.SessionOptions):
         self.spec = spec
         self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        self.on_run: Callable[[dict[str, np.ndarray]], object] | None = None  # sees each run's feeds (bench replays them)
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         symbols: dict[str, int] = {}
@@ -57,9 +59,9 @@ class GraphSession:
                 if isinstance(dim, int) and size != dim:
                     raise InputError(f"{self.spec.name}: input {t.name!r} axis {axis} must be {dim}, got shape {a.shape}")
                 if isinstance(dim, str) and symbols.setdefault(dim, size) != size:
-                    raise InputError(
-                        f"{self.spec.name}: input {t.name!r} axis {axis} ({dim}) is {size} but another input has {dim}={symbols[dim]}"
-                    )
+                    raise InputError(f"{self.spec.name}: input {t.name!r} axis {axis} ({dim}) is {size} but another input has {dim}={symbols[dim]}")
+        if self.on_run is not None:
+            self.on_run(feeds)
         out = self.session.run(self.spec.output_names, {t.name: feeds[t.name] for t in self.spec.inputs})
         return dict(zip(self.spec.output_names, out))
 
@@ -199,8 +201,7 @@ class Odometry:
         t0 = time.perf_counter()
         pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
         t1 = time.perf_counter()
-        frame = prepare_frame(pre.xyz, pre.normals, pre.intensity, self.config)
-        frame.ground_plane = pre.ground_plane
+        frame = frame_from_scan(scan, self.config, preprocessed=pre)
         self.timings_ms.update(preprocess=(t1 - t0) * 1e3, pyramid=(time.perf_counter() - t1) * 1e3)
         return frame
 
@@ -257,4 +258,16 @@ class Odometry:
         return PairResult(pose, level_poses, outputs, neighbours)
 
 
-__all__ = ["EncodedFrame", "GraphSession", "GroundAlignment", "InputError", "ModelDirError", "MotionLimits", "Odometry", "PairResult", "StepPostprocess", "StepRecord", "session_options"]
+__all__ = [
+    "EncodedFrame",
+    "GraphSession",
+    "GroundAlignment",
+    "InputError",
+    "ModelDirError",
+    "MotionLimits",
+    "Odometry",
+    "PairResult",
+    "StepPostprocess",
+    "StepRecord",
+    "session_options",
+]

@@ -9,21 +9,22 @@ from __future__ import annotations
 import csv
 import dataclasses
 import datetime
-import io
 import json
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from io import StringIO
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 import snowlo
 
-from .dataset import Sequence, open_sequence
+from .dataset import ScanSequence, open_sequence
+from .files import atomic_directory
 from .io import read_scan
-from .metrics import absolute_trajectory_error, kitti_errors
+from .metrics import evaluate_trajectory
 from .odometry import GroundAlignment, MotionLimits, Odometry
 from .poses import format_kitti, format_tum
 
@@ -33,13 +34,13 @@ TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose")
 @dataclass
 class RunResult:
     run_dir: Path
-    sequence: Sequence
+    sequence: ScanSequence
     frames: np.ndarray  # indices of the scans used
     poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
     timings_ms: list[dict[str, float]] = field(default_factory=list)
     replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
-    metrics: dict[str, float] | None = None
+    metrics: dict | None = None  # TrajectoryMetrics.to_dict()
     wall_s: float = 0.0
 
     @property
@@ -98,31 +99,38 @@ def run_sequence(
     poses = sequence.to_gt_frame(np.stack(lidar_poses))
     result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall)
     if sequence.gt_poses is not None:
-        gt = sequence.gt_poses[frames]
-        gt = np.linalg.inv(gt[0]) @ gt  # both trajectories start at the identity
-        t_rel, r_rel = kitti_errors(gt, poses)
-        result.metrics = {"t_rel_percent": t_rel, "r_rel_deg_per_100m": r_rel, "ate_m": absolute_trajectory_error(gt, poses)}
+        result.metrics = evaluate_trajectory(sequence.gt_poses[frames], poses).to_dict()
     result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry.postprocess)
     return result
 
 
 def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
-    out_root.mkdir(parents=True, exist_ok=True)
     final = new_run_dir(out_root, r.sequence.name)
-    staging = out_root / f".{final.name}.partial"
-    staging.mkdir()
-    stamps = r.sequence.stamps(r.frames)
-    (staging / "poses_kitti.txt").write_text(format_kitti(r.poses))
-    (staging / "poses_tum.txt").write_text(format_tum(r.poses, stamps))
-    buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=["frame", *(f"{c}_ms" for c in TIMING_COLUMNS), "total_ms"])
-    writer.writeheader()
-    for row in r.timings_ms:
-        writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}})
-    (staging / "timings.csv").write_text(buf.getvalue())
-    meta = {
+    with atomic_directory(final) as staging:  # a run folder is complete, or it does not exist
+        stamps = r.sequence.stamps(r.frames)
+        (staging / "poses_kitti.txt").write_text(format_kitti(r.poses))
+        (staging / "poses_tum.txt").write_text(format_tum(r.poses, stamps))
+        buf = StringIO()
+        writer = csv.DictWriter(buf, fieldnames=["frame", *(f"{c}_ms" for c in TIMING_COLUMNS), "total_ms"])
+        writer.writeheader()
+        for row in r.timings_ms:
+            writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}})
+        (staging / "timings.csv").write_text(buf.getvalue())
+        (staging / "metadata.json").write_text(json.dumps(_metadata(r, model_dir, threads, post), indent=2) + "\n")
+    latest = out_root / "latest"
+    if latest.is_symlink() or not latest.exists():  # a real folder named latest is the user's: left alone
+        tmp = out_root / f".latest.{os.getpid()}"
+        if tmp.is_symlink():
+            tmp.unlink()
+        tmp.symlink_to(final.name)
+        os.replace(tmp, latest)
+    return final
+
+
+def _metadata(r: RunResult, model_dir, threads, post) -> dict:
+    return {
         "snowlo_version": snowlo.__version__,
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "model_dir": str(Path(model_dir).resolve()),
         "data": str(r.sequence.folder.resolve()),
         "frames": [int(r.frames[0]), int(r.frames[-1])],
@@ -137,13 +145,3 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
         "replaced_steps": {str(k): v for k, v in r.replaced_steps.items()},
         "metrics": r.metrics,
     }
-    (staging / "metadata.json").write_text(json.dumps(meta, indent=2) + "\n")
-    os.replace(staging, final)
-    latest = out_root / "latest"
-    if latest.is_symlink() or not latest.exists():
-        tmp = out_root / f".latest.{os.getpid()}"
-        if tmp.is_symlink():
-            tmp.unlink()
-        tmp.symlink_to(final.name)
-        os.replace(tmp, latest)
-    return final

@@ -20,6 +20,7 @@ from pykdtree.kdtree import KDTree
 
 from ._kernels import pca_normals
 from .config import ModelConfig
+from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
 
@@ -43,7 +44,7 @@ class PreprocessConfig:
     min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
 
     @classmethod
-    def for_model(cls, config: ModelConfig, **overrides) -> "PreprocessConfig":
+    def for_model(cls, config: ModelConfig, **overrides) -> PreprocessConfig:
         """What training, export parity and the runtime use for a model: its crop radius, and with the
         mask on, the masked points dropped before voxelisation (docs/paper-silent.md)."""
         drop = config.mask_ratio if config.use_mask else None
@@ -142,3 +143,13 @@ def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max
     flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
     normals[flip] *= -1
     return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def frame_from_scan(scan: Scan, config: ModelConfig, cfg: PreprocessConfig | None = None, preprocessed: Preprocessed | None = None) -> Frame:
+    """Scan -> the encoder's frame, as training, parity, bench and the vehicle all make it: preprocess
+    (``cfg``, default ``PreprocessConfig.for_model(config)``), then the pyramid, mask and Moran's I,
+    with the scan's ground plane attached for the runtime's ground alignment."""
+    pre = preprocessed or preprocess(scan, config.points_per_level[0], cfg or PreprocessConfig.for_model(config))
+    frame = prepare_frame(pre.xyz, pre.normals, pre.intensity, config)
+    frame.ground_plane = pre.ground_plane
+    return frame

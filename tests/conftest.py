@@ -7,7 +7,7 @@ import pytest
 
 from snowlo.runtime.config import ModelConfig
 from snowlo.runtime.geometry import prepare_frame
-from snowlo.runtime.synthetic import scene_points, se3  # noqa: F401  (re-exported to the tests)
+from snowlo.sim.synthetic import scene_points, se3  # noqa: F401  (re-exported to the tests)
 
 
 def pair_frames(cfg: ModelConfig, motion: np.ndarray, seed: int = 0):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from snowlo.cli.compare import bundled_checkpoint
+from snowlo.evaluation.compare import bundled_checkpoint
 from snowlo.model import ModelConfig, read_checkpoint
 
 from .test_cli import run

@@ -20,7 +20,7 @@ from snowlo.model import FrameInputs, ModelConfig, SnowLO, load_checkpoint, save
 from snowlo.runtime.geometry import prepare_frame
 from snowlo.runtime.manifest import MANIFEST_FORMAT, ModelDirError, open_model_dir, sha256_file
 from snowlo.runtime.odometry import InputError, Odometry
-from snowlo.runtime.synthetic import scene_points, se3, synthetic_frames
+from snowlo.sim.synthetic import scene_points, se3, synthetic_frames
 
 
 @pytest.fixture
@@ -205,7 +205,7 @@ def test_runtime_runs_where_torch_cannot_be_imported(small, tmp_path):
             raise SystemExit("torch import was not blocked")
         import numpy as np
         from snowlo.runtime import Odometry, Scan
-        from snowlo.runtime.synthetic import scene_points, se3
+        from snowlo.sim.synthetic import scene_points, se3
         rng = np.random.default_rng(0)
         scans = []
         for i in range(3):

@@ -114,7 +114,7 @@ def test_simulated_scans_ground_planes_agree_with_ground_truth():
     and a step wrong in z, roll and pitch is brought back to it."""
     from snowlo.runtime.io import Scan
     from snowlo.runtime.preprocess import preprocess
-    from snowlo.runtime.simulator import SimConfig, Simulator
+    from snowlo.sim.simulator import SimConfig, Simulator
 
     sim = Simulator(SimConfig(frames=2, snow="heavy", seed=3))
     planes = [preprocess(Scan(p[:, :3], p[:, 3]), 4096).ground_plane for p, _ in map(sim.scan, range(2))]

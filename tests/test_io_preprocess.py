@@ -10,7 +10,7 @@ from snowlo.runtime.dataset import DatasetError, open_sequence
 from snowlo.runtime.io import Scan, ScanError, list_scans, read_scan
 from snowlo.runtime.poses import PoseFileError, format_kitti, format_tum, read_poses
 from snowlo.runtime.preprocess import PreprocessConfig, PreprocessError, preprocess
-from snowlo.runtime.synthetic import scene_points, se3
+from snowlo.sim.synthetic import scene_points, se3
 
 
 def _cloud(rng, n=60000):

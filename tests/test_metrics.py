@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from snowlo.runtime.metrics import absolute_trajectory_error, kitti_errors, umeyama_se3
-from snowlo.runtime.synthetic import se3
+from snowlo.sim.synthetic import se3
 
 
 def devkit_literal(gt, est):
@@ -40,7 +40,9 @@ def devkit_literal(gt, est):
 def wiggly(n, rng):
     poses = [np.eye(4)]
     for _ in range(n - 1):
-        poses.append(poses[-1] @ se3(rx=rng.normal(0, 0.002), ry=rng.normal(0, 0.002), rz=rng.normal(0, 0.02), t=(rng.uniform(0.8, 1.4), rng.normal(0, 0.05), 0)))
+        poses.append(
+            poses[-1] @ se3(rx=rng.normal(0, 0.002), ry=rng.normal(0, 0.002), rz=rng.normal(0, 0.02), t=(rng.uniform(0.8, 1.4), rng.normal(0, 0.05), 0))
+        )
     return np.stack(poses)
 
 

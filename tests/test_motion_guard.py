@@ -59,7 +59,7 @@ def test_guard_does_not_lock_onto_an_old_motion():
 def test_odometry_applies_the_guard_and_says_why(exported_small, tmp_path):
     from snowlo.runtime.io import Scan
     from snowlo.runtime.odometry import Odometry
-    from snowlo.runtime.simulator import SimConfig, Simulator
+    from snowlo.sim.simulator import SimConfig, Simulator
 
     _, model_dir = exported_small
     sim = Simulator(SimConfig(frames=3, seed=4))
@@ -80,7 +80,7 @@ def test_replaying_the_network_steps_gives_the_streamed_poses(exported_small):
     must be what streaming with those settings gives."""
     from snowlo.runtime.io import Scan
     from snowlo.runtime.odometry import Odometry, StepPostprocess
-    from snowlo.runtime.simulator import SimConfig, Simulator
+    from snowlo.sim.simulator import SimConfig, Simulator
 
     _, model_dir = exported_small
     sim = Simulator(SimConfig(frames=4, seed=8))

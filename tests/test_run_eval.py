@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from snowlo.runtime.poses import format_kitti, read_poses
-from snowlo.runtime.simulator import SimConfig, write_sequence
+from snowlo.sim.simulator import SimConfig, write_sequence
 
 from .test_cli import run
 
@@ -26,7 +26,14 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     assert first.returncode == 0, first.stderr
     summary = json.loads(first.stdout)
     run_dir = out / summary["run_dir"].split("/")[-1]
-    assert summary["frames"] == 6 and set(summary["metrics"]) == {"t_rel_percent", "r_rel_deg_per_100m", "ate_m"}
+    assert summary["frames"] == 6 and set(summary["metrics"]) == {"t_rel_percent", "r_rel_deg_per_100m", "ate_m", "segments"}
+    # a 6-frame path is far under 100 m: run and eval use the same short segments, and give the same numbers
+    assert "under 100 m" in summary["metrics"]["segments"] and np.isfinite(summary["metrics"]["t_rel_percent"])
+    evaluated = run("eval", str(sequence / "poses.txt"), str(run_dir / "poses_kitti.txt"), "--json")
+    assert evaluated.returncode == 0, evaluated.stderr
+    evaluated = json.loads(evaluated.stdout)  # from the poses as written (9 significant digits)
+    assert evaluated.pop("frames") == 6 and evaluated.pop("segments") == summary["metrics"].pop("segments")
+    assert evaluated == pytest.approx(summary["metrics"], rel=1e-5)
     kitti = (run_dir / "poses_kitti.txt").read_text().splitlines()
     assert len(kitti) == 6 and all(len(line.split()) == 12 for line in kitti)
     np.testing.assert_allclose(read_poses(run_dir / "poses_kitti.txt")[0], np.eye(4), atol=1e-9)

@@ -10,8 +10,8 @@ import pytest
 
 from snowlo.runtime.dataset import open_sequence
 from snowlo.runtime.io import read_scan
-from snowlo.runtime.simulator import ACCUMULATED_SNOW, FALLING_SNOW, SimConfig, Simulator, write_sequence
 from snowlo.runtime.solver import rotation_angle
+from snowlo.sim.simulator import ACCUMULATED_SNOW, FALLING_SNOW, SimConfig, Simulator, write_sequence
 
 
 @pytest.fixture(scope="module")

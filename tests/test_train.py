@@ -9,7 +9,7 @@ import torch
 
 from snowlo.model import ModelConfig, load_checkpoint
 from snowlo.model.train import TrainConfig, train
-from snowlo.runtime.simulator import SimConfig, write_sequence
+from snowlo.sim.simulator import SimConfig, write_sequence
 
 TINY = ModelConfig.small()
 FAST = TrainConfig(epochs=2, batch_size=2, pairs_per_epoch=4, frame_skips=(1, 2), workers=0, seed=3)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
-from .io import Scan
-from .poses import compose_steps
+from ..runtime.io import Scan
+from ..runtime.poses import compose_steps
 
 
 class IcpPointToPlane:

@@ -60,12 +60,12 @@ def checkpoint_or_untrained(out: Path, console: Console) -> Path:
 
 
 def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, methods=METHODS) -> tuple[np.ndarray, dict[str, MethodResult], tuple]:
-    """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, lengths)."""
-    from snowlo.runtime.baselines import IcpPointToPlane, constant_velocity
+    """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, the segments used)."""
+    from snowlo.evaluation.baselines import IcpPointToPlane, constant_velocity
     from snowlo.runtime.dataset import open_sequence
     from snowlo.runtime.ground import GroundAlignment
     from snowlo.runtime.io import read_scan
-    from snowlo.runtime.metrics import absolute_trajectory_error, fitting_lengths, kitti_errors
+    from snowlo.runtime.metrics import evaluate_trajectory
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry, StepPostprocess
     from snowlo.runtime.poses import compose_steps
@@ -101,15 +101,10 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
                 replaced=sum(s.replaced is not None for s in steps) if guard else None,
                 aligned=sum(s.ground_aligned for s in steps) if ground else None,
             )  # fmt: skip
-    lengths = fitting_lengths(gt)
     for r in results.values():
-        r.t_rel, r.r_rel = kitti_errors(gt, r.poses, lengths)
-        r.ate = absolute_trajectory_error(gt, r.poses)
-    return gt, results, lengths
-
-
-def lengths_label(lengths) -> str:
-    return "KITTI 100..800 m" if lengths[0] == 100 else f"{lengths[0]:.0f}..{lengths[-1]:.0f} m (short sequence)"
+        m = evaluate_trajectory(gt, r.poses)
+        r.t_rel, r.r_rel, r.ate = m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
+    return gt, results, m.segments
 
 
 def results_table(title: str, results: dict[str, MethodResult]) -> Table:
@@ -135,9 +130,9 @@ def result_cells(name: str, r: MethodResult) -> tuple[str, ...]:
 
 
 def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, threads: int | None = None) -> dict[str, MethodResult]:
+    from snowlo.evaluation.plot import plot_trajectories
     from snowlo.export import export_model
-    from snowlo.runtime.plot import plot_trajectories
-    from snowlo.runtime.simulator import SimConfig, write_sequence
+    from snowlo.sim.simulator import SimConfig, write_sequence
 
     t_demo = time.perf_counter()
     if out.exists() and any(out.iterdir()):
@@ -150,14 +145,14 @@ def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, thr
     t0 = time.perf_counter()
     model_dir = export_model(ckpt, out / "model")
     console.print(f"[bold]2/4[/bold] exported {ckpt.name} -> {model_dir} ({time.perf_counter() - t0:.1f} s)")
-    gt, results, lengths = compare_methods(model_dir, seq_dir, threads)
+    gt, results, segments = compare_methods(model_dir, seq_dir, threads)
     console.print(f"[bold]3/4[/bold] ran the runtime (with and without the intensity mask, and the network alone) and ICP on {frames} scans")
     plot = plot_trajectories(
         out / "trajectory.png", gt, plotted(results),
         title=f"snowlo demo: {frames} scans, '{snow}' snow (top view)",
     )  # fmt: skip
     console.print("[bold]4/4[/bold] evaluated against the simulator's ground truth")
-    console.print(results_table(f"{frames} simulated scans in '{snow}' snow, segments {lengths_label(lengths)}", results))
+    console.print(results_table(f"{frames} simulated scans in '{snow}' snow, segments {segments}", results))
     console.print(f"plot: {plot}    demo wall time {time.perf_counter() - t_demo:.0f} s")
     return results
 
@@ -173,9 +168,9 @@ def run_accuracy_report(
     import datetime
     import tempfile
 
+    from snowlo.evaluation.plot import plot_trajectories
     from snowlo.export import export_model
-    from snowlo.runtime.plot import plot_trajectories
-    from snowlo.runtime.simulator import SimConfig, write_sequence
+    from snowlo.sim.simulator import SimConfig, write_sequence
 
     t_start = time.perf_counter()
     conditions = {}
@@ -189,19 +184,22 @@ def run_accuracy_report(
         all_results = {}
         lines = []
         for snow, seq_dir in conditions.items():
-            gt, results, lengths = compare_methods(model_dir, seq_dir, threads, REPORT_METHODS)
+            gt, results, segments = compare_methods(model_dir, seq_dir, threads, REPORT_METHODS)
             all_results[snow] = results
             label = "clear" if snow == "none" else f"{snow} snow"
-            console.print(results_table(f"{label}: {frames} scans, seed {seed}, segments {lengths_label(lengths)}", results))
+            console.print(results_table(f"{label}: {frames} scans, seed {seed}, segments {segments}", results))
             plot = plot_trajectories(
                 report.parent / f"accuracy-{snow}.png", gt, plotted(results),
                 title=f"{label}, {frames} simulated scans, seed {seed} (top view)",
             )  # fmt: skip
-            lines += [f"### {label} ({frames} scans, seed {seed}, segments {lengths_label(lengths)})", ""]
-            lines += ["| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | ground-aligned steps | guard-replaced steps |", "|---|---:|---:|---:|---:|---:|---:|"]
+            lines += [f"### {label} ({frames} scans, seed {seed}, segments {segments})", ""]
+            lines += [
+                "| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | ground-aligned steps | guard-replaced steps |",
+                "|---|---:|---:|---:|---:|---:|---:|",
+            ]
             lines += ["| " + " | ".join(result_cells(name, r)) + " |" for name, r in results.items()]
             lines += ["", f"![{label}]({plot.name})", ""]
-    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines.append(f"_Generated {stamp} by `snowlo accuracy {checkpoint.name}` in {time.perf_counter() - t_start:.0f} s._")
     block = "\n".join([REPORT_START, *lines, REPORT_END])
     text = report.read_text() if report.is_file() else f"# Accuracy\n\n{REPORT_START}\n{REPORT_END}\n"

@@ -6,10 +6,15 @@ from pathlib import Path
 
 import numpy as np
 
+from ..runtime.files import atomic_output
+
 
 def plot_trajectories(path: str | Path, gt: np.ndarray | None, estimates: dict[str, np.ndarray], title: str = "", axes: tuple[int, int] = (0, 1)) -> Path:
     """Ground truth and any number of estimates from above, equal axis scale, start and end marked."""
-    import matplotlib
+    try:
+        import matplotlib
+    except ImportError:
+        raise ValueError(f"{path}: plotting needs matplotlib, which the vehicle install leaves out: pip install 'snowlo[plot]'") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -30,10 +35,16 @@ def plot_trajectories(path: str | Path, gt: np.ndarray | None, estimates: dict[s
     ax.legend(loc="best")
     ax.set_title(title or "trajectory (top view); o start, x end")
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp)
+    with atomic_output(path, overwrite=True) as tmp:
+        fig.savefig(tmp, format="png")
     plt.close(fig)
-    tmp.replace(path)
-    return path
+    return Path(path)
+
+
+def plot_top_view(path: str | Path, gt: np.ndarray, estimates: dict[str, np.ndarray], title: str = "") -> Path:
+    """Trajectories rebased to start at the identity, seen along the axis the ground truth moves least
+    in (LiDAR frames: from above on x-y; KITTI camera-0 frames: on x-z)."""
+    rebase = lambda poses: np.linalg.inv(poses[0]) @ poses  # noqa: E731
+    gt = rebase(gt)
+    a, b = sorted(int(i) for i in np.argsort(np.ptp(gt[:, :3, 3], axis=0))[-2:])
+    return plot_trajectories(path, gt, {k: rebase(v) for k, v in estimates.items()}, title=title, axes=(a, b))

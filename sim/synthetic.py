@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import ModelConfig
-from .geometry import Frame, prepare_frame
-from .solver import euler_zyx_to_matrix
+from ..runtime.config import ModelConfig
+from ..runtime.geometry import Frame, prepare_frame
+from ..runtime.solver import euler_zyx_to_matrix
 
 
 def scene_points(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:

@@ -16,8 +16,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -25,7 +23,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from .poses import format_kitti
+from ..runtime.files import atomic_directory
+from ..runtime.poses import format_kitti
 
 # SemanticKITTI label ids (lower 16 bits of a .label entry)
 LABELS = {"car": 10, "road": 40, "sidewalk": 48, "building": 50, "vegetation": 70, "trunk": 71, "pole": 80, "traffic-sign": 81, "moving-car": 252}
@@ -425,14 +424,10 @@ def _write_frame(folder: Path, index: int, points: np.ndarray, labels: np.ndarra
 def write_sequence(out: str | Path, cfg: SimConfig, overwrite: bool = False, on_frame=None) -> Path:
     """Simulate and write a KITTI-layout sequence atomically (temporary folder, then rename)."""
     out = Path(out)
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out}: already exists and is not empty; choose a new folder or pass --force")
-    sim = Simulator(cfg)
-    staging = out.with_name(f".{out.name}.partial")
-    shutil.rmtree(staging, ignore_errors=True)
-    (staging / "velodyne").mkdir(parents=True)
-    (staging / "labels").mkdir()
-    try:
+    with atomic_directory(out, overwrite) as staging:
+        sim = Simulator(cfg)
+        (staging / "velodyne").mkdir()
+        (staging / "labels").mkdir()
         # two frames in flight: numpy and Open3D release the GIL for most of a scan's work, and
         # every frame draws from its own generator seeded by (seed, frame), so the bytes do not change
         with ThreadPoolExecutor(max_workers=2) as pool:
@@ -446,10 +441,4 @@ def write_sequence(out: str | Path, cfg: SimConfig, overwrite: bool = False, on_
         (staging / "times.txt").write_text("".join(f"{0.1 * i:.6e}\n" for i in range(cfg.frames)))
         (staging / "calib.txt").write_text("Tr: 1 0 0 0 0 1 0 0 0 0 1 0\n")  # poses are in the LiDAR frame
         (staging / "simulation.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
-        if out.exists():
-            shutil.rmtree(out)
-        os.replace(staging, out)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
     return out

@@ -1,0 +1,161 @@
+"""``snowlo bench``: medians of every stage of a deployed frame, beside Open3D ICP-po2pl and the torch
+model on the same scans, in one process; ratios are of figures measured in that same run."""
+
+from __future__ import annotations
+
+import resource
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.config import ModelConfig
+from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
+from ..runtime.io import Scan, read_scan
+from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
+from .baselines import IcpPointToPlane
+
+
+def median_ms(fn: Callable[[], object], repeat: int, warmup: int = 1) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
+
+
+@dataclass
+class BenchReport:
+    scans: str  # where the scans came from
+    points: int  # median raw points per scan
+    rows: list[tuple[str, float]] = field(default_factory=list)  # (stage, median ms)
+    ratios: list[tuple[str, float]] = field(default_factory=list)
+    peak_rss_mb: float = 0.0
+
+    def to_dict(self) -> dict:
+        return {
+            "scans": self.scans,
+            "points": self.points,
+            "median_ms": dict(self.rows),
+            "ratios": dict(self.ratios),
+            "peak_rss_mb": self.peak_rss_mb,
+        }
+
+
+def simulated_scans(count: int) -> list[Scan]:
+    """Consecutive clear hdl64 scans of the simulator (~112k points each)."""
+    from ..sim.simulator import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(frames=count, snow="none", seed=42))
+    return [Scan(p[:, :3], p[:, 3], name=f"sim{i}") for i, (p, _) in enumerate(sim.scan(i) for i in range(count))]
+
+
+def folder_scans(data: Path, count: int) -> list[Scan]:
+    from ..runtime.dataset import open_sequence
+
+    paths = open_sequence(data).scans[:count]
+    if len(paths) < 2:
+        raise ValueError(f"{data}: bench needs at least 2 scans, found {len(paths)}")
+    return [read_scan(p) for p in paths]
+
+
+def host_rows(scans: list[Scan], cfg: ModelConfig, repeat: int) -> list[tuple[str, float]]:
+    """What the vehicle runs per frame before the graphs, with the deployment's preprocessing config."""
+    from scipy.spatial import cKDTree
+
+    pre_cfg = PreprocessConfig.for_model(cfg)
+    n0, n1 = cfg.points_per_level[:2]
+    pre = preprocess(scans[0], n0, pre_cfg)
+    xyz, k = pre.xyz, cfg.cost_volume_k
+    pyramid = build_pyramid(xyz, cfg)
+    index = KnnIndex(xyz)
+    return [
+        (f"preprocess (crop, ground, voxels, normals; {len(scans[0].xyz) // 1000}k points)", median_ms(lambda: preprocess(scans[0], n0, pre_cfg), repeat)),
+        (f"exact FPS {n0} -> {n1}", median_ms(lambda: farthest_point_sample(xyz, n1), repeat)),
+        (f"kNN k={k}, {n0} in {n0}: pykdtree, tree reused (deployed)", median_ms(lambda: index.query(xyz, k), repeat)),
+        (f"kNN k={k}, {n0} in {n0}: scipy cKDTree build + query", median_ms(lambda: cKDTree(xyz).query(xyz, k), repeat)),
+        (f"Moran's I, {cfg.points_per_level[3]} patches x {cfg.patch_size}", median_ms(lambda: spherical_morans_i(xyz, pyramid.patch_idx), repeat)),
+        ("pyramid + mask + Moran's I (frame_from_scan after preprocess)", median_ms(lambda: frame_from_scan(scans[0], cfg, pre_cfg, preprocessed=pre), repeat)),
+    ]
+
+
+def runtime_rows(model_dir: str | Path, scans: list[Scan], repeat: int, threads: int | None) -> tuple[list[tuple[str, float]], dict[str, float]]:
+    """Each onnxruntime graph, the pose estimator, and register() streaming over the scans."""
+    from ..runtime.odometry import Odometry
+
+    odo = Odometry(model_dir, threads=threads)
+    frames = [odo.prepare(s) for s in scans[:2]]
+    encoded = [odo.encode(f) for f in frames]
+    rows = [("graph encoder", median_ms(lambda: odo.encode(frames[0]), repeat))]
+    captured = {}  # replay each flow head on the inputs it saw in that pair
+    heads = {name: s for name, s in odo.sessions.items() if name.startswith("flow_head")}
+    for name, session in heads.items():
+        session.on_run = lambda feeds, name=name: captured.setdefault(name, feeds)
+    odo.estimate_encoded(encoded[1], encoded[0])
+    for session in heads.values():
+        session.on_run = None
+    for l in (3, 2, 1, 0):
+        rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
+    rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
+    pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
+    rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
+    register = streaming_ms(odo.register, odo.reset, scans, repeat)
+    rows.append((f"register(): streaming over {len(scans)} scans, per frame", register))
+    return rows, {"pair": pair, "register": register}
+
+
+def streaming_ms(register: Callable[[Scan], object], reset: Callable[[], None], scans: list[Scan], repeat: int) -> float:
+    """Median time of ``register`` per frame, streaming over the scans (the first of each pass has no pair)."""
+    times = []
+    while len(times) < max(repeat, len(scans) - 1):
+        reset()
+        register(scans[0])
+        for scan in scans[1:]:
+            t0 = time.perf_counter()
+            register(scan)
+            times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def torch_pair_ms(checkpoint: Path, scans: list[Scan], repeat: int) -> tuple[str, float]:
+    """The torch eager forward of one pair (the checkpoint's config), on the frames the runtime sees."""
+    import torch
+
+    from ..model import FrameInputs, load_checkpoint
+
+    net = load_checkpoint(checkpoint).eval()
+    cfg = net.config
+    pre_cfg = PreprocessConfig.for_model(cfg)
+    src, tgt = (FrameInputs.from_frames([frame_from_scan(s, cfg, pre_cfg)]) for s in (scans[1], scans[0]))
+    with torch.inference_mode():
+        ms = median_ms(lambda: net(src, tgt), max(3, repeat // 3))
+    return f"torch eager forward, one pair ({torch.get_num_threads()} threads)", ms
+
+
+def run_bench(model_dir: Path | None, scans: list[Scan], source: str, repeat: int, threads: int | None, checkpoint: Path | None) -> BenchReport:
+    cfg = ModelConfig()
+    report = BenchReport(source, int(np.median([len(s.xyz) for s in scans])))
+    report.rows += host_rows(scans, cfg, repeat)
+    icp = IcpPointToPlane(max_range=30.0)
+    icp_ms = streaming_ms(icp.register, icp.reset, scans, repeat)
+    report.rows.append(("ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame", icp_ms))
+    if model_dir is not None:
+        rows, figures = runtime_rows(model_dir, scans, repeat, threads)
+        report.rows += rows
+        report.ratios.append(("register() / ICP-po2pl", figures["register"] / icp_ms))
+        if checkpoint is not None:
+            name, torch_ms = torch_pair_ms(checkpoint, scans, repeat)
+            report.rows.append((name, torch_ms))
+            report.ratios.append(("torch eager pair / runtime pair", torch_ms / figures["pair"]))
+    report.peak_rss_mb = peak_rss_mb()
+    return report

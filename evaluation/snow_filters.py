@@ -1,0 +1,90 @@
+"""Snow filters to compare with the intensity mask (paper Table snow-removal runtime): DROR and DSOR.
+
+Both with their published default parameters:
+- DROR (Charron et al. 2018): a point is kept iff it has >= ``min_neighbours`` (3) neighbours within
+  SR = max(beta * r * alpha, SR_min), beta = 3, SR_min = 0.04 m, alpha = the sensor's horizontal
+  angular resolution (rad).
+- DSOR (Kurup & Bos 2021): mean distance d_p to the k = 4 nearest neighbours; global threshold
+  T_g = mean(d) + s * std(d) with s = 0.01; a point is kept iff d_p <= T_g * rm * r_p, rm = 0.05.
+Each returns a boolean keep-mask (True = scene) over the points of a whole scan.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..runtime.geometry import intensity_mask
+
+
+def dror(xyz: np.ndarray, alpha_rad: float, beta: float = 3.0, min_neighbours: int = 3, min_radius: float = 0.04) -> np.ndarray:
+    r = np.linalg.norm(xyz[:, :2], axis=1)  # DROR uses the horizontal range
+    radius = np.maximum(beta * r * alpha_rad, min_radius)
+    counts = cKDTree(xyz).query_ball_point(xyz, radius, return_length=True, workers=-1)
+    return counts - 1 >= min_neighbours  # the point itself is in its ball
+
+
+def dsor(xyz: np.ndarray, k: int = 4, std_multiplier: float = 0.01, range_multiplier: float = 0.05) -> np.ndarray:
+    dist, _ = cKDTree(xyz).query(xyz, k=k + 1, workers=-1)
+    mean = dist[:, 1:].mean(axis=1)
+    global_threshold = mean.mean() + std_multiplier * mean.std()
+    r = np.linalg.norm(xyz, axis=1)
+    return mean <= global_threshold * range_multiplier * r
+
+
+def mask_filter(intensity: np.ndarray, ratio: float = 0.01) -> np.ndarray:
+    return intensity_mask(intensity, ratio)
+
+
+@dataclass
+class FilterScore:
+    ms_per_frame: float
+    precision: float  # of the removed points, the share that is falling snow
+    recall: float  # of the falling snow, the share removed
+
+
+def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[str, FilterScore]]:
+    """Each filter against the labels of a labelled sequence (SemanticKITTI ``labels/``, as ``snowlo
+    simulate`` writes): (sequence name, scans used, name -> score)."""
+    from ..runtime.dataset import open_sequence
+    from ..runtime.io import read_scan
+    from ..sim.simulator import FALLING_SNOW, SENSORS
+    from .bench import median_ms
+
+    seq = open_sequence(data)
+    label_dir = seq.folder / "labels"
+    if not label_dir.is_dir():
+        raise ValueError(f"{label_dir}: no labels folder (SemanticKITTI .label files, as 'snowlo simulate' writes)")
+    sim_meta = seq.folder / "simulation.json"
+    sensor = SENSORS[json.loads(sim_meta.read_text())["sensor"]] if sim_meta.is_file() else SENSORS["hdl64"]
+    alpha = 2 * np.pi / sensor.azimuth_steps
+    methods: dict[str, Callable] = {
+        "mask 0.005": lambda s: mask_filter(s.intensity, 0.005),
+        "mask 0.01 (paper)": lambda s: mask_filter(s.intensity, 0.01),
+        "mask 0.02": lambda s: mask_filter(s.intensity, 0.02),
+        "DROR": lambda s: dror(s.xyz, alpha),
+        "DSOR": lambda s: dsor(s.xyz),
+    }
+    ms: dict[str, list[float]] = {name: [] for name in methods}
+    removed, hits, snow = dict.fromkeys(methods, 0), dict.fromkeys(methods, 0), 0
+    used = seq.scans[:frames]
+    for path in used:
+        scan = read_scan(path)
+        label_file = label_dir / (path.stem + ".label")
+        labels = np.fromfile(label_file, dtype=np.uint32) & 0xFFFF
+        if len(labels) != len(scan.xyz):
+            raise ValueError(f"{label_file}: {len(labels)} labels for {len(scan.xyz)} points")
+        is_snow = labels == FALLING_SNOW
+        snow += int(is_snow.sum())
+        for name, method in methods.items():
+            dropped = ~method(scan)
+            ms[name].append(median_ms(lambda: method(scan), 1, warmup=0))
+            removed[name] += int(dropped.sum())
+            hits[name] += int((dropped & is_snow).sum())
+    scores = {name: FilterScore(float(np.median(ms[name])), hits[name] / max(removed[name], 1), hits[name] / max(snow, 1)) for name in methods}
+    return seq.name, len(used), scores
