@@ -74,7 +74,7 @@ def bench(
     import json
     import tempfile
 
-    from snowlo.evaluation.bench import folder_scans, run_bench, simulated_scans
+    from snowlo.evaluation.bench import export_in_child, folder_scans, run_bench, simulated_scans
     from snowlo.evaluation.compare import bundled_checkpoint
 
     checkpoint = bundled_checkpoint() if torch_model or model_dir is None else None
@@ -82,9 +82,7 @@ def bench(
         chosen = folder_scans(data, scans) if data else simulated_scans(scans)
         source = f"{len(chosen)} scans of {data}" if data else f"{len(chosen)} simulated hdl64 scans"
         if model_dir is None and checkpoint is not None and _has_export_extra():
-            from snowlo.export import export_model
-
-            model_dir = export_model(checkpoint, Path(tmp) / "model")
+            model_dir = export_in_child(checkpoint, Path(tmp) / "model")
         report = run_bench(model_dir, chosen, source, repeat, threads, checkpoint if torch_model and _has_export_extra() else None)
     if as_json:
         print(json.dumps(report.to_dict(), indent=2))

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import resource
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -140,6 +142,17 @@ def torch_pair_ms(checkpoint: Path, scans: list[Scan], repeat: int) -> tuple[str
     with torch.inference_mode():
         ms = median_ms(lambda: net(src, tgt), max(3, repeat // 3))
     return f"torch eager forward, one pair ({torch.get_num_threads()} threads)", ms
+
+
+def export_in_child(checkpoint: Path, out_dir: Path) -> Path:
+    """Export in a child process: torch's thread pool, once started, slows the onnxruntime graphs
+    timed after it in the same process (the encoder by ~60 % here), which would flatter nothing but
+    falsify the figures. The torch forward is timed last for the same reason."""
+    code = "import sys; from snowlo.export import export_model; export_model(sys.argv[1], sys.argv[2])"
+    done = subprocess.run([sys.executable, "-c", code, str(checkpoint), str(out_dir)], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise RuntimeError(f"exporting {checkpoint} for the bench failed:\n{done.stderr[-2000:]}")
+    return out_dir
 
 
 def run_bench(model_dir: Path | None, scans: list[Scan], source: str, repeat: int, threads: int | None, checkpoint: Path | None) -> BenchReport:
