@@ -101,6 +101,17 @@ class EpochLog:
     step_losses: list[float] = field(default_factory=list)
 
 
+@dataclass
+class RunState:
+    """What a run carries from epoch to epoch: the model, its optimiser and schedule, the epochs so far."""
+
+    model: SnowLO
+    config: TrainConfig
+    optimiser: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.StepLR
+    history: list[EpochLog]
+
+
 def train(
     data: Sequence[str | Path],
     out_dir: str | Path,
@@ -121,93 +132,111 @@ def train(
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    last = out_dir / "last.pt"
     sequences = [open_sequence(p) for p in data]
-    history: list[EpochLog] = []
     if resume:
-        if not last.is_file():
-            raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
-        model = load_checkpoint(last)
-        state = torch.load(last, map_location="cpu", weights_only=True)["meta"]["training"]
-        if model_config is not None and model_config != model.config:
-            raise ValueError(f"{last}: was trained with a different model config than the one given")
-        stored = TrainConfig.from_dict(json.loads(state["train_config"]))
-        if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
-            raise ValueError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
-        train_config = stored
-        history = [EpochLog(**row) for row in json.loads(state["history"])]
+        run = resume_run(out_dir / "last.pt", model_config, train_config, epochs)
     else:
-        if last.exists():
-            raise FileExistsError(f"{last}: a training run already lives in {out_dir}; pass --resume or choose a new --out")
-        train_config = train_config or TrainConfig()
-        torch.manual_seed(train_config.seed)
-        if init is not None:
-            model = load_checkpoint(init)
-            if model_config is not None and model_config != model.config:
-                raise ValueError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
-        else:
-            model = SnowLO(model_config or ModelConfig())
-    if epochs is not None:
-        train_config = dataclasses.replace(train_config, epochs=epochs)
-    cfg = model.config
-    model.train()
-    optimiser = torch.optim.Adam(model.parameters(), lr=train_config.lr, betas=train_config.betas, weight_decay=train_config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimiser, train_config.lr_step_epochs, train_config.lr_gamma)
-    if resume:
-        optimiser.load_state_dict(state["optimiser"])
-        scheduler.load_state_dict(state["scheduler"])
-    dataset = PairDataset(sequences, cfg, train_config.frame_skips)
+        run = start_run(out_dir / "last.pt", model_config, train_config, epochs, init)
+    dataset = PairDataset(sequences, run.model.config, run.config.frame_skips)
     val_seq = open_sequence(val_data) if val_data else None
-    for epoch in range(len(history), train_config.epochs):
-        t0 = time.perf_counter()
-        order = np.random.default_rng([train_config.seed, epoch]).permutation(len(dataset))
-        if train_config.pairs_per_epoch:
-            order = order[: train_config.pairs_per_epoch]
-        loader = DataLoader(
-            torch.utils.data.Subset(dataset, order.tolist()),
-            batch_size=train_config.batch_size,
-            shuffle=False,
-            num_workers=train_config.workers,
-            collate_fn=collate,
-            persistent_workers=False,
-        )
-        torch.manual_seed(train_config.seed * 1000 + epoch)
-        losses = []
-        for step, (source, target) in enumerate(loader):
-            optimiser.zero_grad(set_to_none=True)
-            out = model(source, target)
-            loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), train_config.grad_clip)
-            optimiser.step()
-            losses.append(loss.item())
-            if on_step:
-                on_step(step + 1, len(loader), losses[-1])
-        lr = optimiser.param_groups[0]["lr"]
-        scheduler.step()
-        log = EpochLog(epoch + 1, float(np.mean(losses)), lr, time.perf_counter() - t0, step_losses=losses)
+    for epoch in range(len(run.history), run.config.epochs):
+        log = train_epoch(run, dataset, epoch, on_step)
         if val_seq is not None:
-            network, aligned = validate(model, val_seq)
+            network, aligned = validate(run.model, val_seq)
             log.val_t_rel, log.val_r_rel, log.val_ate = network
             log.val_aligned_t_rel, log.val_aligned_r_rel, log.val_aligned_ate = aligned
-            model.train()
-        history.append(log)
-        meta = {
-            "training": {
-                "optimiser": optimiser.state_dict(),
-                "scheduler": scheduler.state_dict(),
-                "train_config": json.dumps(dataclasses.asdict(train_config)),
-                "history": json.dumps([dataclasses.asdict(h) for h in history]),
-                "data": json.dumps([str(p) for p in data]),
-                "init": str(init) if init is not None else "",
-            }
-        }
-        save_checkpoint(model, out_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)
-        save_checkpoint(model, last, extra_meta=meta)
-        _write_log(out_dir / "train_log.csv", history)
+            run.model.train()
+        run.history.append(log)
+        save_epoch(run, out_dir, epoch, data, init)
         if on_epoch:
             on_epoch(log)
-    return history
+    return run.history
+
+
+def _optimiser(model: SnowLO, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
+    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    return optimiser, torch.optim.lr_scheduler.StepLR(optimiser, cfg.lr_step_epochs, cfg.lr_gamma)
+
+
+def start_run(last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None, init) -> RunState:
+    """A new run: a fresh model (or ``init``'s weights and config), seeded by the training config."""
+    if last.exists():
+        raise FileExistsError(f"{last}: a training run already lives in {last.parent}; pass --resume or choose a new --out")
+    train_config = train_config or TrainConfig()
+    if epochs is not None:
+        train_config = dataclasses.replace(train_config, epochs=epochs)
+    torch.manual_seed(train_config.seed)
+    if init is not None:
+        model = load_checkpoint(init)
+        if model_config is not None and model_config != model.config:
+            raise ValueError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
+    else:
+        model = SnowLO(model_config or ModelConfig())
+    model.train()
+    return RunState(model, train_config, *_optimiser(model, train_config), history=[])
+
+
+def resume_run(last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None) -> RunState:
+    """The run stored in ``last``, exactly where it stopped (weights, optimiser, schedule, history)."""
+    if not last.is_file():
+        raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
+    model = load_checkpoint(last)
+    state = torch.load(last, map_location="cpu", weights_only=True)["meta"]["training"]
+    if model_config is not None and model_config != model.config:
+        raise ValueError(f"{last}: was trained with a different model config than the one given")
+    stored = TrainConfig.from_dict(json.loads(state["train_config"]))
+    if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
+        raise ValueError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
+    if epochs is not None:
+        stored = dataclasses.replace(stored, epochs=epochs)
+    model.train()
+    optimiser, scheduler = _optimiser(model, stored)
+    optimiser.load_state_dict(state["optimiser"])
+    scheduler.load_state_dict(state["scheduler"])
+    return RunState(model, stored, optimiser, scheduler, [EpochLog(**row) for row in json.loads(state["history"])])
+
+
+def train_epoch(run: RunState, dataset: PairDataset, epoch: int, on_step: Callable[[int, int, float], None] | None) -> EpochLog:
+    """One pass over this epoch's pairs (an order, and a subset, seeded by (seed, epoch))."""
+    cfg, model = run.config, run.model
+    t0 = time.perf_counter()
+    order = np.random.default_rng([cfg.seed, epoch]).permutation(len(dataset))
+    if cfg.pairs_per_epoch:
+        order = order[: cfg.pairs_per_epoch]
+    subset = torch.utils.data.Subset(dataset, order.tolist())
+    loader = DataLoader(subset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate, persistent_workers=False)
+    torch.manual_seed(cfg.seed * 1000 + epoch)
+    losses = []
+    for step, (source, target) in enumerate(loader):
+        run.optimiser.zero_grad(set_to_none=True)
+        out = model(source, target)
+        loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
+        run.optimiser.step()
+        losses.append(loss.item())
+        if on_step:
+            on_step(step + 1, len(loader), losses[-1])
+    lr = run.optimiser.param_groups[0]["lr"]
+    run.scheduler.step()
+    return EpochLog(epoch + 1, float(np.mean(losses)), lr, time.perf_counter() - t0, step_losses=losses)
+
+
+def save_epoch(run: RunState, out_dir: Path, epoch: int, data, init) -> None:
+    """epoch_NNN.pt and last.pt (atomic, with everything resume needs) and the CSV log."""
+    meta = {
+        "training": {
+            "optimiser": run.optimiser.state_dict(),
+            "scheduler": run.scheduler.state_dict(),
+            "train_config": json.dumps(dataclasses.asdict(run.config)),
+            "history": json.dumps([dataclasses.asdict(h) for h in run.history]),
+            "data": json.dumps([str(p) for p in data]),
+            "init": str(init) if init is not None else "",
+        }
+    }
+    save_checkpoint(run.model, out_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)
+    save_checkpoint(run.model, out_dir / "last.pt", extra_meta=meta)
+    _write_log(out_dir / "train_log.csv", run.history)
 
 
 @torch.no_grad()
