@@ -52,7 +52,7 @@ def _i(name: str, *dims: Dim) -> TensorSpec:
     return TensorSpec(name, "int64", dims)
 
 
-def n(level: int) -> str:
+def points_dim(level: int) -> str:
     return f"n{level}"
 
 
@@ -60,20 +60,21 @@ def encoder_spec(cfg: ModelConfig) -> GraphSpec:
     """Feature/weight network of one frame: features F_l and final weights W_l at every level."""
     b, kg = "batch", cfg.grouping_k
     inputs = (
-        _f("xyz", b, n(0), 3),
-        _f("normals", b, n(0), 3),
-        _f("intensity", b, n(0)),
-        _f("mask", b, n(0)),
-        _f("morans_i", b, n(3)),
-        _i("fps_idx1", b, n(1)),
-        _i("fps_idx2", b, n(2)),
-        _i("fps_idx3", b, n(3)),
-        _i("group_idx1", b, n(1), kg),
-        _i("group_idx2", b, n(2), kg),
-        _i("group_idx3", b, n(3), kg),
-        _i("patch_idx", b, n(3), cfg.patch_size),
+        _f("xyz", b, points_dim(0), 3),
+        _f("normals", b, points_dim(0), 3),
+        _f("intensity", b, points_dim(0)),
+        _f("mask", b, points_dim(0)),
+        _f("morans_i", b, points_dim(3)),
+        _i("fps_idx1", b, points_dim(1)),
+        _i("fps_idx2", b, points_dim(2)),
+        _i("fps_idx3", b, points_dim(3)),
+        _i("group_idx1", b, points_dim(1), kg),
+        _i("group_idx2", b, points_dim(2), kg),
+        _i("group_idx3", b, points_dim(3), kg),
+        _i("patch_idx", b, points_dim(3), cfg.patch_size),
     )
-    outputs = tuple(_f(f"features{l}", b, n(l), cfg.feature_widths[l]) for l in range(4)) + tuple(_f(f"weights{l}", b, n(l)) for l in range(4))
+    features = tuple(_f(f"features{l}", b, points_dim(l), cfg.feature_widths[l]) for l in range(4))
+    outputs = features + tuple(_f(f"weights{l}", b, points_dim(l)) for l in range(4))
     return GraphSpec("encoder", inputs, outputs)
 
 
@@ -81,21 +82,21 @@ def flow_head_spec(cfg: ModelConfig, level: int) -> GraphSpec:
     """Cost volume + scene flow at one level; levels 0..2 also take the up-sampled coarser state."""
     b, c = "batch", cfg.feature_widths[level]
     inputs = [
-        _f("source_xyz", b, n(level), 3),  # warped P_l
-        _f("source_features", b, n(level), c),
+        _f("source_xyz", b, points_dim(level), 3),  # warped P_l
+        _f("source_features", b, points_dim(level), c),
         _f("target_xyz", b, "m" + str(level), 3),  # Q_l (its own point count)
         _f("target_features", b, "m" + str(level), c),
-        _i("knn_idx", b, n(level), cfg.cost_volume_k),  # warped P_l -> Q_l, host kNN
-        _i("flow_idx", b, n(level), cfg.flow_k),  # P_l -> P_l, frame-constant
+        _i("knn_idx", b, points_dim(level), cfg.cost_volume_k),  # warped P_l -> Q_l, host kNN
+        _i("flow_idx", b, points_dim(level), cfg.flow_k),  # P_l -> P_l, frame-constant
     ]
     if level < 3:
         inputs += [
-            _i("up_idx", b, n(level), 3),
-            _f("coarse_xyz", b, n(level + 1), 3),
-            _f("coarse_flow", b, n(level + 1), 3),
-            _f("coarse_features", b, n(level + 1), cfg.flow_widths[level + 1]),
+            _i("up_idx", b, points_dim(level), 3),
+            _f("coarse_xyz", b, points_dim(level + 1), 3),
+            _f("coarse_flow", b, points_dim(level + 1), 3),
+            _f("coarse_features", b, points_dim(level + 1), cfg.flow_widths[level + 1]),
         ]
-    outputs = (_f("scene_flow", b, n(level), 3), _f("flow_features", b, n(level), cfg.flow_widths[level]))
+    outputs = (_f("scene_flow", b, points_dim(level), 3), _f("flow_features", b, points_dim(level), cfg.flow_widths[level]))
     return GraphSpec(f"flow_head{level}", tuple(inputs), outputs)
 
 
