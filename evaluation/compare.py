@@ -65,7 +65,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     from snowlo.runtime.dataset import open_sequence
     from snowlo.runtime.ground import GroundAlignment
     from snowlo.runtime.io import read_scan
-    from snowlo.runtime.metrics import evaluate_trajectory
+    from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry, StepPostprocess
     from snowlo.runtime.poses import compose_steps
@@ -104,7 +104,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     for r in results.values():
         m = evaluate_trajectory(gt, r.poses)
         r.t_rel, r.r_rel, r.ate = m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
-    return gt, results, m.segments
+    return gt, results, segments_label(fitting_lengths(gt))
 
 
 def results_table(title: str, results: dict[str, MethodResult]) -> Table:

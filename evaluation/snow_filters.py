@@ -12,6 +12,7 @@ Each returns a boolean keep-mask (True = scene) over the points of a whole scan.
 from __future__ import annotations
 
 import json
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -54,7 +55,6 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
     from ..runtime.dataset import open_sequence
     from ..runtime.io import read_scan
     from ..sim.simulator import FALLING_SNOW, SENSORS
-    from .bench import median_ms
 
     seq = open_sequence(data)
     label_dir = seq.folder / "labels"
@@ -82,8 +82,9 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
         is_snow = labels == FALLING_SNOW
         snow += int(is_snow.sum())
         for name, method in methods.items():
-            dropped = ~method(scan)
-            ms[name].append(median_ms(lambda: method(scan), 1, warmup=0))
+            t0 = time.perf_counter()
+            dropped = ~method(scan)  # timed and scored from the same call
+            ms[name].append((time.perf_counter() - t0) * 1e3)
             removed[name] += int(dropped.sum())
             hits[name] += int((dropped & is_snow).sum())
     scores = {name: FilterScore(float(np.median(ms[name])), hits[name] / max(removed[name], 1), hits[name] / max(snow, 1)) for name in methods}

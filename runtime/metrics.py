@@ -87,11 +87,15 @@ class TrajectoryMetrics:
 
     @property
     def segments(self) -> str:
-        first, last = self.segment_lengths[0], self.segment_lengths[-1]
-        return "KITTI 100..800 m" if tuple(self.segment_lengths) == KITTI_LENGTHS else f"{first:.0f}..{last:.0f} m (path under 100 m)"
+        return segments_label(self.segment_lengths)
 
     def to_dict(self) -> dict:
         return {"t_rel_percent": self.t_rel_percent, "r_rel_deg_per_100m": self.r_rel_deg_per_100m, "ate_m": self.ate_m, "segments": self.segments}
+
+
+def segments_label(lengths) -> str:
+    """How reports name the segment lengths that ``fitting_lengths`` chose."""
+    return "KITTI 100..800 m" if tuple(lengths) == KITTI_LENGTHS else f"{lengths[0]:.0f}..{lengths[-1]:.0f} m (path under 100 m)"
 
 
 def evaluate_trajectory(gt_poses: np.ndarray, est_poses: np.ndarray) -> TrajectoryMetrics:
