@@ -7,16 +7,34 @@ Errors the user can fix print one line and exit 2; ``--debug`` shows the traceba
 from __future__ import annotations
 
 import os
-import sys
 import time
 from pathlib import Path
 
+import click
 import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
+from typer.core import TyperGroup
+
+
+class _UserErrors(TyperGroup):
+    """Errors the user can fix (a missing file, a tampered graph, a bad scan) become one red line and
+    exit 2, whether the app runs as the console script or in-process (typer's CliRunner); with
+    --debug the traceback is shown instead."""
+
+    def invoke(self, ctx: click.Context):
+        try:
+            return super().invoke(ctx)
+        except (ValueError, FileNotFoundError, OSError) as exc:
+            if ctx.params.get("debug"):
+                raise
+            print_error(str(exc))
+            raise typer.Exit(2) from None
+
 
 app = typer.Typer(
+    cls=_UserErrors,
     name="snowlo",
     help="Snowy-weather LiDAR odometry: export a checkpoint to ONNX, run it on CPU, prove parity.",
     no_args_is_help=True,
@@ -31,7 +49,7 @@ err_console = Console(stderr=True, soft_wrap=True)
 
 @app.callback()
 def _root(debug: bool = typer.Option(False, "--debug", help="Show full tracebacks on errors.")) -> None:
-    """(--debug is read by main(), which turns user errors into one line unless it is given.)"""
+    """(--debug is read by _UserErrors, which turns user errors into one line unless it is given.)"""
 
 
 @app.command()
@@ -77,13 +95,18 @@ def bench(
     from snowlo.evaluation.bench import export_in_child, folder_scans, run_bench, simulated_scans
     from snowlo.evaluation.compare import bundled_checkpoint
 
+    if data is None:
+        _need("bench without --data (simulated scans)", "sim", "open3d")
+    has_torch, has_open3d = _installed("torch", "onnx"), _installed("open3d")
+    if not has_open3d:
+        err_console.print("[yellow]open3d not installed: no ICP-po2pl row (pip install 'snowlo[sim]')[/yellow]")
     checkpoint = bundled_checkpoint() if torch_model or model_dir is None else None
     with tempfile.TemporaryDirectory() as tmp, console.status("timing (medians)..."):
         chosen = folder_scans(data, scans) if data else simulated_scans(scans)
         source = f"{len(chosen)} scans of {data}" if data else f"{len(chosen)} simulated hdl64 scans"
-        if model_dir is None and checkpoint is not None and _has_export_extra():
+        if model_dir is None and checkpoint is not None and has_torch:
             model_dir = export_in_child(checkpoint, Path(tmp) / "model")
-        report = run_bench(model_dir, chosen, source, repeat, threads, checkpoint if torch_model and _has_export_extra() else None)
+        report = run_bench(model_dir, chosen, source, repeat, threads, checkpoint if torch_model and has_torch else None, icp=has_open3d)
     if as_json:
         print(json.dumps(report.to_dict(), indent=2))
         return
@@ -98,18 +121,21 @@ def bench(
     console.print(table)
 
 
-def _has_export_extra() -> bool:
+def _installed(*modules: str) -> bool:
     import importlib.util
 
-    return all(importlib.util.find_spec(name) is not None for name in ("torch", "onnx"))
+    return all(importlib.util.find_spec(name) is not None for name in modules)
 
 
-def _need_export_extra(command: str):
-    try:
-        import onnx  # noqa: F401
-        import torch  # noqa: F401
-    except ImportError as exc:
-        raise fail(f"'snowlo {command}' needs torch and onnx ({exc.name} is missing): pip install 'snowlo[export]'") from None
+def _need(command: str, extra: str, *modules: str) -> None:
+    """A one-line error naming the extra to install when a command's optional modules are missing."""
+    missing = [name for name in modules if not _installed(name)]
+    if missing:
+        raise fail(f"'snowlo {command}' needs {' and '.join(missing)}: pip install 'snowlo[{extra}]'")
+
+
+def _need_export_extra(command: str) -> None:
+    _need(command, "export", "torch", "onnx")
 
 
 @app.command()
@@ -292,6 +318,7 @@ def simulate(
     force: bool = typer.Option(False, "--force", help="Replace OUT if it exists."),
 ) -> None:
     """Simulate a LiDAR sequence in a procedural city, with snow, exact poses and per-point labels."""
+    _need("simulate", "sim", "open3d")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from snowlo.sim.simulator import SimConfig, write_sequence
@@ -375,6 +402,7 @@ def snow(
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
 ) -> None:
     """Snow filters against the labels: the intensity mask (and its threshold), DROR and DSOR."""
+    _need("snow", "sim", "open3d")
     import json
 
     from snowlo.evaluation.snow_filters import score_snow_filters
@@ -435,14 +463,8 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def main() -> None:
-    """Console entry point: user errors become one red line and exit 2 (traceback with --debug)."""
-    try:
-        app()
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        if "--debug" in sys.argv:
-            raise
-        print_error(str(exc))
-        sys.exit(2)
+    """Console entry point (``snowlo``)."""
+    app()
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from ..runtime.config import ModelConfig
 from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
 from ..runtime.io import Scan, read_scan
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
-from .baselines import IcpPointToPlane
 
 
 def median_ms(fn: Callable[[], object], repeat: int, warmup: int = 1) -> float:
@@ -155,17 +154,25 @@ def export_in_child(checkpoint: Path, out_dir: Path) -> Path:
     return out_dir
 
 
-def run_bench(model_dir: Path | None, scans: list[Scan], source: str, repeat: int, threads: int | None, checkpoint: Path | None) -> BenchReport:
+def run_bench(
+    model_dir: Path | None, scans: list[Scan], source: str, repeat: int, threads: int | None, checkpoint: Path | None, icp: bool = True
+) -> BenchReport:
+    """``icp=False`` leaves out the ICP-po2pl row (Open3D not installed)."""
     cfg = ModelConfig()
     report = BenchReport(source, int(np.median([len(s.xyz) for s in scans])))
     report.rows += host_rows(scans, cfg, repeat)
-    icp = IcpPointToPlane(max_range=30.0)
-    icp_ms = streaming_ms(icp.register, icp.reset, scans, repeat)
-    report.rows.append(("ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame", icp_ms))
+    icp_ms = None
+    if icp:
+        from .baselines import IcpPointToPlane
+
+        baseline = IcpPointToPlane(max_range=30.0)
+        icp_ms = streaming_ms(baseline.register, baseline.reset, scans, repeat)
+        report.rows.append(("ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame", icp_ms))
     if model_dir is not None:
         rows, figures = runtime_rows(model_dir, scans, repeat, threads)
         report.rows += rows
-        report.ratios.append(("register() / ICP-po2pl", figures["register"] / icp_ms))
+        if icp_ms is not None:
+            report.ratios.append(("register() / ICP-po2pl", figures["register"] / icp_ms))
         if checkpoint is not None:
             name, torch_ms = torch_pair_ms(checkpoint, scans, repeat)
             report.rows.append((name, torch_ms))

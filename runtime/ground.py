@@ -14,9 +14,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from .solver import rotation_angle
+from .voxels import voxel_downsample
 
 
 @dataclass(frozen=True)
@@ -45,7 +45,7 @@ def fit_ground(points: np.ndarray, cfg: GroundFit = GroundFit()) -> np.ndarray |
     if len(points) < 3:
         return None
     points = np.ascontiguousarray(points, dtype=np.float64)
-    coarse = np.array(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)).voxel_down_sample(cfg.voxel).points)
+    coarse = voxel_downsample(points, cfg.voxel)[0]
     low = coarse[coarse[:, 2] < np.percentile(coarse[:, 2], 40)] if len(coarse) > 10 else coarse  # facades cannot win
     if len(low) < 3:
         return None

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .pointfiles import PointFileError, read_point_file
+
 SCAN_SUFFIXES = (".bin", ".pcd", ".ply", ".npy")
 
 
@@ -56,24 +58,16 @@ def read_scan(path: str | Path) -> Scan:
             raise ScanError(f"{path}: array dtype {data.dtype} is not numeric")
         return Scan(data[:, :3], data[:, 3] if data.shape[1] == 4 else _no_intensity(path), name=str(path))
     if suffix in (".pcd", ".ply"):
-        return _read_open3d(path)
+        return _read_point_file(path)
     raise ScanError(f"{path}: unsupported scan format {suffix!r} (supported: {', '.join(SCAN_SUFFIXES)})")
 
 
-def _read_open3d(path: Path) -> Scan:
-    import open3d as o3d
-
+def _read_point_file(path: Path) -> Scan:
     try:
-        cloud = o3d.t.io.read_point_cloud(str(path))
-    except RuntimeError as exc:
-        raise ScanError(f"{path}: cannot be read ({exc})") from None
-    if "positions" not in cloud.point or len(cloud.point.positions) == 0:
-        raise ScanError(f"{path}: no points could be read")
-    xyz = cloud.point.positions.numpy()
-    for key in ("intensity", "intensities", "reflectance", "scalar_intensity"):
-        if key in cloud.point:
-            return Scan(xyz, cloud.point[key].numpy().reshape(-1), name=str(path))
-    return Scan(xyz, _no_intensity(path), name=str(path))
+        xyz, intensity = read_point_file(path)
+    except PointFileError as exc:
+        raise ScanError(str(exc)) from None
+    return Scan(xyz, intensity if intensity is not None else _no_intensity(path), name=str(path))
 
 
 def _no_intensity(path: Path) -> None:

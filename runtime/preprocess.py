@@ -15,7 +15,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-import open3d as o3d
 from pykdtree.kdtree import KDTree
 
 from ._kernels import pca_normals
@@ -23,6 +22,7 @@ from .config import ModelConfig
 from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
+from .voxels import voxel_downsample
 
 
 class PreprocessError(ValueError):
@@ -91,14 +91,9 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         keep &= intensity >= cfg.drop_below_mask * intensity[keep].max()
     if not keep.any():
         raise PreprocessError(f"{scan.name}: no points left after cropping at {cfg.max_range} m and ground removal")
-    # voxelise (Open3D averages positions and, through the colour channel, intensities)
+    # voxelise: the mean position and the mean intensity of each voxel
     kept = raw[keep]
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(kept.astype(np.float64)))
-    if intensity is not None:
-        cloud.colors = o3d.utility.Vector3dVector(np.repeat(intensity[keep, None].astype(np.float64), 3, axis=1))
-    cloud = cloud.voxel_down_sample(cfg.voxel_size)
-    vox = np.asarray(cloud.points)
-    vox_i = np.asarray(cloud.colors)[:, 0] if intensity is not None else None
+    vox, vox_i = voxel_downsample(kept, cfg.voxel_size, intensity[keep] if intensity is not None else None)
     lap("voxel")
     if len(vox) < cfg.min_points:
         raise PreprocessError(f"{scan.name}: only {len(vox)} points after voxelisation (need >= {cfg.min_points})")

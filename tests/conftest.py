@@ -1,9 +1,13 @@
-"""Shared fixtures: a small synthetic structured scene with exact normals (no simulator needed)."""
+"""Shared fixtures and helpers: a small synthetic structured scene with exact normals (no simulator
+needed), an exported small model, and the CLI run in-process."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from snowlo.runtime.config import ModelConfig
 from snowlo.runtime.geometry import prepare_frame
@@ -55,3 +59,22 @@ def exported_small(tmp_path_factory):
             head.to_flow.weight.mul_(30.0)
     ckpt = save_checkpoint(model, root / "small.pt")
     return ckpt, export_model(ckpt, root / "model")
+
+
+@dataclass
+class CliResult:
+    returncode: int
+    stdout: str
+    stderr: str
+
+
+def run_cli(*args: str) -> CliResult:
+    """``snowlo ARGS`` in-process through typer's CliRunner: the same app, exit codes and output as the
+    console script (tests/test_cli.py runs the real script once), without a new interpreter each time.
+    An exception that escapes is a bug, and is raised here with its traceback."""
+    from snowlo.cli.main import app
+
+    result = CliRunner().invoke(app, list(args))
+    if result.exception is not None and not isinstance(result.exception, SystemExit):
+        raise result.exception
+    return CliResult(result.exit_code, result.stdout, result.stderr)

@@ -1,4 +1,4 @@
-"""The ``snowlo`` console script, run as a user runs it (subprocess, real files)."""
+"""The ``snowlo`` CLI on real files: in-process (typer's CliRunner), and the installed console script once."""
 
 from __future__ import annotations
 
@@ -13,10 +13,13 @@ import torch
 
 from snowlo.model import ModelConfig, SnowLO, save_checkpoint
 
+from .conftest import run_cli as run
+
 SNOWLO = str(Path(sys.executable).with_name("snowlo"))
 
 
-def run(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+def run_script(*args: str, timeout: int = 300) -> subprocess.CompletedProcess:
+    """The installed console script, as a user runs it."""
     return subprocess.run([SNOWLO, *args], capture_output=True, text=True, timeout=timeout)
 
 
@@ -28,12 +31,12 @@ def exported(exported_small, tmp_path):
     return ckpt, other, model_dir
 
 
-def test_help_and_info():
-    out = run("--help")
+def test_console_script_help_and_info():
+    out = run_script("--help")
     assert out.returncode == 0
     for command in ("export", "parity", "info", "bench"):
         assert command in out.stdout
-    info = run("info")
+    info = run_script("info")
     assert info.returncode == 0
     assert "onnxruntime" in info.stdout and "points_per_level" in info.stdout and "(8192, 2048, 512, 128)" in info.stdout
 
@@ -66,5 +69,5 @@ def test_unusable_input_exits_2_without_traceback(exported, tmp_path):
         f.write(b"\0")
     out = run("parity", str(ckpt), str(tampered), "--frames", "2")
     assert out.returncode == 2 and "encoder.onnx: sha256" in out.stderr and "Traceback" not in out.stderr
-    debug = run("--debug", "parity", str(ckpt), str(tampered), "--frames", "2")
+    debug = run_script("--debug", "parity", str(ckpt), str(tampered), "--frames", "2")
     assert debug.returncode != 0 and "Traceback" in debug.stderr

@@ -7,7 +7,7 @@ import pytest
 from snowlo.evaluation.compare import bundled_checkpoint
 from snowlo.model import ModelConfig, read_checkpoint
 
-from .test_cli import run
+from .conftest import run_cli as run
 
 
 def test_bundled_checkpoint_is_the_default_architecture():
@@ -24,7 +24,7 @@ def test_bundled_checkpoint_is_the_default_architecture():
 @pytest.mark.slow
 def test_demo_prints_the_table_and_writes_the_plot(tmp_path):
     out = tmp_path / "demo"
-    result = run("demo", "--out", str(out), "--frames", "6", "--threads", "2", timeout=600)
+    result = run("demo", "--out", str(out), "--frames", "6", "--threads", "2")
     assert result.returncode == 0, result.stdout + result.stderr
     for method in ("snowlo (runtime)", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity"):
         assert method in result.stdout

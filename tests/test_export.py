@@ -187,37 +187,51 @@ def prepare_pair(cfg):
     return out
 
 
-def test_runtime_runs_where_torch_cannot_be_imported(small, tmp_path):
+def test_runtime_runs_where_torch_open3d_and_matplotlib_cannot_be_imported(small, tmp_path):
+    # the vehicle install: no torch, no Open3D, no matplotlib; scans from .bin and .pcd files
     _, model_dir = small
     script = textwrap.dedent(
         f"""
         import sys, importlib.abc
-        class NoTorch(importlib.abc.MetaPathFinder):
+        BLOCKED = ("torch", "open3d", "matplotlib")
+        class Blocked(importlib.abc.MetaPathFinder):
             def find_spec(self, name, path=None, target=None):
-                if name == "torch" or name.startswith("torch."):
-                    raise ImportError("torch is blocked in this test")
-        sys.meta_path.insert(0, NoTorch())
-        try:
-            import torch
-        except ImportError:
-            pass
-        else:
-            raise SystemExit("torch import was not blocked")
+                if name.split(".")[0] in BLOCKED:
+                    raise ImportError(name + " is blocked in this test")
+        sys.meta_path.insert(0, Blocked())
+        for name in BLOCKED:
+            try:
+                __import__(name)
+            except ImportError:
+                pass
+            else:
+                raise SystemExit(name + " import was not blocked")
+        from pathlib import Path
         import numpy as np
-        from snowlo.runtime import Odometry, Scan
+        from snowlo.runtime import Odometry, Scan, read_scan
         from snowlo.sim.synthetic import scene_points, se3
         rng = np.random.default_rng(0)
-        scans = []
+        folder = Path({str(tmp_path)!r})
+        paths = []
         for i in range(3):
             xyz, _ = scene_points(20000, rng)
             inv = np.linalg.inv(se3(rz=0.01 * i, t=(0.5 * i, 0, 0)))
-            scans.append(Scan(xyz @ inv[:3, :3].T + inv[:3, 3], rng.uniform(1, 255, len(xyz))))
+            cloud = np.c_[xyz @ inv[:3, :3].T + inv[:3, 3], rng.uniform(1, 255, len(xyz))].astype(np.float32)
+            if i == 2:  # a binary PCD, as PCL writes it
+                header = "VERSION 0.7\\nFIELDS x y z intensity\\nSIZE 4 4 4 4\\nTYPE F F F F\\nCOUNT 1 1 1 1\\n"
+                header += f"WIDTH {{len(cloud)}}\\nHEIGHT 1\\nPOINTS {{len(cloud)}}\\nDATA binary\\n"
+                paths.append(folder / "2.pcd")
+                paths[-1].write_bytes(header.encode() + cloud.tobytes())
+            else:
+                paths.append(folder / f"{{i}}.bin")
+                cloud.tofile(paths[-1])
+        scans = [read_scan(p) for p in paths]
         odo = Odometry({str(model_dir)!r}, threads=1)
         pose = odo.estimate(scans[1], scans[0])
         assert pose.shape == (4, 4) and np.isfinite(pose).all()
         worlds = [odo.register(s) for s in scans]
-        assert np.array_equal(worlds[0], np.eye(4))
-        assert "torch" not in sys.modules
+        assert np.array_equal(worlds[0], np.eye(4)) and np.isfinite(worlds[2]).all()
+        assert not any(m.split(".")[0] in BLOCKED for m in sys.modules)
         print("OK", [m for m in sys.modules if m.startswith("snowlo")])
         """
     )

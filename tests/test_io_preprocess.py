@@ -50,6 +50,50 @@ def test_npy_pcd_ply_with_and_without_intensity(tmp_path, rng):
         with pytest.warns(UserWarning):
             scan = read_scan(tmp_path / f"p{suffix}")
         assert scan.intensity is None and len(scan.xyz) == 500
+        # text variants as Open3D writes them (PLY text keeps 6 significant digits)
+        o3d.t.io.write_point_cloud(str(tmp_path / f"t{suffix}"), cloud, write_ascii=True)
+        scan = read_scan(tmp_path / f"t{suffix}")
+        np.testing.assert_allclose(scan.xyz, xyz, atol=1e-4)
+        np.testing.assert_allclose(scan.intensity, i, rtol=1e-5)
+
+
+def test_point_file_headers_are_checked_against_the_file_size(tmp_path):
+    # a 230-byte PLY claiming 1e8 vertices, and a PCD claiming more points than it holds: at once, named
+    bomb = tmp_path / "bomb.ply"
+    bomb.write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 100000000\nproperty float x\nproperty float y\nproperty float z\nend_header\n" + b"\0" * 100
+    )
+    with pytest.raises(ScanError, match=r"bomb\.ply: header says 100000000 vertices \(1200000000 bytes\), the file holds 8"):
+        read_scan(bomb)
+    short = tmp_path / "short.pcd"
+    short.write_bytes(b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nWIDTH 10\nHEIGHT 1\nPOINTS 10\nDATA binary\n" + b"\0" * 24)
+    with pytest.raises(ScanError, match=r"short\.pcd: header says 10 points \(120 bytes\), the file holds 2"):
+        read_scan(short)
+    compressed = tmp_path / "c.pcd"
+    compressed.write_bytes(b"FIELDS x y z\nSIZE 4 4 4\nTYPE F F F\nPOINTS 1\nDATA binary_compressed\n\0\0\0\0")
+    with pytest.raises(ScanError, match=r"c\.pcd: PCD 'binary_compressed' is not supported"):
+        read_scan(compressed)
+    for name, text in (("nohead.ply", b"ply\nformat ascii 1.0\n"), ("noxyz.pcd", b"FIELDS a\nSIZE 4\nTYPE F\nPOINTS 1\nDATA binary\n\0\0\0\0")):
+        (tmp_path / name).write_bytes(text)
+        with pytest.raises(ScanError, match=name.replace(".", r"\.")):
+            read_scan(tmp_path / name)
+
+
+def test_voxel_means_equal_open3d(rng):
+    # the numpy voxel grid against Open3D's voxel_down_sample (an independent implementation): the
+    # same voxels, positions and averaged values; only the order differs (ours: sorted by voxel)
+    from snowlo.runtime.voxels import voxel_downsample
+
+    xyz, i = _cloud(rng, 20000)
+    ours, ours_i = voxel_downsample(xyz, 0.2, i)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    cloud.colors = o3d.utility.Vector3dVector(np.repeat(i[:, None].astype(np.float64) / 255, 3, axis=1))
+    ref = cloud.voxel_down_sample(0.2)
+    ref_xyz, ref_i = np.asarray(ref.points), np.asarray(ref.colors)[:, 0] * 255
+    a, b = np.lexsort(ours.T[::-1]), np.lexsort(ref_xyz.T[::-1])
+    np.testing.assert_allclose(ours[a], ref_xyz[b], atol=1e-9)
+    np.testing.assert_allclose(ours_i[a], ref_i[b], atol=1e-6)
+    assert np.array_equal(voxel_downsample(xyz, 0.2, i)[0], ours)  # deterministic
 
 
 def test_folder_natural_order_and_empty_folder(tmp_path):

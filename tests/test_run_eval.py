@@ -11,7 +11,7 @@ import pytest
 from snowlo.runtime.poses import format_kitti, read_poses
 from snowlo.sim.simulator import SimConfig, write_sequence
 
-from .test_cli import run
+from .conftest import run_cli as run
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,153 @@
+"""PCD and PLY point files in numpy: the header parsed, the body read as one structured array.
+
+Our own readers rather than Open3D's: the vehicle install then needs no Open3D (~900 MB with what it
+pulls in), and a header is checked against the file's size before anything is allocated, so a
+230-byte file that claims 1e8 points is an error at once, not gigabytes of memory.
+
+Supported: PCD v0.7 ``DATA ascii`` and ``DATA binary`` (``binary_compressed`` is refused with a
+message: re-save it uncompressed), PLY ``ascii``, ``binary_little_endian`` and ``binary_big_endian``
+whose vertex element comes first. Fields: x, y, z and the first of INTENSITY_FIELDS present.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+INTENSITY_FIELDS = ("intensity", "intensities", "reflectance", "reflectivity", "scalar_intensity", "signal")
+MAX_HEADER_BYTES = 1 << 16
+
+_PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8",
+              ("I", 1): "i1", ("I", 2): "i2", ("I", 4): "i4", ("I", 8): "i8"}  # fmt: skip
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2", "ushort": "u2",
+              "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4", "float": "f4", "float32": "f4",
+              "double": "f8", "float64": "f8"}  # fmt: skip
+
+
+class PointFileError(ValueError):
+    """A PCD / PLY file that cannot be read; the message names the file and the problem."""
+
+
+def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """(N, 3) float32 points and (N,) float32 intensity (None without such a field)."""
+    raw = path.read_bytes()
+    records = _read_pcd(path, raw) if path.suffix.lower() == ".pcd" else _read_ply(path, raw)
+    names = records.dtype.names or ()
+    missing = [axis for axis in "xyz" if axis not in names]
+    if missing:
+        raise PointFileError(f"{path}: no {', '.join(missing)} field (fields: {', '.join(names)})")
+    if len(records) == 0:
+        raise PointFileError(f"{path}: holds no points")
+    xyz = np.stack([records[axis].astype(np.float32) for axis in "xyz"], axis=1)
+    field = next((f for f in names if f.lower() in INTENSITY_FIELDS), None)
+    return xyz, (records[field].astype(np.float32) if field else None)
+
+
+def _header(path: Path, raw: bytes, end_marker: bytes) -> tuple[list[list[str]], int]:
+    """Header lines (split) up to and including the line that starts with ``end_marker``; body offset."""
+    lines, offset = [], 0
+    while offset < min(len(raw), MAX_HEADER_BYTES):
+        stop = raw.find(b"\n", offset)
+        if stop < 0:
+            break
+        line = raw[offset:stop].decode("ascii", errors="replace").strip()
+        offset = stop + 1
+        if line and not line.startswith(("#", "comment", "obj_info")):
+            lines.append(line.split())
+            if line.startswith(end_marker.decode()):
+                return lines, offset
+    raise PointFileError(f"{path}: no complete header (no {end_marker.decode()!r} line in the first {MAX_HEADER_BYTES} bytes)")
+
+
+def _count(path: Path, text: str, what: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise PointFileError(f"{path}: {what} {text!r} is not a whole number") from None
+    if value < 0:
+        raise PointFileError(f"{path}: {what} {value} is negative")
+    return value
+
+
+def _body(path: Path, raw: bytes, offset: int, dtype: np.dtype, count: int, ascii_body: bool, what: str) -> np.ndarray:
+    """``count`` records of ``dtype``; the claimed size is checked against the file before reading."""
+    body = raw[offset:]
+    if ascii_body:
+        rows = [row.decode("ascii", errors="replace") for row in body.split(b"\n", count)[:count]]
+        if len(rows) < count or (count and not rows[-1].strip()):
+            raise PointFileError(f"{path}: header says {count} {what}, the file holds fewer text rows")
+        try:
+            table = np.loadtxt(rows, dtype=np.float64, ndmin=2, usecols=range(len(dtype.names)))
+        except ValueError as exc:
+            raise PointFileError(f"{path}: a text row cannot be read ({exc})") from None
+        out = np.empty(count, dtype)
+        for i, name in enumerate(dtype.names):
+            out[name] = table[:, i]
+        return out
+    need = count * dtype.itemsize
+    if len(body) < need:
+        held = len(body) // dtype.itemsize if dtype.itemsize else 0
+        raise PointFileError(f"{path}: header says {count} {what} ({need} bytes), the file holds {held} ({len(body)} bytes)")
+    return np.frombuffer(body, dtype=dtype, count=count)
+
+
+def _read_pcd(path: Path, raw: bytes) -> np.ndarray:
+    lines, offset = _header(path, raw, b"DATA")
+    header = {line[0].upper(): line[1:] for line in lines}
+    for key in ("FIELDS", "SIZE", "TYPE", "DATA"):
+        if key not in header:
+            raise PointFileError(f"{path}: PCD header has no {key} line")
+    fields, sizes, types = header["FIELDS"], header["SIZE"], header["TYPE"]
+    counts = header.get("COUNT", ["1"] * len(fields))
+    if not len(fields) == len(sizes) == len(types) == len(counts):
+        raise PointFileError(f"{path}: PCD FIELDS, SIZE, TYPE and COUNT differ in length")
+    columns = []
+    for name, size, kind, count in zip(fields, sizes, types, counts):
+        code = _PCD_TYPES.get((kind.upper(), _count(path, size, "SIZE")))
+        if code is None:
+            raise PointFileError(f"{path}: PCD field {name!r} has an unknown type {kind}{size}")
+        label, n = (name if name != "_" else f"_pad{len(columns)}"), _count(path, count, "COUNT")
+        columns.append((label, "<" + code, (n,)) if n != 1 else (label, "<" + code))
+    dtype = np.dtype(columns)
+    if "POINTS" in header:
+        points = _count(path, header["POINTS"][0], "POINTS")
+    else:
+        width, height = (header.get(k, ["1"])[0] for k in ("WIDTH", "HEIGHT"))
+        points = _count(path, width, "WIDTH") * _count(path, height, "HEIGHT")
+    data = header["DATA"][0].lower() if header["DATA"] else ""
+    if data == "binary_compressed":
+        raise PointFileError(f"{path}: PCD 'binary_compressed' is not supported; save it as 'binary' or 'ascii'")
+    if data not in ("ascii", "binary"):
+        raise PointFileError(f"{path}: unknown PCD DATA {data!r} (ascii or binary)")
+    if data == "ascii" and any(dtype[name].shape for name in dtype.names):
+        raise PointFileError(f"{path}: ascii PCD fields with COUNT > 1 are not supported")
+    return _body(path, raw, offset, dtype, points, data == "ascii", "points")
+
+
+def _read_ply(path: Path, raw: bytes) -> np.ndarray:
+    if not raw.startswith(b"ply"):
+        raise PointFileError(f"{path}: not a PLY file (it does not start with 'ply')")
+    lines, offset = _header(path, raw, b"end_header")
+    fmt = next((line[1] for line in lines if line[0] == "format" and len(line) > 1), None)
+    order = {"binary_little_endian": "<", "binary_big_endian": ">", "ascii": "<"}.get(fmt or "")
+    if order is None:
+        raise PointFileError(f"{path}: unknown PLY format {fmt!r}")
+    elements = [line for line in lines if line[0] == "element"]
+    if not elements or elements[0][1:2] != ["vertex"] or len(elements[0]) < 3:
+        raise PointFileError(f"{path}: the first PLY element must be 'element vertex N'")
+    vertices = _count(path, elements[0][2], "vertex count")
+    columns, in_vertex = [], False
+    for line in lines:
+        if line[0] == "element":
+            in_vertex = line[1] == "vertex"
+        elif line[0] == "property" and in_vertex:
+            if len(line) < 3 or line[1] == "list":
+                raise PointFileError(f"{path}: vertex property {' '.join(line[1:])!r} is not supported (lists are not)")
+            code = _PLY_TYPES.get(line[1])
+            if code is None:
+                raise PointFileError(f"{path}: vertex property {line[2]!r} has an unknown type {line[1]!r}")
+            columns.append((line[2], order + code))
+    if not columns:
+        raise PointFileError(f"{path}: the vertex element has no properties")
+    return _body(path, raw, offset, np.dtype(columns), vertices, fmt == "ascii", "vertices")
