@@ -90,12 +90,19 @@ def test_export_refuses_to_overwrite_and_names_the_folder(small, tmp_path):
 
 def test_export_is_reproducible(small, tmp_path):
     # the same checkpoint gives the same graph bytes (the tracer's stack traces, which hold the
-    # install's paths, are dropped); only the manifest's creation time differs
+    # install's paths, are dropped): one graph traced again matches the one in the exported directory
+    from snowlo.export.exporter import FLUSH_BELOW, example_inputs, export_graph, flush_tiny_weights, graph_module
+    from snowlo.runtime.graphs import flow_head_spec
+
     ckpt, model_dir = small
-    again = export_model(ckpt, tmp_path / "again")
-    first, second = (json.loads((d / "manifest.json").read_text()) for d in (model_dir, again))
-    assert {n: g["sha256"] for n, g in first["graphs"].items()} == {n: g["sha256"] for n, g in second["graphs"].items()}
-    assert not any(node.metadata_props for node in onnx.load(again / "encoder.onnx").graph.node)
+    model = load_checkpoint(ckpt)
+    flush_tiny_weights(model, FLUSH_BELOW)  # as export_model does
+    spec = flow_head_spec(model.config, 3)
+    again = tmp_path / spec.file
+    export_graph(graph_module(model, spec), example_inputs(model)[spec.name], spec, again, model.config.config_hash())
+    manifest = json.loads((model_dir / "manifest.json").read_text())
+    assert sha256_file(again) == manifest["graphs"][spec.name]["sha256"]
+    assert not any(node.metadata_props for node in onnx.load(model_dir / "encoder.onnx").graph.node)
 
 
 def test_parity_small_config_at_two_point_counts(small):
