@@ -10,7 +10,6 @@ import os
 import time
 from pathlib import Path
 
-import click
 import numpy as np
 import typer
 from rich.console import Console
@@ -23,7 +22,7 @@ class _UserErrors(TyperGroup):
     exit 2, whether the app runs as the console script or in-process (typer's CliRunner); with
     --debug the traceback is shown instead."""
 
-    def invoke(self, ctx: click.Context):
+    def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
         except (ValueError, FileNotFoundError, OSError) as exc:
