@@ -127,7 +127,8 @@ class StepPostprocess:
 
 
 def session_options(threads: int | None) -> ort.SessionOptions:
-    """Explicit threading: ``threads`` intra-op threads (None: all cores), sequential execution, denormals as 0."""
+    """Explicit threading: ``threads`` intra-op threads (None: all cores), sequential execution, denormals
+    as 0, one shared memory arena."""
     opts = ort.SessionOptions()
     opts.intra_op_num_threads = int(threads) if threads else (os.cpu_count() or 1)
     opts.inter_op_num_threads = 1
@@ -141,7 +142,21 @@ def session_options(threads: int | None) -> ort.SessionOptions:
     # takes the cores from the next graph's pool and from the host kNN (flow heads 2-4x slower)
     opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    # one CPU arena for all graphs, grown by what is asked: each session's own arena kept its peak
+    # (the encoder's attention scores alone are 2 x 268 MB), so peak RSS was their sum (1.09 GB -> 0.76 GB)
+    _register_shared_arena()
+    opts.add_session_config_entry("session.use_env_allocators", "1")
     return opts
+
+
+_SHARED_ARENA: list[bool] = []
+
+
+def _register_shared_arena() -> None:
+    if not _SHARED_ARENA:  # once per process: onnxruntime keeps it in its environment
+        cpu = ort.OrtMemoryInfo("Cpu", ort.OrtAllocatorType.ORT_ARENA_ALLOCATOR, 0, ort.OrtMemType.DEFAULT)
+        ort.create_and_register_allocator(cpu, ort.OrtArenaCfg(0, 1, -1, -1))  # 1: kSameAsRequested
+        _SHARED_ARENA.append(True)
 
 
 class Odometry:
