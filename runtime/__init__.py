@@ -1,7 +1,8 @@
-"""What the vehicle runs: numpy + onnxruntime (+ scipy, numba, pykdtree, open3d for geometry and I/O).
+"""What the vehicle runs: numpy + onnxruntime (+ scipy, numba, pykdtree); no torch, Open3D or matplotlib.
 
-Never imports torch, nor the simulator or the evaluation code (a test proves it). ``Odometry`` is loaded on first use, so that importing the
-geometry (as the torch model's data pipeline does) does not pull in onnxruntime and Open3D.
+It never imports the simulator or the evaluation code (tests prove both). ``Odometry`` is loaded on
+first use, so that importing the geometry (as the torch model's data pipeline does) does not pull in
+onnxruntime.
 """
 
 from .config import ModelConfig
