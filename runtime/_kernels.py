@@ -2,7 +2,7 @@
 
 FPS. Why our own kernel: fpsample's fast QuickFPS (``bucket_fps_kdline_sampling``) is exact but ignores
 the requested start index (it starts from a point of its internal kd-order), so its start cannot be
-documented; its plain exact ``fps_sampling`` takes ~40 ms for 8192 -> 2048 here, over the 20 ms budget.
+documented; its plain exact ``fps_sampling`` is several times slower than this kernel (docs/paper-silent.md).
 This kernel is the textbook algorithm with one exact pruning rule, in the spirit of QuickFPS:
 points are bucketed into grid cells with tight bounding boxes; a cell whose every point is already
 closer to the chosen set than the new pick can possibly be (lower bound = squared distance from the

@@ -128,7 +128,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
 def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
     """PCA normals at ``query`` from up to ``max_nn`` cloud neighbours within ``radius`` (Open3D's hybrid
     search), flipped to face the origin. Fewer than 3 neighbours: the unit vector towards the sensor."""
-    # pykdtree (OpenMP) builds and answers this 50-NN query in ~2/3 of scipy's time (24 vs 35 ms here)
+    # pykdtree (OpenMP): faster than scipy's cKDTree for this build + 50-NN query (docs/paper-silent.md)
     cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
     dist, idx = KDTree(cloud32, leafsize=16).query(np.ascontiguousarray(query, dtype=np.float32), k=max_nn, distance_upper_bound=radius)
     count = np.isfinite(dist).sum(axis=1)  # missing neighbours come back as inf, sorted last

@@ -133,6 +133,8 @@ class City:
 
 
 def build_city(cfg: SimConfig, rng: np.random.Generator, extent: int = 8) -> City:
+    """A grid of blocks: a road plane, and on each block a kerb-high sidewalk, buildings along its
+    edges, poles, signs, trees and bushes along its kerbs, and cars parked beside them."""
     b = {name: _MeshBuilder() for name in ("road", "sidewalk", "building", "pole", "traffic-sign", "trunk", "vegetation", "car")}
     size = cfg.block * extent
     half_w = cfg.street_width / 2
@@ -143,60 +145,76 @@ def build_city(cfg: SimConfig, rng: np.random.Generator, extent: int = 8) -> Cit
             x1, y1 = (i + 1) * cfg.block - half_w, (j + 1) * cfg.block - half_w
             if min(x0, y0) > size or max(x1, y1) < -size * 0.5:
                 continue
+            block = (x0, y0, x1, y1)
             b["sidewalk"].box((x0, y0, 0.0), (x1, y1, 0.15), 0.3)  # kerb-high sidewalk slab
-            # buildings: a row along each edge of the block, with gaps
-            for side in range(4):
-                u = 0.0
-                length = x1 - x0 - 6
-                while u < length - 6:
-                    w = rng.uniform(8, 22)
-                    if rng.random() < 0.2:  # a gap
-                        u += w
-                        continue
-                    w = min(w, length - u)
-                    depth, height = rng.uniform(8, 14), rng.uniform(5, 20)
-                    refl = rng.uniform(0.25, 0.65)
-                    if side == 0:
-                        lo, hi = (x0 + 3 + u, y0 + 3, 0), (x0 + 3 + u + w, y0 + 3 + depth, height)
-                    elif side == 1:
-                        lo, hi = (x0 + 3 + u, y1 - 3 - depth, 0), (x0 + 3 + u + w, y1 - 3, height)
-                    elif side == 2:
-                        lo, hi = (x0 + 3, y0 + 3 + u, 0), (x0 + 3 + depth, y0 + 3 + u + w, height)
-                    else:
-                        lo, hi = (x1 - 3 - depth, y0 + 3 + u, 0), (x1 - 3, y0 + 3 + u + w, height)
-                    b["building"].box(lo, hi, refl)
-                    for _ in range(rng.integers(0, 4)):  # balconies, porches, signs: facade relief
-                        c = rng.uniform(lo, hi)
-                        ext = rng.uniform((0.6, 0.6, 0.3), (2.5, 2.5, 1.2))
-                        b["building"].box(c - ext, c + ext, refl * rng.uniform(0.7, 1.3))
-                    u += w + rng.uniform(0, 3)
-            # poles and trees along the block's kerbs, parked cars beside them
-            for _ in range(rng.integers(10, 20)):
-                edge = rng.integers(4)
-                t = rng.uniform(0.05, 0.95)
-                px = x0 + t * (x1 - x0) if edge < 2 else (x0 + 1.0 if edge == 2 else x1 - 1.0)
-                py = (y0 + 1.0 if edge == 0 else y1 - 1.0) if edge < 2 else y0 + t * (y1 - y0)
-                kind = rng.random()
-                if kind < 0.35:
-                    b["pole"].cylinder(px, py, 0.15, 0.12, rng.uniform(4, 8), 0.55)
-                    # a 0.6 m sign at 2.3 m, facing along the street (so approaching traffic sees it)
-                    half = (0.02, 0.3, 0.3) if edge < 2 else (0.3, 0.02, 0.3)
-                    centre = np.array([px, py, 2.3])
-                    b["traffic-sign"].box(centre - half, centre + half, RETROREFLECTIVE)
-                elif kind < 0.6:  # a bush
-                    b["vegetation"].sphere((px, py, 0.6), rng.uniform(0.5, 1.0), 0.2)
-                else:
-                    b["trunk"].cylinder(px, py, 0.15, 0.2, 2.5, 0.3)
-                    b["vegetation"].sphere((px, py, 3.6), rng.uniform(1.4, 2.4), 0.22)
-            for _ in range(rng.integers(3, 9)):
-                edge = rng.integers(4)
-                t = rng.uniform(0.1, 0.9)
-                if edge < 2:
-                    cx, cy, yaw = x0 + t * (x1 - x0), (y0 - 2.3 if edge == 0 else y1 + 2.3), 0.0
-                else:
-                    cx, cy, yaw = (x0 - 2.3 if edge == 2 else x1 + 2.3), y0 + t * (y1 - y0), math.pi / 2
-                _car(b["car"], cx, cy, yaw, rng.uniform(0.3, 0.9))
+            _buildings(b["building"], block, rng)
+            _kerb_objects(b, block, rng)
+            _parked_cars(b["car"], block, rng)
     return City(b, extent)
+
+
+def _buildings(mesh: _MeshBuilder, block: tuple[float, float, float, float], rng: np.random.Generator) -> None:
+    """A row of buildings along each edge of the block, with gaps and facade relief."""
+    x0, y0, x1, y1 = block
+    for side in range(4):
+        u = 0.0
+        length = x1 - x0 - 6
+        while u < length - 6:
+            w = rng.uniform(8, 22)
+            if rng.random() < 0.2:  # a gap
+                u += w
+                continue
+            w = min(w, length - u)
+            depth, height = rng.uniform(8, 14), rng.uniform(5, 20)
+            refl = rng.uniform(0.25, 0.65)
+            if side == 0:
+                lo, hi = (x0 + 3 + u, y0 + 3, 0), (x0 + 3 + u + w, y0 + 3 + depth, height)
+            elif side == 1:
+                lo, hi = (x0 + 3 + u, y1 - 3 - depth, 0), (x0 + 3 + u + w, y1 - 3, height)
+            elif side == 2:
+                lo, hi = (x0 + 3, y0 + 3 + u, 0), (x0 + 3 + depth, y0 + 3 + u + w, height)
+            else:
+                lo, hi = (x1 - 3 - depth, y0 + 3 + u, 0), (x1 - 3, y0 + 3 + u + w, height)
+            mesh.box(lo, hi, refl)
+            for _ in range(rng.integers(0, 4)):  # balconies, porches, signs: facade relief
+                c = rng.uniform(lo, hi)
+                ext = rng.uniform((0.6, 0.6, 0.3), (2.5, 2.5, 1.2))
+                mesh.box(c - ext, c + ext, refl * rng.uniform(0.7, 1.3))
+            u += w + rng.uniform(0, 3)
+
+
+def _kerb_objects(b: dict[str, _MeshBuilder], block: tuple[float, float, float, float], rng: np.random.Generator) -> None:
+    """Poles with traffic signs, bushes and trees along the block's kerbs."""
+    x0, y0, x1, y1 = block
+    for _ in range(rng.integers(10, 20)):
+        edge = rng.integers(4)
+        t = rng.uniform(0.05, 0.95)
+        px = x0 + t * (x1 - x0) if edge < 2 else (x0 + 1.0 if edge == 2 else x1 - 1.0)
+        py = (y0 + 1.0 if edge == 0 else y1 - 1.0) if edge < 2 else y0 + t * (y1 - y0)
+        kind = rng.random()
+        if kind < 0.35:
+            b["pole"].cylinder(px, py, 0.15, 0.12, rng.uniform(4, 8), 0.55)
+            # a 0.6 m sign at 2.3 m, facing along the street (so approaching traffic sees it)
+            half = (0.02, 0.3, 0.3) if edge < 2 else (0.3, 0.02, 0.3)
+            centre = np.array([px, py, 2.3])
+            b["traffic-sign"].box(centre - half, centre + half, RETROREFLECTIVE)
+        elif kind < 0.6:  # a bush
+            b["vegetation"].sphere((px, py, 0.6), rng.uniform(0.5, 1.0), 0.2)
+        else:
+            b["trunk"].cylinder(px, py, 0.15, 0.2, 2.5, 0.3)
+            b["vegetation"].sphere((px, py, 3.6), rng.uniform(1.4, 2.4), 0.22)
+
+
+def _parked_cars(mesh: _MeshBuilder, block: tuple[float, float, float, float], rng: np.random.Generator) -> None:
+    x0, y0, x1, y1 = block
+    for _ in range(rng.integers(3, 9)):
+        edge = rng.integers(4)
+        t = rng.uniform(0.1, 0.9)
+        if edge < 2:
+            cx, cy, yaw = x0 + t * (x1 - x0), (y0 - 2.3 if edge == 0 else y1 + 2.3), 0.0
+        else:
+            cx, cy, yaw = (x0 - 2.3 if edge == 2 else x1 + 2.3), y0 + t * (y1 - y0), math.pi / 2
+        _car(mesh, cx, cy, yaw, rng.uniform(0.3, 0.9))
 
 
 # ---------------------------------------------------------------- trajectory
