@@ -10,7 +10,6 @@ import os
 import time
 from pathlib import Path
 
-import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -59,22 +58,15 @@ def info() -> None:
     import snowlo
     from snowlo.runtime.config import config_field_table
 
-    versions = Table(title="snowlo " + snowlo.__version__, show_header=True)
-    versions.add_column("package")
-    versions.add_column("version")
-    for name in ("numpy", "scipy", "numba", "onnxruntime", "open3d", "torch", "onnx", "onnxscript"):
+    extras = {"torch": "export", "onnx": "export", "onnxscript": "export", "open3d": "sim", "matplotlib": "plot"}
+    versions = []
+    for name in ("numpy", "scipy", "numba", "pykdtree", "onnxruntime", *extras):
         try:
-            versions.add_row(name, md.version(name))
+            versions.append((name, md.version(name)))
         except md.PackageNotFoundError:
-            hint = " (pip install 'snowlo[export]')" if name in ("torch", "onnx", "onnxscript") else ""
-            versions.add_row(name, "[dim]not installed" + hint + "[/dim]")
-    console.print(versions)
-    cfg = Table(title="default ModelConfig", show_header=True)
-    cfg.add_column("field")
-    cfg.add_column("default")
-    for name, value in config_field_table():
-        cfg.add_row(name, str(value))
-    console.print(cfg)
+            versions.append((name, f"[dim]not installed (pip install 'snowlo[{extras.get(name, '')}]')[/dim]"))
+    console.print(_table("snowlo " + snowlo.__version__, ("package", "version"), versions))
+    console.print(_table("default ModelConfig", ("field", "default"), ((name, str(value)) for name, value in config_field_table())))
 
 
 @app.command()
@@ -109,15 +101,10 @@ def bench(
     if as_json:
         print(json.dumps(report.to_dict(), indent=2))
         return
-    table = Table(title=f"snowlo bench: {source} ({report.points // 1000}k points), median of {repeat}, {os.cpu_count()} cores")
-    table.add_column("item")
-    table.add_column("ms", justify="right")
-    for name, ms in report.rows:
-        table.add_row(name, f"{ms:.1f}")
-    for name, ratio in report.ratios:
-        table.add_row(f"[bold]{name}[/bold]", f"{ratio:.2f}x")
-    table.add_row("peak RSS of this process (MB)", f"{report.peak_rss_mb:.0f}")
-    console.print(table)
+    rows = [(name, f"{ms:.1f}") for name, ms in report.rows] + [(f"[bold]{name}[/bold]", f"{ratio:.2f}x") for name, ratio in report.ratios]
+    rows.append(("peak RSS of this process (MB)", f"{report.peak_rss_mb:.0f}"))
+    title = f"snowlo bench: {source} ({report.points // 1000}k points), median of {repeat}, {os.cpu_count()} cores"
+    console.print(_table(title, ("item", "ms"), rows, right=(1,)))
 
 
 def _installed(*modules: str) -> bool:
@@ -153,12 +140,8 @@ def export(
     with console.status(f"exporting {checkpoint} (tracing, checking, validating each graph)..."):
         out = export_model(checkpoint, out_dir, overwrite=force)
     manifest = json.loads((out / "manifest.json").read_text())
-    table = Table(title=f"{out} (opset {manifest['opset']}, config {manifest['config_hash'][:12]})")
-    for col in ("graph", "file", "sha256", "inputs", "outputs"):
-        table.add_column(col)
-    for name, g in manifest["graphs"].items():
-        table.add_row(name, g["file"], g["sha256"][:16], str(len(g["inputs"])), ", ".join(o["name"] for o in g["outputs"]))
-    console.print(table)
+    rows = [(name, g["file"], g["sha256"][:16], str(len(g["inputs"])), ", ".join(o["name"] for o in g["outputs"])) for name, g in manifest["graphs"].items()]
+    console.print(_table(f"{out} (opset {manifest['opset']}, config {manifest['config_hash'][:12]})", ("graph", "file", "sha256", "inputs", "outputs"), rows))
     console.print(f"exported in {time.perf_counter() - t0:.1f} s; validated against torch on the example pair")
 
 
@@ -189,24 +172,16 @@ def parity(
     for problem in report.problems:
         console.print(f"[bold red]FAIL:[/bold red] {problem}")
     if report.outputs:
-        table = Table(title=f"graph outputs over {report.pairs} pairs (atol {tol['graph_atol']:g}, rtol {tol['graph_rtol']:g})")
-        for col in ("output", "shape", "dtype", "max abs", "max rel", ""):
-            table.add_column(col, justify="right" if col.startswith("max") else "left")
-        for d in report.outputs:
-            table.add_row(d.name, str(d.shape), d.dtype, f"{d.max_abs:.2e}", f"{d.max_rel:.2e}", _mark(d.ok) if not d.problem else f"[red]{d.problem}")
-        console.print(table)
-        poses = Table(title=f"poses (<= {tol['rotation_rad']:g} rad, <= {tol['translation_m']:g} m)")
-        for col in ("pose", "rotation err (rad)", "translation err (m)", ""):
-            poses.add_column(col, justify="left" if col in ("pose", "") else "right")
-        for p in report.poses:
-            poses.add_row(p.name, f"{p.rotation_rad:.2e}", f"{p.translation_m:.2e}", _mark(p.ok))
-        console.print(poses)
-        nbrs = Table(title="cost-volume neighbour sets: torch search vs runtime kNN")
-        for col in ("level", "query points", "differing", ""):
-            nbrs.add_column(col)
-        for n in report.neighbours:
-            nbrs.add_row(str(n.level), str(n.queries), str(n.differing), _mark(n.ok))
-        console.print(nbrs)
+        outputs = [
+            (d.name, str(d.shape), d.dtype, f"{d.max_abs:.2e}", f"{d.max_rel:.2e}", f"[red]{d.problem}" if d.problem else _mark(d.ok)) for d in report.outputs
+        ]
+        title = f"graph outputs over {report.pairs} pairs (atol {tol['graph_atol']:g}, rtol {tol['graph_rtol']:g})"
+        console.print(_table(title, ("output", "shape", "dtype", "max abs", "max rel", ""), outputs, right=(3, 4)))
+        poses = [(p.name, f"{p.rotation_rad:.2e}", f"{p.translation_m:.2e}", _mark(p.ok)) for p in report.poses]
+        title = f"poses (<= {tol['rotation_rad']:g} rad, <= {tol['translation_m']:g} m)"
+        console.print(_table(title, ("pose", "rotation err (rad)", "translation err (m)", ""), poses, right=(1, 2)))
+        neighbours = [(str(n.level), str(n.queries), str(n.differing), _mark(n.ok)) for n in report.neighbours]
+        console.print(_table("cost-volume neighbour sets: torch search vs runtime kNN", ("level", "query points", "differing", ""), neighbours))
     if json_file is not None:
         atomic_write_text(json_file, json.dumps(report.to_dict(), indent=2) + "\n", overwrite=force)
     console.print("[bold green]PARITY OK[/bold green]" if report.ok else "[bold red]PARITY FAILED[/bold red]")
@@ -232,7 +207,7 @@ def run(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from snowlo.runtime.pipeline import TIMING_COLUMNS, run_sequence
+    from snowlo.runtime.pipeline import run_sequence
 
     columns = (TextColumn("[bold]odometry"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeRemainingColumn())
     with Progress(*columns, console=err_console, transient=True, disable=as_json) as progress:
@@ -246,30 +221,24 @@ def run(
         result = run_sequence(
             model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard, ground_alignment=ground_alignment
         )
-    stages = {c: float(np.median([row[c] for row in result.timings_ms])) for c in (*TIMING_COLUMNS, "total")}
-    summary = {
-        "run_dir": str(result.run_dir),
-        "frames": len(result.frames),
-        "frames_per_second": result.frames_per_second,
-        "median_ms": stages,
-        "ground_aligned_steps": result.ground_aligned_steps,
-        "replaced_steps": {str(k): v for k, v in result.replaced_steps.items()},
-        "metrics": result.metrics,
-    }
+    summary = result.summary()
     if as_json:
         print(json.dumps(summary, indent=2))
         return
-    table = Table(title=f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s")
-    table.add_column("stage")
-    table.add_column("median ms / frame", justify="right")
-    for name, ms in stages.items():
-        table.add_row(name, f"{ms:.1f}")
-    console.print(table)
-    if result.replaced_steps:
-        shown = ", ".join(f"{k} ({v})" for k, v in list(result.replaced_steps.items())[:5])
-        more = f" and {len(result.replaced_steps) - 5} more" if len(result.replaced_steps) > 5 else ""
-        count = len(result.replaced_steps)
-        console.print(f"[yellow]motion guard:[/yellow] replaced {count} implausible steps by the previous one: frames {shown}{more} (metadata.json lists all)")
+    console.print(
+        _table(
+            f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s",
+            ("stage", "median ms / frame"),
+            ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()),
+            right=(1,),
+        )
+    )
+    replaced = result.replaced_steps
+    if replaced:
+        shown = ", ".join(f"{k} ({v})" for k, v in list(replaced.items())[:5]) + (f" and {len(replaced) - 5} more" if len(replaced) > 5 else "")
+        console.print(
+            f"[yellow]motion guard:[/yellow] replaced {len(replaced)} implausible steps by the previous one: frames {shown} (metadata.json lists all)"
+        )
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
@@ -411,12 +380,10 @@ def snow(
     if as_json:
         print(json.dumps({k: vars(v) for k, v in scores.items()}, indent=2))
         return
-    table = Table(title=f"falling-snow removal on {used} scans of {name} (label {FALLING_SNOW})")
-    for col in ("method", "ms / frame", "precision", "recall"):
-        table.add_column(col, justify="left" if col == "method" else "right")
-    for method, r in scores.items():
-        table.add_row(method, f"{r.ms_per_frame:.2f}", f"{r.precision:.3f}", f"{r.recall:.3f}")
-    console.print(table)
+    rows = [(method, f"{r.ms_per_frame:.2f}", f"{r.precision:.3f}", f"{r.recall:.3f}") for method, r in scores.items()]
+    console.print(
+        _table(f"falling-snow removal on {used} scans of {name} (label {FALLING_SNOW})", ("method", "ms / frame", "precision", "recall"), rows, right=(1, 2, 3))
+    )
 
 
 @app.command()
@@ -439,10 +406,17 @@ def accuracy(
 
 
 def _metrics_table(metrics: dict, title: str) -> Table:
-    table = Table(title=title, caption=f"segments: {metrics['segments']}")
-    for col in ("t_rel (%)", "r_rel (deg/100 m)", "ATE (m)"):
-        table.add_column(col, justify="right")
-    table.add_row(f"{metrics['t_rel_percent']:.3f}", f"{metrics['r_rel_deg_per_100m']:.3f}", f"{metrics['ate_m']:.3f}")
+    row = (f"{metrics['t_rel_percent']:.3f}", f"{metrics['r_rel_deg_per_100m']:.3f}", f"{metrics['ate_m']:.3f}")
+    return _table(title, ("t_rel (%)", "r_rel (deg/100 m)", "ATE (m)"), [row], right=(0, 1, 2), caption=f"segments: {metrics['segments']}")
+
+
+def _table(title: str, columns: tuple[str, ...], rows, right: tuple[int, ...] = (), caption: str | None = None) -> Table:
+    """A rich table; the columns whose index is in ``right`` are right-aligned (numbers)."""
+    table = Table(title=title, caption=caption)
+    for i, col in enumerate(columns):
+        table.add_column(col, justify="right" if i in right else "left")
+    for row in rows:
+        table.add_row(*row)
     return table
 
 

@@ -47,6 +47,18 @@ class RunResult:
     def frames_per_second(self) -> float:
         return len(self.frames) / self.wall_s if self.wall_s else float("nan")
 
+    def summary(self) -> dict:
+        """What ``snowlo run`` prints (``--json``): the run folder, median stage times, post-processing, metrics."""
+        return {
+            "run_dir": str(self.run_dir),
+            "frames": len(self.frames),
+            "frames_per_second": self.frames_per_second,
+            "median_ms": {c: float(np.median([row[c] for row in self.timings_ms])) for c in (*TIMING_COLUMNS, "total")},
+            "ground_aligned_steps": self.ground_aligned_steps,
+            "replaced_steps": {str(k): v for k, v in self.replaced_steps.items()},
+            "metrics": self.metrics,
+        }
+
 
 def new_run_dir(out_root: Path, name: str) -> Path:
     stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
