@@ -57,6 +57,10 @@ def exported_small(tmp_path_factory):
     with torch.no_grad():  # the initial flow outputs are near zero; scale them so poses really move
         for head in model.flow_heads:
             head.to_flow.weight.mul_(30.0)
+        # and weights decayed to denormals, as in the shipped checkpoint's dead attention: every test
+        # of this model (parity included) then runs the graphs with them exported as 0
+        model.encoder.ppwp.mpwp.w_q2.weight.fill_(2.8e-37)
+        model.flow_heads[0].to_flow.weight[0, 0] = 1e-33
     ckpt = save_checkpoint(model, root / "small.pt")
     return ckpt, export_model(ckpt, root / "model")
 

@@ -58,16 +58,13 @@ def test_model_directory_contents(small):
     assert "n0" in manifest["graphs"]["encoder"]["inputs"][0]["dims"]
 
 
-def test_graphs_gather_rows_and_tiny_weights_export_as_zero(tmp_path):
+def test_graphs_gather_rows_and_tiny_weights_export_as_zero(small):
     # rows are gathered with Gather (no GatherElements over an index expanded to every channel), and
-    # weights that decayed to denormals are written as 0 and counted in the manifest
-    torch.manual_seed(0)
-    model = SnowLO(ModelConfig.small())
-    with torch.no_grad():
-        model.encoder.ppwp.mpwp.w_q2.weight.fill_(2.8e-37)
-        model.flow_heads[0].to_flow.weight[0, 0] = 1e-33
-    ckpt = save_checkpoint(model, tmp_path / "decayed.pt")
-    model_dir = export_model(ckpt, tmp_path / "model")
+    # weights that decayed to denormals (conftest puts some in) are written as 0 and counted in the
+    # manifest; test_parity_small_config_at_two_point_counts compares the unflushed checkpoint with them
+    ckpt, model_dir = small
+    model = load_checkpoint(ckpt)
+    assert 0 < model.encoder.ppwp.mpwp.w_q2.weight.abs().max() < 1e-30
     manifest = json.loads((model_dir / "manifest.json").read_text())
     flushed = manifest["flushed_weights"]
     expected = {"encoder.ppwp.mpwp.w_q2.weight": model.encoder.ppwp.mpwp.w_q2.weight.numel(), "flow_heads.0.to_flow.weight": 1}
@@ -79,7 +76,6 @@ def test_graphs_gather_rows_and_tiny_weights_export_as_zero(tmp_path):
         for init in graph.graph.initializer:
             values = np.abs(onnx.numpy_helper.to_array(init))
             assert not ((values > 0) & (values < 1e-30)).any(), (name, init.name)
-    assert check_parity(ckpt, model_dir, frames=2).ok  # the checkpoint as it is vs the flushed graphs
 
 
 def test_export_refuses_to_overwrite_and_names_the_folder(small, tmp_path):
