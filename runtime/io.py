@@ -46,8 +46,10 @@ def read_scan(path: str | Path) -> Scan:
         if size % 16:
             raise ScanError(f"{path}: size {size} bytes is not a multiple of 16 (KITTI .bin is float32 x, y, z, intensity)")
         data = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
+        _check_sensor_range(path, data)
         return Scan(data[:, :3], data[:, 3], name=str(path))
     if suffix == ".npy":
+        _check_npy_header(path)
         try:
             data = np.load(path, allow_pickle=False)
         except ValueError as exc:
@@ -60,6 +62,46 @@ def read_scan(path: str | Path) -> Scan:
     if suffix in (".pcd", ".ply"):
         return _read_point_file(path)
     raise ScanError(f"{path}: unsupported scan format {suffix!r} (supported: {', '.join(SCAN_SUFFIXES)})")
+
+
+MAX_SENSOR_RANGE = 1e4  # m: no LiDAR return is farther; values beyond it mean a wrong file layout
+
+
+def _plausible(rows: np.ndarray) -> float:
+    """Share of (x, y, z, intensity) rows that a sensor could have written: finite, within range."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        ok = np.isfinite(rows).all(axis=1) & (np.abs(rows[:, :3]) <= MAX_SENSOR_RANGE).all(axis=1)
+    return float(ok.mean()) if len(rows) else 1.0
+
+
+def _check_sensor_range(path: Path, data: np.ndarray) -> None:
+    """A KITTI .bin is float32; float64 values read as float32 are mostly out of any sensor's range."""
+    if _plausible(data) >= 0.5:
+        return
+    size = path.stat().st_size
+    if size % 32 == 0 and _plausible(np.fromfile(path, dtype=np.float64).reshape(-1, 4)) >= 0.99:
+        raise ScanError(
+            f"{path}: holds float64 values (as float32 most are beyond any sensor's range, as float64 they are plausible); "
+            "KITTI .bin is float32 x, y, z, intensity: re-save it with .astype(np.float32)"
+        )
+    raise ScanError(f"{path}: most (x, y, z, intensity) rows are NaN, inf or beyond {MAX_SENSOR_RANGE:g} m: not a KITTI float32 .bin scan")
+
+
+def _check_npy_header(path: Path) -> None:
+    """The shape and dtype an .npy header claims, checked against the file's size before loading."""
+    with open(path, "rb") as f:
+        try:
+            version = np.lib.format.read_magic(f)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read(f)
+        except (ValueError, OSError) as exc:
+            raise ScanError(f"{path}: not a numpy array file ({exc})") from None
+        held = path.stat().st_size - f.tell()
+    need = int(np.prod(shape, dtype=object)) * dtype.itemsize
+    if dtype.hasobject:
+        raise ScanError(f"{path}: holds Python objects, not numbers")
+    if need > held:
+        raise ScanError(f"{path}: header says shape {tuple(shape)} {dtype} ({need} bytes), the file holds {held}")
 
 
 def _read_point_file(path: Path) -> Scan:

@@ -36,9 +36,11 @@ class ModelDir:
     manifest: dict
     config: ModelConfig
     specs: dict[str, GraphSpec]
+    graph_files: dict[str, Path]  # the file each graph was read from
+    graph_bytes: dict[str, bytes]  # exactly the bytes that were hashed: sessions are made from these
 
     def graph_path(self, name: str) -> Path:
-        return self.path / self.specs[name].file
+        return self.graph_files[name]
 
     @property
     def tolerances(self) -> dict[str, float]:
@@ -75,20 +77,39 @@ def open_model_dir(path: str | Path) -> ModelDir:
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelDirError(f"{manifest_path}: invalid model config ({exc})") from None
     specs = {spec.name: spec for spec in graph_specs(config)}
-    graphs = manifest.get("graphs", {})
+    graphs = manifest.get("graphs")
+    if not isinstance(graphs, dict):
+        raise ModelDirError(f"{manifest_path}: 'graphs' must be a table of graph entries, got {type(graphs).__name__}")
+    files, blobs = {}, {}
     for name, spec in specs.items():
         entry = graphs.get(name)
-        if entry is None:
-            raise ModelDirError(f"{manifest_path}: no entry for graph {name!r}")
-        file = path / entry["file"]
-        if not file.is_file():
-            raise ModelDirError(f"{file}: graph {name!r} is missing from the model directory")
-        digest = sha256_file(file)
+        if not isinstance(entry, dict):
+            raise ModelDirError(f"{manifest_path}: no entry for graph {name!r}" if entry is None else f"{manifest_path}: graph {name!r} must be a table")
+        for key in ("file", "sha256"):
+            if not isinstance(entry.get(key), str) or not entry[key]:
+                raise ModelDirError(f"{manifest_path}: graph {name!r} has no {key!r} (a non-empty string)")
+        file = _graph_file(path, manifest_path, name, entry["file"])
+        blob = file.read_bytes()  # hashed and loaded from these very bytes: no swap in between
+        digest = hashlib.sha256(blob).hexdigest()
         if digest != entry["sha256"]:
             raise ModelDirError(
                 f"{file}: sha256 {digest[:12]}... does not match the manifest ({entry['sha256'][:12]}...); "
                 "the file was modified or corrupted. Re-export the model."
             )
-        if entry.get("inputs") and [t["name"] for t in entry["inputs"]] != spec.input_names:
+        if entry.get("inputs") and [t.get("name") if isinstance(t, dict) else None for t in entry["inputs"]] != spec.input_names:
             raise ModelDirError(f"{file}: graph inputs differ from what this snowlo expects for {name!r}")
-    return ModelDir(path, manifest, config, specs)
+        files[name], blobs[name] = file, blob
+    return ModelDir(path, manifest, config, specs, files, blobs)
+
+
+def _graph_file(folder: Path, manifest_path: Path, name: str, file: str) -> Path:
+    """A graph's file: a plain file name inside the model directory, refused before anything is read
+    if it is absolute, climbs out with '..', names a subfolder or is a link out of the folder."""
+    if Path(file).name != file or file in (".", ".."):
+        raise ModelDirError(f"{manifest_path}: graph {name!r} file {file!r} must be a plain file name inside {folder}")
+    resolved = (folder / file).resolve()
+    if resolved.parent != folder.resolve():
+        raise ModelDirError(f"{manifest_path}: graph {name!r} file {file!r} resolves outside {folder} (a link?)")
+    if not resolved.is_file():
+        raise ModelDirError(f"{folder / file}: graph {name!r} is missing from the model directory")
+    return folder / file

@@ -39,9 +39,15 @@ class InputError(ValueError):
 class GraphSession:
     """One onnxruntime session, fed and checked by its GraphSpec."""
 
-    def __init__(self, path: Path, spec: GraphSpec, options: ort.SessionOptions):
+    def __init__(self, path: Path, model: bytes, spec: GraphSpec, options: ort.SessionOptions):
+        """``model``: the graph's bytes as verified against the manifest (``path`` names it in errors).
+        From bytes, onnxruntime cannot follow external-data references, so none are ever read."""
         self.spec = spec
-        self.session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+        try:
+            self.session = ort.InferenceSession(model, options, providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime's own error types (Fail, InvalidGraph, ...)
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ModelDirError(f"{path}: onnxruntime cannot load this graph ({first}); snowlo loads self-contained graphs only (no external data)") from None
         self.on_run: Callable[[dict[str, np.ndarray]], object] | None = None  # sees each run's feeds (bench replays them)
 
     def run(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -180,7 +186,9 @@ class Odometry:
             self.config = dataclasses.replace(self.config, use_mask=use_mask)
         self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
         options = session_options(threads)
-        self.sessions = {name: GraphSession(self.model_dir.graph_path(name), spec, options) for name, spec in self.model_dir.specs.items()}
+        self.sessions = {
+            name: GraphSession(self.model_dir.graph_path(name), self.model_dir.graph_bytes[name], spec, options) for name, spec in self.model_dir.specs.items()
+        }
         self.timings_ms: dict[str, float] = {}
         self.postprocess = StepPostprocess(ground_alignment, motion_limits)
         self.reset()
@@ -194,7 +202,11 @@ class Odometry:
 
     def register(self, scan: Scan) -> np.ndarray:
         """Add the next scan; returns its world pose (the first scan's sensor frame is the world)."""
-        current = self.encode(self.prepare(scan))
+        return self.register_frame(self.prepare(scan))
+
+    def register_frame(self, frame: Frame) -> np.ndarray:
+        """``register`` for a scan already through ``prepare`` (which may run ahead, in another thread)."""
+        current = self.encode(frame)
         self.last = StepRecord()
         if self._previous is not None:
             t0 = time.perf_counter()

@@ -1,0 +1,140 @@
+"""Model directories and scan files as an attacker or a careless user would make them (issue: hardening).
+
+Each test builds its own bad input from a real exported model directory or real files."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+
+from snowlo.runtime.io import ScanError, read_scan
+from snowlo.runtime.manifest import ModelDirError, open_model_dir, sha256_file
+from snowlo.runtime.odometry import Odometry
+from snowlo.sim.synthetic import scene_points
+
+from .conftest import run_cli
+
+
+@pytest.fixture
+def model_copy(exported_small, tmp_path):
+    _, model_dir = exported_small
+    copy = tmp_path / "model"
+    shutil.copytree(model_dir, copy)
+    return copy
+
+
+@pytest.fixture
+def scans(tmp_path):
+    folder = tmp_path / "scans"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(2):
+        xyz, _ = scene_points(5000, rng)
+        np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float32).tofile(folder / f"{i}.bin")
+    return folder
+
+
+def _edit_manifest(model_dir, edit) -> None:
+    path = model_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    edit(manifest)
+    path.write_text(json.dumps(manifest))
+
+
+def test_the_bytes_that_were_hashed_are_the_bytes_that_are_loaded(model_copy):
+    # the manifest points the encoder at an intact copy; the file the spec names is then tampered with
+    shutil.copy(model_copy / "encoder.onnx", model_copy / "encoder_copy.onnx")
+    _edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file="encoder_copy.onnx"))
+    with open(model_copy / "encoder.onnx", "r+b") as f:
+        f.seek(200)
+        f.write(b"\xff" * 16)
+    model = open_model_dir(model_copy)
+    assert model.graph_path("encoder").name == "encoder_copy.onnx"
+    assert model.graph_bytes["encoder"] == (model_copy / "encoder_copy.onnx").read_bytes()
+    Odometry(model_copy)  # sessions come from the verified bytes, so the tampered file is never run
+
+
+@pytest.mark.parametrize("file", ["/etc/hostname", "../model/encoder.onnx", "sub/encoder.onnx", ".."])
+def test_graph_files_outside_the_folder_are_refused_before_reading(model_copy, scans, file):
+    _edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file=file))
+    with pytest.raises(ModelDirError, match="must be a plain file name inside"):
+        open_model_dir(model_copy)
+    out = run_cli("run", str(model_copy), str(scans), "--out", str(scans.parent / "runs"))
+    assert out.returncode == 2 and "plain file name" in out.stderr
+
+
+def test_a_link_out_of_the_folder_is_refused(model_copy, tmp_path):
+    outside = tmp_path / "outside.onnx"
+    shutil.copy(model_copy / "encoder.onnx", outside)
+    (model_copy / "encoder.onnx").unlink()
+    (model_copy / "encoder.onnx").symlink_to(outside)
+    with pytest.raises(ModelDirError, match="resolves outside"):
+        open_model_dir(model_copy)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (lambda m: m["graphs"]["encoder"].pop("sha256"), "graph 'encoder' has no 'sha256'"),
+        (lambda m: m["graphs"]["flow_head0"].pop("file"), "graph 'flow_head0' has no 'file'"),
+        (lambda m: m["graphs"]["encoder"].update(file=None), "graph 'encoder' has no 'file'"),
+        (lambda m: m.update(graphs=list(m["graphs"].values())), "'graphs' must be a table"),
+        (lambda m: m["graphs"].update(encoder="encoder.onnx"), "graph 'encoder' must be a table"),
+        (lambda m: m["graphs"].pop("flow_head2"), "no entry for graph 'flow_head2'"),
+    ],
+)
+def test_malformed_manifest_entries_are_one_line_errors(model_copy, scans, edit, message):
+    _edit_manifest(model_copy, edit)
+    with pytest.raises(ModelDirError, match=message):
+        open_model_dir(model_copy)
+    out = run_cli("run", str(model_copy), str(scans), "--out", str(scans.parent / "runs"))
+    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("where", ["inside", "outside"])
+def test_graphs_with_external_data_are_refused(model_copy, tmp_path, where):
+    # a graph re-saved with its weights in a separate file (and its sha256 updated to match)
+    graph = onnx.load(model_copy / "flow_head3.onnx")
+    onnx.save_model(graph, model_copy / "flow_head3.onnx", save_as_external_data=True, all_tensors_to_one_file=True, location="weights.bin", size_threshold=0)
+    if where == "outside":  # the references point out of the folder, where the data now lies
+        shutil.move(model_copy / "weights.bin", tmp_path / "outside-weights.bin")
+        graph = onnx.load(model_copy / "flow_head3.onnx", load_external_data=False)
+        for tensor in graph.graph.initializer:
+            for entry in tensor.external_data:
+                if entry.key == "location":
+                    entry.value = "../outside-weights.bin"
+        onnx.save_model(graph, model_copy / "flow_head3.onnx")
+    digest = sha256_file(model_copy / "flow_head3.onnx")
+    _edit_manifest(model_copy, lambda m: m["graphs"]["flow_head3"].update(sha256=digest))
+    with pytest.raises(ModelDirError, match=r"flow_head3\.onnx: onnxruntime cannot load this graph .*no external data"):
+        Odometry(model_copy)
+
+
+def test_npy_header_is_checked_against_the_file_size(tmp_path):
+    path = tmp_path / "huge.npy"
+    np.save(path, np.zeros((4, 4), np.float32))
+    path.write_bytes(_npy_with_shape(path.read_bytes(), "(10000000000, 4)"))
+    with pytest.raises(ScanError, match=r"huge\.npy: header says shape \(10000000000, 4\) float32 \(160000000000 bytes\), the file holds 64"):
+        read_scan(path)
+
+
+def _npy_with_shape(raw: bytes, shape: str) -> bytes:
+    """An .npy v1 file whose header claims ``shape``, with the original data after it."""
+    length = int.from_bytes(raw[8:10], "little")
+    header = raw[10 : 10 + length].decode("latin1")
+    start = header.index("'shape': ") + len("'shape': ")
+    header = header[:start] + shape + header[header.index(")", start) + 1 :]
+    header = header.rstrip("\n").rstrip() + " "
+    header = header + " " * ((64 - (10 + len(header) + 1) % 64) % 64) + "\n"
+    return raw[:8] + len(header).to_bytes(2, "little") + header.encode("latin1") + raw[10 + length :]
+
+
+def test_float64_bin_is_named_as_such(tmp_path, rng):
+    xyz, _ = scene_points(4000, rng)
+    np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float64).tofile(tmp_path / "double.bin")
+    with pytest.raises(ScanError, match=r"double\.bin: .*float64"):
+        read_scan(tmp_path / "double.bin")
