@@ -32,12 +32,18 @@ def format_tum(poses: np.ndarray, stamps: np.ndarray) -> str:
     return "".join(lines)
 
 
+# KITTI poses are written with 6-9 significant digits; a rotation further from orthonormal than this is
+# not a rounding of one (a scaled, sheared or singular matrix)
+ROTATION_TOL = 1e-4
+QUAT_NORM_TOL = 1e-3
+
+
 def read_poses(path: str | Path) -> np.ndarray:
     """(N, 4, 4) from a KITTI (12 columns) or TUM (8 columns) file; errors name the file and line."""
     path = Path(path)
     if not path.is_file():
         raise PoseFileError(f"{path}: no such pose file")
-    rows = []
+    rows, numbers = [], []
     for number, line in enumerate(path.read_text().splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -46,21 +52,33 @@ def read_poses(path: str | Path) -> np.ndarray:
             rows.append([float(v) for v in line.split()])
         except ValueError:
             raise PoseFileError(f"{path}:{number}: not a line of numbers") from None
+        numbers.append(number)
     if not rows:
         raise PoseFileError(f"{path}: no poses")
     widths = {len(r) for r in rows}
+    if widths not in ({12}, {8}):
+        raise PoseFileError(f"{path}: lines have {sorted(widths)} numbers; expected 12 (KITTI) or 8 (TUM) on every line")
+    data = np.asarray(rows)
+    for number, row in zip(numbers, data):
+        if not np.isfinite(row).all():
+            raise PoseFileError(f"{path}:{number}: NaN or inf in the pose")
+    poses = np.tile(np.eye(4), (len(data), 1, 1))
     if widths == {12}:
-        data = np.asarray(rows).reshape(-1, 3, 4)
-        poses = np.tile(np.eye(4), (len(data), 1, 1))
-        poses[:, :3] = data
-        return poses
-    if widths == {8}:
-        data = np.asarray(rows)
-        poses = np.tile(np.eye(4), (len(data), 1, 1))
-        poses[:, :3, :3] = Rotation.from_quat(data[:, 4:8]).as_matrix()
+        poses[:, :3] = data.reshape(-1, 3, 4)
+    else:
+        quats = data[:, 4:8]
+        norms = np.linalg.norm(quats, axis=1)
+        for number, norm in zip(numbers, norms):
+            if abs(norm - 1.0) > QUAT_NORM_TOL:
+                raise PoseFileError(f"{path}:{number}: quaternion norm {norm:.6g} is not 1 (not a rotation)")
+        poses[:, :3, :3] = Rotation.from_quat(quats).as_matrix()
         poses[:, :3, 3] = data[:, 1:4]
-        return poses
-    raise PoseFileError(f"{path}: lines have {sorted(widths)} numbers; expected 12 (KITTI) or 8 (TUM) on every line")
+    for number, rotation in zip(numbers, poses[:, :3, :3]):
+        error = np.abs(rotation.T @ rotation - np.eye(3)).max()
+        if error > ROTATION_TOL or np.linalg.det(rotation) < 0:
+            what = "a reflection" if np.linalg.det(rotation) < 0 else f"R^T R differs from I by {error:.3g}"
+            raise PoseFileError(f"{path}:{number}: not a rigid pose ({what}; scaled, sheared or singular rotation)")
+    return poses
 
 
 def read_tum_stamps(path: str | Path) -> np.ndarray:

@@ -138,3 +138,20 @@ def test_float64_bin_is_named_as_such(tmp_path, rng):
     np.c_[xyz, rng.uniform(0, 1, len(xyz))].astype(np.float64).tofile(tmp_path / "double.bin")
     with pytest.raises(ScanError, match=r"double\.bin: .*float64"):
         read_scan(tmp_path / "double.bin")
+
+
+@pytest.mark.parametrize(
+    ("row", "message"),
+    [
+        ("2 0 0 0 0 2 0 0 0 0 2 0", "not a rigid pose"),  # scaled rotation
+        ("1 0 0 0 0 1 0 0 0 0 0 0", "not a rigid pose"),  # singular
+        ("1 0 0 nan 0 1 0 0 0 0 1 0", "NaN or inf"),
+        ("-1 0 0 0 0 1 0 0 0 0 1 0", "not a rigid pose (a reflection"),
+    ],
+)
+def test_eval_refuses_non_rigid_poses_naming_file_and_line(tmp_path, row, message):
+    good = "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 1 0 1 0 0 0 0 1 0\n"
+    (tmp_path / "est.txt").write_text(good + "1 0 0 2 0 1 0 0 0 0 1 0\n")
+    (tmp_path / "gt.txt").write_text(good + row + "\n")
+    out = run_cli("eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"))
+    assert out.returncode == 2 and f"gt.txt:3: {message}" in out.stderr and "Traceback" not in out.stderr
