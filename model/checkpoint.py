@@ -70,6 +70,13 @@ def load_checkpoint(path: str | os.PathLike) -> SnowLO:
     model = SnowLO(config)
     expected = model.state_dict()
     state = payload["state_dict"]
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: 'state_dict' is a {type(state).__name__}, not a table of tensors")
+    for key, value in state.items():
+        if not isinstance(value, torch.Tensor):
+            raise CheckpointError(f"{path}: state_dict entry {key!r} is a {type(value).__name__}, not a tensor")
+        if value.is_floating_point() and not torch.isfinite(value).all():
+            raise CheckpointError(f"{path}: state_dict entry {key!r} holds NaN or inf values (a diverged training run?)")
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
     mismatched = [

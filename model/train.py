@@ -31,7 +31,7 @@ from ..runtime.io import read_scan
 from ..runtime.metrics import evaluate_trajectory
 from ..runtime.poses import compose_steps
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
 from .network import SnowLO
@@ -131,16 +131,22 @@ def train(
     ``init`` starts a new run from a checkpoint's weights and config (fine-tuning).
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     sequences = [open_sequence(p) for p in data]
+    val_seq = open_sequence(val_data) if val_data else None
     if resume:
         run = resume_run(out_dir / "last.pt", model_config, train_config, epochs)
     else:
         run = start_run(out_dir / "last.pt", model_config, train_config, epochs, init)
-    dataset = PairDataset(sequences, run.model.config, run.config.frame_skips)
-    val_seq = open_sequence(val_data) if val_data else None
+    loader = pair_loader(PairDataset(sequences, run.model.config, run.config.frame_skips), run.config)
+    created = not out_dir.exists()
+    out_dir.mkdir(parents=True, exist_ok=True)
     for epoch in range(len(run.history), run.config.epochs):
-        log = train_epoch(run, dataset, epoch, on_step)
+        try:
+            log = train_epoch(run, loader, epoch, on_step)
+        except (ValueError, OSError) as exc:  # a bad scan: no empty run folder is left behind
+            if created and not any(out_dir.iterdir()):
+                out_dir.rmdir()
+            raise _from_worker(exc) from None
         if val_seq is not None:
             network, aligned = validate(run.model, val_seq)
             log.val_t_rel, log.val_r_rel, log.val_ate = network
@@ -151,6 +157,16 @@ def train(
         if on_epoch:
             on_epoch(log)
     return run.history
+
+
+def _from_worker(exc: Exception) -> Exception:
+    """The scan's own error, without the DataLoader worker's traceback that torch wraps it in
+    ("Caught ScanError in DataLoader worker process 0. Original Traceback ...: <message>")."""
+    text = str(exc).strip()
+    if text.startswith("Caught ") and "Original Traceback" in text:
+        last = text.splitlines()[-1]
+        return type(exc)(last.split(": ", 1)[1] if ": " in last else last)
+    return exc
 
 
 def _optimiser(model: SnowLO, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
@@ -181,7 +197,9 @@ def resume_run(last: Path, model_config: ModelConfig | None, train_config: Train
     if not last.is_file():
         raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
     model = load_checkpoint(last)
-    state = torch.load(last, map_location="cpu", weights_only=True)["meta"]["training"]
+    state = read_checkpoint(last)["meta"].get("training")
+    if not isinstance(state, dict) or not {"optimiser", "scheduler", "train_config", "history"} <= set(state):
+        raise CheckpointError(f"{last}: not a resumable training checkpoint (no optimiser state); start a new run with --init {last}")
     if model_config is not None and model_config != model.config:
         raise ValueError(f"{last}: was trained with a different model config than the one given")
     stored = TrainConfig.from_dict(json.loads(state["train_config"]))
@@ -196,15 +214,44 @@ def resume_run(last: Path, model_config: ModelConfig | None, train_config: Train
     return RunState(model, stored, optimiser, scheduler, [EpochLog(**row) for row in json.loads(state["history"])])
 
 
-def train_epoch(run: RunState, dataset: PairDataset, epoch: int, on_step: Callable[[int, int, float], None] | None) -> EpochLog:
+class EpochOrder(torch.utils.data.Sampler):
+    """Each epoch's pairs: a permutation (and subset) seeded by (seed, epoch); ``epoch`` is set per pass."""
+
+    def __init__(self, pairs: int, cfg: TrainConfig):
+        self.pairs, self.cfg, self.epoch = pairs, cfg, 0
+
+    def order(self) -> list[int]:
+        order = np.random.default_rng([self.cfg.seed, self.epoch]).permutation(self.pairs)
+        return order[: self.cfg.pairs_per_epoch].tolist() if self.cfg.pairs_per_epoch else order.tolist()
+
+    def __iter__(self):
+        return iter(self.order())
+
+    def __len__(self) -> int:
+        return min(self.pairs, self.cfg.pairs_per_epoch or self.pairs)
+
+
+def pair_loader(dataset: PairDataset, cfg: TrainConfig) -> DataLoader:
+    """One loader for the whole run. Its workers are started once, from a fresh forkserver process:
+    workers forked from the training process itself deadlock in OpenMP (pykdtree's kd-tree, used by
+    validation in the parent) on their first parallel query."""
+    workers = cfg.workers > 0
+    return DataLoader(
+        dataset,
+        batch_size=cfg.batch_size,
+        sampler=EpochOrder(len(dataset), cfg),
+        num_workers=cfg.workers,
+        collate_fn=collate,
+        persistent_workers=workers,
+        multiprocessing_context="forkserver" if workers else None,
+    )
+
+
+def train_epoch(run: RunState, loader: DataLoader, epoch: int, on_step: Callable[[int, int, float], None] | None) -> EpochLog:
     """One pass over this epoch's pairs (an order, and a subset, seeded by (seed, epoch))."""
     cfg, model = run.config, run.model
     t0 = time.perf_counter()
-    order = np.random.default_rng([cfg.seed, epoch]).permutation(len(dataset))
-    if cfg.pairs_per_epoch:
-        order = order[: cfg.pairs_per_epoch]
-    subset = torch.utils.data.Subset(dataset, order.tolist())
-    loader = DataLoader(subset, batch_size=cfg.batch_size, shuffle=False, num_workers=cfg.workers, collate_fn=collate, persistent_workers=False)
+    loader.sampler.epoch = epoch
     torch.manual_seed(cfg.seed * 1000 + epoch)
     losses = []
     for step, (source, target) in enumerate(loader):

@@ -155,3 +155,45 @@ def test_eval_refuses_non_rigid_poses_naming_file_and_line(tmp_path, row, messag
     (tmp_path / "gt.txt").write_text(good + row + "\n")
     out = run_cli("eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"))
     assert out.returncode == 2 and f"gt.txt:3: {message}" in out.stderr and "Traceback" not in out.stderr
+
+
+def _small_sequence(tmp_path, name="seq"):
+    from snowlo.sim.simulator import SimConfig, write_sequence
+
+    return write_sequence(tmp_path / name, SimConfig(frames=4, snow="none", seed=41))
+
+
+def test_train_with_an_empty_scan_names_it_and_leaves_no_folder(tmp_path):
+    seq = _small_sequence(tmp_path)
+    (seq / "velodyne" / "000002.bin").write_bytes(b"")
+    from snowlo.runtime.config import ModelConfig
+
+    config = tmp_path / "cfg.json"
+    train_table = {"epochs": 1, "batch_size": 1, "workers": 1, "frame_skips": [1]}  # one worker: the error crosses a process
+    config.write_text(json.dumps({"model": ModelConfig.small().to_dict(), "train": train_table}))
+    out = run_cli("train", str(seq), "--config", str(config), "--out", str(tmp_path / "run"))
+    assert out.returncode == 2 and "000002.bin" in out.stderr and "no finite points" in out.stderr
+    assert "Traceback" not in out.stderr and "DataLoader worker" not in out.stderr and out.stderr.count("error:") == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_resume_of_a_checkpoint_without_training_state(tmp_path, exported_small):
+    ckpt, _ = exported_small
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(ckpt, run / "last.pt")
+    out = run_cli("train", str(_small_sequence(tmp_path)), "--out", str(run), "--resume")
+    assert out.returncode == 2 and "last.pt: not a resumable training checkpoint" in out.stderr
+
+
+@pytest.mark.parametrize(("bad", "message"), [(7, "is a int, not a tensor"), (float("nan"), "holds NaN or inf values")])
+def test_checkpoints_with_a_non_tensor_or_nan_weights(tmp_path, exported_small, bad, message):
+    import torch
+
+    ckpt, _ = exported_small
+    payload = torch.load(ckpt, weights_only=True)
+    key = "encoder.pyramid.lift.0.weight"
+    payload["state_dict"][key] = bad if isinstance(bad, int) else torch.full_like(payload["state_dict"][key], bad)
+    torch.save(payload, tmp_path / "bad.pt")
+    out = run_cli("export", str(tmp_path / "bad.pt"), str(tmp_path / "model"))
+    assert out.returncode == 2 and f"'{key}' {message}" in out.stderr and not (tmp_path / "model").exists()
