@@ -200,6 +200,7 @@ def run(
     ground_alignment: bool = typer.Option(
         True, "--ground-alignment/--no-ground-alignment", help="Take each step's z, roll and pitch from the two scans' ground planes (runtime/ground.py)."
     ),
+    overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while the graphs of this one run (same poses)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
@@ -215,24 +216,16 @@ def run(
         t0 = time.perf_counter()
 
         def on_frame(done: int, total: int) -> None:
-            elapsed = time.perf_counter() - t0
-            progress.update(task, completed=done, total=total, fps=f"{done / elapsed:.1f}")
+            progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
-        result = run_sequence(
-            model_dir, data, out, threads=threads, start=start, max_frames=max_frames, on_frame=on_frame, guard=guard, ground_alignment=ground_alignment
-        )
+        options = dict(threads=threads, start=start, max_frames=max_frames, guard=guard, ground_alignment=ground_alignment, overlap=overlap)
+        result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
     if as_json:
         print(json.dumps(summary, indent=2))
         return
-    console.print(
-        _table(
-            f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s",
-            ("stage", "median ms / frame"),
-            ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()),
-            right=(1,),
-        )
-    )
+    title = f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s"
+    console.print(_table(title, ("stage", "median ms / frame"), ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()), right=(1,)))
     replaced = result.replaced_steps
     if replaced:
         shown = ", ".join(f"{k} ({v})" for k, v in list(replaced.items())[:5]) + (f" and {len(replaced) - 5} more" if len(replaced) > 5 else "")

@@ -225,12 +225,18 @@ class Odometry:
 
     # ----- steps -----
     def prepare(self, scan: Scan) -> Frame:
+        frame, timings = self.prepare_timed(scan)
+        self.timings_ms.update(timings)
+        return frame
+
+    def prepare_timed(self, scan: Scan) -> tuple[Frame, dict[str, float]]:
+        """``prepare`` that touches no state of the odometry: it may run in another thread while the
+        graphs of the previous scan run (``snowlo run`` overlaps the two)."""
         t0 = time.perf_counter()
         pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
         t1 = time.perf_counter()
         frame = frame_from_scan(scan, self.config, preprocessed=pre)
-        self.timings_ms.update(preprocess=(t1 - t0) * 1e3, pyramid=(time.perf_counter() - t1) * 1e3)
-        return frame
+        return frame, {"preprocess": (t1 - t0) * 1e3, "pyramid": (time.perf_counter() - t1) * 1e3}
 
     def encode(self, frame: Frame) -> EncodedFrame:
         t0 = time.perf_counter()

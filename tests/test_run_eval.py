@@ -128,3 +128,14 @@ def test_parity_on_scans_of_a_folder(sequence, exported_small):
     out = run("parity", str(ckpt), str(model_dir), "--data", str(sequence), "--frames", "3")
     assert out.returncode == 0, out.stdout + out.stderr
     assert "over 2 pairs" in out.stdout and "PARITY OK" in out.stdout
+
+
+def test_overlapped_preparation_gives_the_sequential_poses(sequence, exported_small, tmp_path):
+    # the next scan is read and prepared in a second thread while the graphs run: the same poses
+    from snowlo.runtime.pipeline import run_sequence
+
+    _, model_dir = exported_small
+    results = [run_sequence(model_dir, sequence, tmp_path / name, overlap=overlap) for name, overlap in (("seq", False), ("overlap", True))]
+    assert np.array_equal(results[0].poses, results[1].poses)
+    assert results[0].replaced_steps == results[1].replaced_steps
+    assert [row["frame"] for row in results[1].timings_ms] == list(range(6))
