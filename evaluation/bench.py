@@ -112,7 +112,26 @@ def runtime_rows(model_dir: str | Path, scans: list[Scan], repeat: int, threads:
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
     register = streaming_ms(odo.register, odo.reset, scans, repeat)
     rows.append((f"register(): streaming over {len(scans)} scans, per frame", register))
-    return rows, {"pair": pair, "register": register}
+    overlapped = overlapped_ms(odo, scans, repeat)
+    rows.append(("snowlo run's loop: next scan prepared while the graphs run, per frame", overlapped))
+    return rows, {"pair": pair, "register": register, "overlapped": overlapped}
+
+
+def overlapped_ms(odo, scans: list[Scan], repeat: int) -> float:
+    """Median wall time per frame of the run pipeline's overlapped loop (``runtime.pipeline.prepared_frames``)."""
+    from ..runtime.pipeline import prepared_frames
+
+    times = []
+    while len(times) < max(repeat, len(scans) - 1):
+        odo.reset()
+        t0 = time.perf_counter()
+        for i, (_, frame, _) in enumerate(prepared_frames(odo, scans, lambda scan: scan)):
+            odo.register_frame(frame)
+            now = time.perf_counter()
+            if i:  # the first frame has no pair and nothing to overlap with
+                times.append((now - t0) * 1e3)
+            t0 = now
+    return statistics.median(times)
 
 
 def streaming_ms(register: Callable[[Scan], object], reset: Callable[[], None], scans: list[Scan], repeat: int) -> float:
@@ -173,6 +192,7 @@ def run_bench(
         report.rows += rows
         if icp_ms is not None:
             report.ratios.append(("register() / ICP-po2pl", figures["register"] / icp_ms))
+            report.ratios.append(("snowlo run's overlapped loop / ICP-po2pl", figures["overlapped"] / icp_ms))
         if checkpoint is not None:
             name, torch_ms = torch_pair_ms(checkpoint, scans, repeat)
             report.rows.append((name, torch_ms))

@@ -12,7 +12,7 @@ import datetime
 import json
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from io import StringIO
@@ -24,7 +24,7 @@ import snowlo
 
 from .dataset import ScanSequence, open_sequence
 from .files import atomic_directory
-from .io import read_scan
+from .io import Scan, read_scan
 from .metrics import evaluate_trajectory
 from .odometry import GroundAlignment, MotionLimits, Odometry
 from .poses import format_kitti, format_tum
@@ -98,7 +98,7 @@ def run_sequence(
     lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     t0 = time.perf_counter()
-    for i, (index, frame, prepared_ms) in enumerate(_prepared_frames(odometry, sequence, frames, overlap)):
+    for i, (index, frame, prepared_ms) in enumerate(prepared_frames(odometry, frames, lambda index: read_scan(sequence.scans[index]), overlap)):
         odometry.timings_ms.clear()
         lidar_poses.append(odometry.register_frame(frame))
         if odometry.last.replaced:
@@ -119,23 +119,24 @@ def run_sequence(
     return result
 
 
-def _prepared_frames(odometry: Odometry, sequence: ScanSequence, frames: np.ndarray, overlap: bool):
-    """(index, prepared frame, {read, preprocess, pyramid} ms) in order; with ``overlap`` the next scan
-    is read and prepared in a worker thread while the caller registers the current one."""
+def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object], Scan], overlap: bool = True):
+    """(item, prepared frame, {read, preprocess, pyramid} ms) for each item in order, the scan being
+    ``read(item)``; with ``overlap`` the next one is read and prepared in a worker thread while the
+    caller registers the current one (a queue of one)."""
 
-    def prepare(index: int):
+    def prepare(item):
         t0 = time.perf_counter()
-        scan = read_scan(sequence.scans[index])
+        scan = read(item)
         read_ms = (time.perf_counter() - t0) * 1e3
         frame, timings = odometry.prepare_timed(scan)
-        return index, frame, {"read": read_ms, **timings}
+        return item, frame, {"read": read_ms, **timings}
 
     if not overlap:
-        yield from map(prepare, frames)
+        yield from map(prepare, items)
         return
     with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(prepare, frames[0])
-        for following in [*frames[1:], None]:
+        pending = pool.submit(prepare, items[0])
+        for following in [*items[1:], None]:
             current = pending.result()
             if following is not None:
                 pending = pool.submit(prepare, following)
