@@ -197,3 +197,14 @@ def test_checkpoints_with_a_non_tensor_or_nan_weights(tmp_path, exported_small, 
     torch.save(payload, tmp_path / "bad.pt")
     out = run_cli("export", str(tmp_path / "bad.pt"), str(tmp_path / "model"))
     assert out.returncode == 2 and f"'{key}' {message}" in out.stderr and not (tmp_path / "model").exists()
+
+
+def test_model_folders_get_the_users_umask(exported_small):
+    import os
+    import stat
+
+    umask = os.umask(0)
+    os.umask(umask)
+    _, model_dir = exported_small
+    assert stat.S_IMODE(model_dir.stat().st_mode) == 0o777 & ~umask  # mkdtemp alone gives 0700
+    assert all(stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask for f in model_dir.iterdir())
