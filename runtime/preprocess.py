@@ -79,6 +79,11 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         raise PreprocessError(f"{scan.name}: the scan has no finite points (empty or all NaN)")
     raw = xyz[finite]
     intensity = scan.intensity[finite] if scan.intensity is not None else None
+    if intensity is not None and intensity.min() < 0:  # the mask's ratio rule and MPWP's I / max(I) need I >= 0
+        raise PreprocessError(
+            f"{scan.name}: intensity has negative values (min {intensity.min():g}); snowlo expects returns >= 0 "
+            "(KITTI 0..1, Velodyne 0..255): rescale the field, or drop it to run without the mask"
+        )
     # crop at max_range
     keep = np.einsum("ij,ij->i", raw, raw) <= cfg.max_range**2
     lap("crop")

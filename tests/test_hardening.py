@@ -208,3 +208,13 @@ def test_model_folders_get_the_users_umask(exported_small):
     _, model_dir = exported_small
     assert stat.S_IMODE(model_dir.stat().st_mode) == 0o777 & ~umask  # mkdtemp alone gives 0700
     assert all(stat.S_IMODE(f.stat().st_mode) == 0o666 & ~umask for f in model_dir.iterdir())
+
+
+def test_negative_intensities_are_a_clear_error(tmp_path, exported_small):
+    rng = np.random.default_rng(2)
+    xyz, _ = scene_points(20000, rng)
+    np.c_[xyz, -rng.uniform(1, 5, len(xyz))].astype(np.float32).tofile(tmp_path / "neg.bin")
+    from snowlo.runtime.preprocess import PreprocessError, preprocess
+
+    with pytest.raises(PreprocessError, match=r"neg\.bin: intensity has negative values \(min -"):
+        preprocess(read_scan(tmp_path / "neg.bin"), 512)
