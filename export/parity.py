@@ -2,8 +2,9 @@
 
 Compared, with the manifest's tolerances:
 - every graph output by name (encoder features/weights, each level's scene flow and flow features):
-  shape, dtype, max abs and max rel error;
-- the per-level and final poses: rotation error (rad) and translation error (m);
+  shape, dtype, max abs and max rel error, each graph on the inputs torch gave its twin;
+- the per-level and final poses of the two pipelines run end to end: rotation error (rad) and
+  translation error (m);
 - the torch-side neighbour search against the runtime's kNN on the same warped points (same sets).
 """
 
@@ -122,11 +123,13 @@ def frames_from_scans(data: str | os.PathLike, config, count: int) -> list[Frame
 
 
 def _compare_pair(model: SnowLO, odometry: Odometry, source: Frame, target: Frame, tol: dict):
-    # torch side, capturing each flow head's outputs by the graph's output names
+    # torch side, capturing each flow head's inputs, and its outputs by the graph's output names
     captured: dict[str, np.ndarray] = {}
+    head_inputs: dict[str, tuple[torch.Tensor, ...]] = {}
 
     def keep(level):
-        def hook(_module, _args, out):
+        def hook(_module, args, out):
+            head_inputs[f"flow_head{level}"] = args
             captured[f"flow_head{level}.scene_flow"] = out[0].detach().numpy()
             captured[f"flow_head{level}.flow_features"] = out[1].detach().numpy()
 
@@ -143,10 +146,17 @@ def _compare_pair(model: SnowLO, odometry: Odometry, source: Frame, target: Fram
     for l in range(4):
         captured[f"encoder.features{l}"] = src_t.features[l].numpy()
         captured[f"encoder.weights{l}"] = src_t.weights[l].numpy()
-    # runtime side: same frames, hence the same host indices
+    # runtime side: same frames, hence the same host indices and encoder inputs. Each flow head is fed
+    # the inputs torch gave its twin: the cascade's own small float differences can flip a near-tie in
+    # a later level's kNN, which changes that point's flow but is no export error (poses, compared
+    # end to end below, are what such flips would show in)
     src_r, tgt_r = odometry.encode(source), odometry.encode(target)
     pair = odometry.estimate_encoded(src_r, tgt_r)
-    runtime_outputs = dict(pair.graph_outputs)
+    runtime_outputs = {}
+    for name, args in head_inputs.items():
+        session = odometry.sessions[name]
+        out = session.run({n: a.numpy() for n, a in zip(session.spec.input_names, args)})
+        runtime_outputs.update({f"{name}.{k}": v for k, v in out.items()})
     for l in range(4):
         runtime_outputs[f"encoder.features{l}"] = src_r.features[l]
         runtime_outputs[f"encoder.weights{l}"] = src_r.weights[l]

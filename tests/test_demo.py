@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from snowlo.evaluation.compare import bundled_checkpoint
 from snowlo.model import ModelConfig, read_checkpoint
 
 from .conftest import run_cli as run
+
+WADS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wads-10"  # real scans beside the checkout
 
 
 def test_bundled_checkpoint_is_the_default_architecture():
@@ -32,3 +36,7 @@ def test_demo_prints_the_table_and_writes_the_plot(tmp_path):
     assert (out / "model" / "manifest.json").is_file() and (out / "sequence" / "poses.txt").is_file()
     again = run("demo", "--out", str(out), "--frames", "6")
     assert again.returncode == 2 and "already exists" in again.stderr
+    # the bundled checkpoint's export holds parity on real snowy scans (WADS, HDL-64 layout)
+    if WADS.is_dir() and bundled_checkpoint() is not None:
+        parity = run("parity", str(bundled_checkpoint()), str(out / "model"), "--data", str(WADS), "--frames", "3")
+        assert parity.returncode == 0 and "PARITY OK" in parity.stdout, parity.stdout
