@@ -96,7 +96,10 @@ def open_model_dir(path: str | Path) -> ModelDir:
                 f"{file}: sha256 {digest[:12]}... does not match the manifest ({entry['sha256'][:12]}...); "
                 "the file was modified or corrupted. Re-export the model."
             )
-        if entry.get("inputs") and [t.get("name") if isinstance(t, dict) else None for t in entry["inputs"]] != spec.input_names:
+        inputs = entry.get("inputs")
+        if inputs is not None and not isinstance(inputs, list):
+            raise ModelDirError(f"{manifest_path}: graph {name!r} 'inputs' must be a list, got {type(inputs).__name__}")
+        if inputs and [t.get("name") if isinstance(t, dict) else None for t in inputs] != spec.input_names:
             raise ModelDirError(f"{file}: graph inputs differ from what this snowlo expects for {name!r}")
         files[name], blobs[name] = file, blob
     return ModelDir(path, manifest, config, specs, files, blobs)

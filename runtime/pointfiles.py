@@ -73,6 +73,8 @@ def _count(path: Path, text: str, what: str) -> int:
 def _body(path: Path, raw: bytes, offset: int, dtype: np.dtype, count: int, ascii_body: bool, what: str) -> np.ndarray:
     """``count`` records of ``dtype``; the claimed size is checked against the file before reading."""
     body = raw[offset:]
+    if count == 0:
+        return np.empty(0, dtype)
     if ascii_body:
         rows = [row.decode("ascii", errors="replace") for row in body.split(b"\n", count)[:count]]
         if len(rows) < count or (count and not rows[-1].strip()):
