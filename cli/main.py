@@ -223,7 +223,7 @@ def run(
     summary = result.summary()
     if as_json:
         print(json.dumps(summary, indent=2))
-        return
+        raise typer.Exit(130 if result.interrupted else 0)
     title = f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s"
     console.print(_table(title, ("stage", "median ms / frame"), ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()), right=(1,)))
     replaced = result.replaced_steps
@@ -235,6 +235,9 @@ def run(
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
+    if result.interrupted:
+        err_console.print(f"[yellow]interrupted:[/yellow] stopped after {len(result.frames)} frames; their results are in {result.run_dir} (latest not moved)")
+        raise typer.Exit(130)
 
 
 @app.command("eval")

@@ -11,9 +11,12 @@ import dataclasses
 import datetime
 import json
 import os
+import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from io import StringIO
 from pathlib import Path
@@ -43,6 +46,7 @@ class RunResult:
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
     metrics: dict | None = None  # TrajectoryMetrics.to_dict()
     wall_s: float = 0.0
+    interrupted: bool = False  # stopped by SIGINT / SIGTERM before the last scan
 
     @property
     def frames_per_second(self) -> float:
@@ -53,6 +57,7 @@ class RunResult:
         return {
             "run_dir": str(self.run_dir),
             "frames": len(self.frames),
+            "interrupted": self.interrupted,
             "frames_per_second": self.frames_per_second,
             "median_ms": {c: float(np.median([row[c] for row in self.timings_ms])) for c in (*TIMING_COLUMNS, "total")},
             "ground_aligned_steps": self.ground_aligned_steps,
@@ -85,7 +90,11 @@ def run_sequence(
     overlap: bool = True,
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
-    queue of one; the same poses as without it, ~20 % less time per frame on 2 cores)."""
+    queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
+
+    SIGINT or SIGTERM (Ctrl-C, a service stop) ends the run after the frame in hand: the frames done
+    are written as a complete run folder marked ``"interrupted": true`` in metadata.json, and
+    ``latest`` is left where it was. A second signal stops at once, writing nothing."""
     sequence = open_sequence(data)
     count = len(sequence.scans)
     if not 0 <= start < count:
@@ -98,25 +107,63 @@ def run_sequence(
     lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     t0 = time.perf_counter()
-    for i, (index, frame, prepared_ms) in enumerate(prepared_frames(odometry, frames, lambda index: read_scan(sequence.scans[index]), overlap)):
-        odometry.timings_ms.clear()
-        lidar_poses.append(odometry.register_frame(frame))
-        if odometry.last.replaced:
-            replaced[int(index)] = odometry.last.replaced
-        aligned += odometry.last.ground_aligned
-        row = {"frame": int(index), **prepared_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose")}}
-        now = time.perf_counter()
-        row["total"], t0 = (now - t0) * 1e3, now  # wall time per frame (with overlap, less than the stages' sum)
-        timings.append(row)
-        if on_frame:
-            on_frame(i + 1, len(frames))
+    scans = prepared_frames(odometry, frames, lambda index: read_scan(sequence.scans[index]), overlap)
+    with stop_requests() as signals, closing(scans):
+        for i, (index, frame, prepared_ms) in enumerate(scans):
+            lidar_poses.append(_register(odometry, frame, index, replaced, timings, prepared_ms, t0))
+            aligned += odometry.last.ground_aligned
+            t0 = time.perf_counter()
+            if on_frame:
+                on_frame(i + 1, len(frames))
+            if signals.requested:
+                break
     wall = time.perf_counter() - t_start
+    interrupted = len(lidar_poses) < len(frames)
+    frames = frames[: len(lidar_poses)]
     poses = sequence.to_gt_frame(np.stack(lidar_poses))
-    result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall)
+    result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall, interrupted=interrupted)
     if sequence.gt_poses is not None:
         result.metrics = evaluate_trajectory(sequence.gt_poses[frames], poses).to_dict()
     result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry.postprocess)
     return result
+
+
+def _register(odometry: Odometry, frame, index: int, replaced: dict, timings: list, prepared_ms: dict, t0: float) -> np.ndarray:
+    """One frame of the run loop: its world pose; the guard's replacement and the timings row recorded."""
+    odometry.timings_ms.clear()
+    pose = odometry.register_frame(frame)
+    if odometry.last.replaced:
+        replaced[int(index)] = odometry.last.replaced
+    row = {"frame": int(index), **prepared_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose")}}
+    row["total"] = (time.perf_counter() - t0) * 1e3  # wall time per frame (with overlap, less than the stages' sum)
+    timings.append(row)
+    return pose
+
+
+class _StopRequest:
+    requested = False
+
+
+@contextmanager
+def stop_requests():
+    """While inside: the first SIGINT / SIGTERM only sets ``.requested`` (the caller finishes the frame in
+    hand and stops); a second one raises KeyboardInterrupt. Outside the main thread: never requested."""
+    stop = _StopRequest()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop
+        return
+
+    def handler(signum, _frame):
+        if stop.requested:
+            raise KeyboardInterrupt
+        stop.requested = True
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object], Scan], overlap: bool = True):
@@ -157,6 +204,8 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
         (staging / "timings.csv").write_text(buf.getvalue())
         (staging / "metadata.json").write_text(json.dumps(_metadata(r, model_dir, threads, post), indent=2) + "\n")
     latest = out_root / "latest"
+    if r.interrupted:  # complete for the frames it has, but not the run that was asked for
+        return final
     if latest.is_symlink() or not latest.exists():  # a real folder named latest is the user's: left alone
         tmp = out_root / f".latest.{os.getpid()}"
         if tmp.is_symlink():
@@ -178,6 +227,7 @@ def _metadata(r: RunResult, model_dir, threads, post) -> dict:
         "pose_frame": "camera-0 (KITTI calib.txt Tr)" if r.sequence.calib_tr is not None else "LiDAR (first scan's sensor frame)",
         "ground_truth": str(r.sequence.gt_file) if r.sequence.gt_file else None,
         "frames_per_second": r.frames_per_second,
+        "interrupted": r.interrupted,
         "ground_alignment": dataclasses.asdict(post.ground_alignment) if post.ground_alignment else "off",
         "ground_aligned_steps": r.ground_aligned_steps,
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",

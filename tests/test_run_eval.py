@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
+import signal
 
 import numpy as np
 import pytest
@@ -139,3 +141,23 @@ def test_overlapped_preparation_gives_the_sequential_poses(sequence, exported_sm
     assert np.array_equal(results[0].poses, results[1].poses)
     assert results[0].replaced_steps == results[1].replaced_steps
     assert [row["frame"] for row in results[1].timings_ms] == list(range(6))
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_ends_the_run_with_a_complete_folder_of_the_frames_done(sequence, exported_small, tmp_path, signum):
+    from snowlo.runtime.pipeline import run_sequence
+
+    _, model_dir = exported_small
+    out = tmp_path / "runs"
+    run_sequence(model_dir, sequence, out, max_frames=2)  # an earlier, complete run: latest points at it
+    before = (out / "latest").resolve()
+    stop_after_three = lambda done, total: os.kill(os.getpid(), signum) if done == 3 else None  # noqa: E731
+    result = run_sequence(model_dir, sequence, out, on_frame=stop_after_three)
+    assert result.interrupted and len(result.frames) == 3
+    meta = json.loads((result.run_dir / "metadata.json").read_text())
+    assert meta["interrupted"] is True and meta["frames"] == [0, 2]
+    assert len((result.run_dir / "poses_kitti.txt").read_text().splitlines()) == 3
+    assert (out / "latest").resolve() == before  # latest never points at the interrupted run
+    assert not list(out.glob(".*partial"))
+    # the handlers are back: a signal now would be Python's default again
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
