@@ -94,8 +94,8 @@ def _check_npy_header(path: Path) -> None:
             version = np.lib.format.read_magic(f)
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, _, dtype = read(f)
-        except (ValueError, OSError) as exc:
-            raise ScanError(f"{path}: not a numpy array file ({exc})") from None
+        except Exception as exc:  # numpy's header parser raises ValueError, SyntaxError, TokenError, ...
+            raise ScanError(f"{path}: not a numpy array file ({type(exc).__name__}: {exc})") from None
         held = path.stat().st_size - f.tell()
     need = int(np.prod(shape, dtype=object)) * dtype.itemsize
     if dtype.hasobject:

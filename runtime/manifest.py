@@ -108,7 +108,7 @@ def open_model_dir(path: str | Path) -> ModelDir:
 def _graph_file(folder: Path, manifest_path: Path, name: str, file: str) -> Path:
     """A graph's file: a plain file name inside the model directory, refused before anything is read
     if it is absolute, climbs out with '..', names a subfolder or is a link out of the folder."""
-    if Path(file).name != file or file in (".", ".."):
+    if "\x00" in file or Path(file).name != file or file in (".", ".."):
         raise ModelDirError(f"{manifest_path}: graph {name!r} file {file!r} must be a plain file name inside {folder}")
     resolved = (folder / file).resolve()
     if resolved.parent != folder.resolve():
