@@ -39,8 +39,11 @@ def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise PointFileError(f"{path}: no {', '.join(missing)} field (fields: {', '.join(names)})")
     if len(records) == 0:
         raise PointFileError(f"{path}: holds no points")
-    xyz = np.stack([records[axis].astype(np.float32) for axis in "xyz"], axis=1)
     field = next((f for f in names if f.lower() in INTENSITY_FIELDS), None)
+    for name in ("x", "y", "z", field):
+        if name is not None and records.dtype[name].shape:
+            raise PointFileError(f"{path}: field {name!r} has {records.dtype[name].shape} values per point; it must have one")
+    xyz = np.stack([records[axis].astype(np.float32) for axis in "xyz"], axis=1)
     return xyz, (records[field].astype(np.float32) if field else None)
 
 
@@ -111,7 +114,7 @@ def _read_pcd(path: Path, raw: bytes) -> np.ndarray:
             raise PointFileError(f"{path}: PCD field {name!r} has an unknown type {kind}{size}")
         label, n = (name if name != "_" else f"_pad{len(columns)}"), _count(path, count, "COUNT")
         columns.append((label, "<" + code, (n,)) if n != 1 else (label, "<" + code))
-    dtype = np.dtype(columns)
+    dtype = _dtype(path, columns)
     if "POINTS" in header:
         points = _count(path, header["POINTS"][0], "POINTS")
     else:
@@ -152,4 +155,11 @@ def _read_ply(path: Path, raw: bytes) -> np.ndarray:
             columns.append((line[2], order + code))
     if not columns:
         raise PointFileError(f"{path}: the vertex element has no properties")
-    return _body(path, raw, offset, np.dtype(columns), vertices, fmt == "ascii", "vertices")
+    return _body(path, raw, offset, _dtype(path, columns), vertices, fmt == "ascii", "vertices")
+
+
+def _dtype(path: Path, columns: list) -> np.dtype:
+    try:
+        return np.dtype(columns)
+    except (ValueError, TypeError) as exc:  # e.g. a field named twice
+        raise PointFileError(f"{path}: its fields cannot be laid out ({exc})") from None
