@@ -15,6 +15,8 @@ from rich.console import Console
 from rich.table import Table
 from typer.core import TyperGroup
 
+from snowlo.runtime.errors import SnowloError
+
 
 class _UserErrors(TyperGroup):
     """Errors the user can fix (a missing file, a tampered graph, a bad scan) become one red line and
@@ -24,7 +26,7 @@ class _UserErrors(TyperGroup):
     def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
-        except (ValueError, FileNotFoundError, OSError) as exc:
+        except (SnowloError, OSError) as exc:  # domain errors, and the system's (no such file, no permission, disk full)
             if ctx.params.get("debug"):
                 raise
             print_error(str(exc))

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from ..runtime.config import ModelConfig
+from ..runtime.errors import UsageError
 from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
 from ..runtime.io import Scan, read_scan
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
@@ -66,7 +67,7 @@ def folder_scans(data: Path, count: int) -> list[Scan]:
 
     paths = open_sequence(data).scans[:count]
     if len(paths) < 2:
-        raise ValueError(f"{data}: bench needs at least 2 scans, found {len(paths)}")
+        raise UsageError(f"{data}: bench needs at least 2 scans, found {len(paths)}")
     return [read_scan(p) for p in paths]
 
 

@@ -10,6 +10,9 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from ..runtime.errors import UsageError
+from ..runtime.files import OutputExistsError
+
 # snowlo rows: (intensity mask, ground alignment (runtime/ground.py), motion guard (runtime/motion_guard.py)).
 # The deployment's steps after the network only post-process its step, so every row that shares the
 # mask setting replays one network run: the network runs at most twice per sequence.
@@ -136,7 +139,7 @@ def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, thr
 
     t_demo = time.perf_counter()
     if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out}: already exists and is not empty; choose a new --out (earlier demos are kept)")
+        raise OutputExistsError(f"{out}: already exists and is not empty; choose a new --out (earlier demos are kept)")
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     seq_dir = write_sequence(out / "sequence", SimConfig(frames=frames, snow=snow, seed=seed))
@@ -204,7 +207,7 @@ def run_accuracy_report(
     block = "\n".join([REPORT_START, *lines, REPORT_END])
     text = report.read_text() if report.is_file() else f"# Accuracy\n\n{REPORT_START}\n{REPORT_END}\n"
     if REPORT_START not in text or REPORT_END not in text:
-        raise ValueError(f"{report}: has no {REPORT_START} ... {REPORT_END} block to fill in")
+        raise UsageError(f"{report}: has no {REPORT_START} ... {REPORT_END} block to fill in")
     head, rest = text.split(REPORT_START, 1)
     tail = rest.split(REPORT_END, 1)[1]
     from snowlo.runtime.files import atomic_write_text

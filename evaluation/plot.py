@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..runtime.errors import UsageError
 from ..runtime.files import atomic_output
 
 
@@ -14,7 +15,7 @@ def plot_trajectories(path: str | Path, gt: np.ndarray | None, estimates: dict[s
     try:
         import matplotlib
     except ImportError:
-        raise ValueError(f"{path}: plotting needs matplotlib, which the vehicle install leaves out: pip install 'snowlo[plot]'") from None
+        raise UsageError(f"{path}: plotting needs matplotlib, which the vehicle install leaves out: pip install 'snowlo[plot]'") from None
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..runtime.errors import UsageError
 from ..runtime.geometry import intensity_mask
 
 
@@ -59,7 +60,7 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
     seq = open_sequence(data)
     label_dir = seq.folder / "labels"
     if not label_dir.is_dir():
-        raise ValueError(f"{label_dir}: no labels folder (SemanticKITTI .label files, as 'snowlo simulate' writes)")
+        raise UsageError(f"{label_dir}: no labels folder (SemanticKITTI .label files, as 'snowlo simulate' writes)")
     sim_meta = seq.folder / "simulation.json"
     sensor = SENSORS[json.loads(sim_meta.read_text())["sensor"]] if sim_meta.is_file() else SENSORS["hdl64"]
     alpha = 2 * np.pi / sensor.azimuth_steps
@@ -78,7 +79,7 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
         label_file = label_dir / (path.stem + ".label")
         labels = np.fromfile(label_file, dtype=np.uint32) & 0xFFFF
         if len(labels) != len(scan.xyz):
-            raise ValueError(f"{label_file}: {len(labels)} labels for {len(scan.xyz)} points")
+            raise UsageError(f"{label_file}: {len(labels)} labels for {len(scan.xyz)} points")
         is_snow = labels == FALLING_SNOW
         snow += int(is_snow.sum())
         for name, method in methods.items():

@@ -26,6 +26,7 @@ import snowlo
 
 from ..model import FrameInputs, SnowLO, load_checkpoint
 from ..model.checkpoint import CheckpointError
+from ..runtime.errors import SnowloError
 from ..runtime.files import atomic_directory
 from ..runtime.graphs import ENCODER_INPUTS, GraphSpec, graph_specs
 from ..runtime.manifest import DEFAULT_TOLERANCES, MANIFEST_FORMAT, MANIFEST_NAME, sha256_file
@@ -40,7 +41,7 @@ OPSET = 18
 FLUSH_BELOW = 1e-30
 
 
-class ExportError(ValueError):
+class ExportError(SnowloError, ValueError):
     """Export cannot proceed or produced graphs that do not match torch; names the file."""
 
 

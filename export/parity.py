@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from ..model import FrameInputs, SnowLO, TorchKnn, load_checkpoint
+from ..runtime.errors import UsageError
 from ..runtime.geometry import Frame, knn
 from ..runtime.manifest import sha256_file
 from ..runtime.odometry import Odometry
@@ -94,7 +95,7 @@ def check_parity(
         test_frames = frames_from_scans(data, model.config, frames)
     if test_frames is None:
         if frames < 2:
-            raise ValueError("parity needs at least 2 frames (one pair)")
+            raise UsageError("parity needs at least 2 frames (one pair)")
         test_frames, _ = synthetic_frames(model.config, frames, seed)
     model.neighbour_search = TorchKnn()
     runs = [_compare_pair(model, odometry, src, tgt, tol) for tgt, src in zip(test_frames, test_frames[1:])]
@@ -118,7 +119,7 @@ def frames_from_scans(data: str | os.PathLike, config, count: int) -> list[Frame
 
     frames = [frame_from_scan(read_scan(path), config) for path in open_sequence(data).scans[:count]]
     if len(frames) < 2:
-        raise ValueError(f"{data}: parity needs at least 2 scans")
+        raise UsageError(f"{data}: parity needs at least 2 scans")
     return frames
 
 

@@ -11,13 +11,14 @@ import torch
 import snowlo
 
 from ..runtime.config import ModelConfig
+from ..runtime.errors import SnowloError
 from ..runtime.files import atomic_output
 from .network import SnowLO
 
 CHECKPOINT_FORMAT = "snowlo-checkpoint/1"
 
 
-class CheckpointError(ValueError):
+class CheckpointError(SnowloError, ValueError):
     """A checkpoint file that cannot be used; the message names the file and the problem."""
 
 

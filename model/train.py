@@ -24,7 +24,8 @@ from torch.utils.data import DataLoader, Dataset
 
 from ..runtime.config import ModelConfig, config_from_dict
 from ..runtime.dataset import ScanSequence, open_sequence
-from ..runtime.files import atomic_write_text
+from ..runtime.errors import MissingFileError, UsageError
+from ..runtime.files import OutputExistsError, atomic_write_text
 from ..runtime.geometry import Frame
 from ..runtime.ground import align_to_ground
 from ..runtime.io import read_scan
@@ -68,7 +69,7 @@ class PairDataset(Dataset):
         self.pre = preprocess_config or PreprocessConfig.for_model(model_config)
         self.pairs = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq.scans) - s)]
         if not self.pairs:
-            raise ValueError("no frame pairs: every sequence needs at least 2 scans")
+            raise UsageError("no frame pairs: every sequence needs at least 2 scans")
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -177,7 +178,7 @@ def _optimiser(model: SnowLO, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, 
 def start_run(last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None, init) -> RunState:
     """A new run: a fresh model (or ``init``'s weights and config), seeded by the training config."""
     if last.exists():
-        raise FileExistsError(f"{last}: a training run already lives in {last.parent}; pass --resume or choose a new --out")
+        raise OutputExistsError(f"{last}: a training run already lives in {last.parent}; pass --resume or choose a new --out")
     train_config = train_config or TrainConfig()
     if epochs is not None:
         train_config = dataclasses.replace(train_config, epochs=epochs)
@@ -185,7 +186,7 @@ def start_run(last: Path, model_config: ModelConfig | None, train_config: TrainC
     if init is not None:
         model = load_checkpoint(init)
         if model_config is not None and model_config != model.config:
-            raise ValueError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
+            raise UsageError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
     else:
         model = SnowLO(model_config or ModelConfig())
     model.train()
@@ -195,16 +196,16 @@ def start_run(last: Path, model_config: ModelConfig | None, train_config: TrainC
 def resume_run(last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None) -> RunState:
     """The run stored in ``last``, exactly where it stopped (weights, optimiser, schedule, history)."""
     if not last.is_file():
-        raise FileNotFoundError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
+        raise MissingFileError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
     model = load_checkpoint(last)
     state = read_checkpoint(last)["meta"].get("training")
     if not isinstance(state, dict) or not {"optimiser", "scheduler", "train_config", "history"} <= set(state):
         raise CheckpointError(f"{last}: not a resumable training checkpoint (no optimiser state); start a new run with --init {last}")
     if model_config is not None and model_config != model.config:
-        raise ValueError(f"{last}: was trained with a different model config than the one given")
+        raise UsageError(f"{last}: was trained with a different model config than the one given")
     stored = TrainConfig.from_dict(json.loads(state["train_config"]))
     if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
-        raise ValueError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
+        raise UsageError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
     if epochs is not None:
         stored = dataclasses.replace(stored, epochs=epochs)
     model.train()
@@ -291,7 +292,7 @@ def validate(model: SnowLO, sequence: ScanSequence, max_frames: int | None = Non
     """(t_rel %, r_rel deg/100 m, ATE m) of the torch model over a sequence with ground truth: the
     network's poses, and the same with the runtime's ground alignment of z, roll and pitch."""
     if sequence.gt_poses is None:
-        raise ValueError(f"{sequence.folder}: validation needs ground truth (poses.txt)")
+        raise UsageError(f"{sequence.folder}: validation needs ground truth (poses.txt)")
     model.eval()
     data = PairDataset([sequence], model.config)
     n = len(sequence.scans) if max_frames is None else min(max_frames, len(sequence.scans))

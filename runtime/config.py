@@ -16,6 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
+from .errors import UsageError
+
 NonLocalVariant = Literal["global", "superpoint", "none"]
 
 
@@ -53,15 +55,15 @@ class ModelConfig:
     def __post_init__(self) -> None:
         n = self.points_per_level
         if len(n) != 4 or any(b > a for a, b in zip(n, n[1:])):
-            raise ValueError(f"points_per_level must be 4 non-increasing counts, got {n}")
+            raise UsageError(f"points_per_level must be 4 non-increasing counts, got {n}")
         if len(self.feature_widths) != 4 or len(self.flow_widths) != 4:
-            raise ValueError("feature_widths and flow_widths need one entry per level (4)")
+            raise UsageError("feature_widths and flow_widths need one entry per level (4)")
         if self.patch_size > n[0]:
-            raise ValueError(f"patch_size {self.patch_size} exceeds the l0 point count {n[0]}")
+            raise UsageError(f"patch_size {self.patch_size} exceeds the l0 point count {n[0]}")
         if min(self.grouping_k, self.flow_k) > n[3] or self.cost_volume_k > n[3]:
-            raise ValueError("neighbour counts must not exceed the coarsest level's point count")
+            raise UsageError("neighbour counts must not exceed the coarsest level's point count")
         if self.nonlocal_variant not in ("global", "superpoint", "none"):
-            raise ValueError(f"unknown nonlocal_variant {self.nonlocal_variant!r}")
+            raise UsageError(f"unknown nonlocal_variant {self.nonlocal_variant!r}")
 
     # ----- serialisation (checkpoints, manifests) -----
     def to_dict(self) -> dict[str, Any]:
@@ -102,24 +104,27 @@ class ModelConfig:
 def config_from_dict(cls: type, data: dict[str, Any]):
     """A config dataclass from a dict (JSON / TOML: lists become tuples); unknown fields are an error."""
     if not isinstance(data, dict):
-        raise ValueError(f"{cls.__name__}: expected a table of fields, got {type(data).__name__}")
+        raise UsageError(f"{cls.__name__}: expected a table of fields, got {type(data).__name__}")
     unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} fields: {', '.join(unknown)}")
-    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        raise UsageError(f"unknown {cls.__name__} fields: {', '.join(unknown)}")
+    try:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+    except TypeError as exc:  # a value of the wrong kind, e.g. a number where a list belongs
+        raise UsageError(f"{cls.__name__}: {exc}") from None
 
 
 def read_config_file(path: str | Path) -> dict[str, Any]:
     """The tables of a JSON or TOML config file (``--config``); errors name the file."""
     path = Path(path)
     if not path.is_file():
-        raise ValueError(f"{path}: no such config file")
+        raise UsageError(f"{path}: no such config file")
     try:
         tables = tomllib.loads(path.read_text()) if path.suffix == ".toml" else json.loads(path.read_text())
     except (ValueError, UnicodeDecodeError) as exc:  # tomllib.TOMLDecodeError and json's errors are ValueErrors
-        raise ValueError(f"{path}: cannot be parsed ({exc})") from None
+        raise UsageError(f"{path}: cannot be parsed ({exc})") from None
     if not isinstance(tables, dict):
-        raise ValueError(f"{path}: expected tables of settings, got {type(tables).__name__}")
+        raise UsageError(f"{path}: expected tables of settings, got {type(tables).__name__}")
     return tables
 
 

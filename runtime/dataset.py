@@ -16,11 +16,12 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SnowloError
 from .io import ScanError, list_scans
 from .poses import read_poses
 
 
-class DatasetError(ValueError):
+class DatasetError(SnowloError, ValueError):
     pass
 
 

@@ -9,9 +9,11 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from .errors import SnowloError
 
-class OutputExistsError(FileExistsError):
-    pass
+
+class OutputExistsError(SnowloError, FileExistsError):
+    """An output that exists and is not replaced without --force."""
 
 
 def publish_mode(path: str | os.PathLike, directory: bool = False) -> None:

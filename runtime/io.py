@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SnowloError
 from .pointfiles import PointFileError, read_point_file
 
 SCAN_SUFFIXES = (".bin", ".pcd", ".ply", ".npy")
 
 
-class ScanError(ValueError):
+class ScanError(SnowloError, ValueError):
     """A scan file that cannot be read; the message names the file and the problem."""
 
 

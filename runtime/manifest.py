@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import ModelConfig
+from .errors import SnowloError
 from .graphs import GraphSpec, graph_specs
 
 MANIFEST_FORMAT = "snowlo-model/1"
@@ -26,7 +27,7 @@ DEFAULT_TOLERANCES = {
 }
 
 
-class ModelDirError(ValueError):
+class ModelDirError(SnowloError, ValueError):
     """A model directory the runtime cannot use; the message names the file and what to do."""
 
 

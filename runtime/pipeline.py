@@ -26,6 +26,7 @@ import numpy as np
 import snowlo
 
 from .dataset import ScanSequence, open_sequence
+from .errors import UsageError
 from .files import atomic_directory
 from .io import Scan, read_scan
 from .metrics import evaluate_trajectory
@@ -98,7 +99,7 @@ def run_sequence(
     sequence = open_sequence(data)
     count = len(sequence.scans)
     if not 0 <= start < count:
-        raise ValueError(f"--start {start} is outside the {count} scans of {data}")
+        raise UsageError(f"--start {start} is outside the {count} scans of {data}")
     stop = count if max_frames is None else min(count, start + max_frames)
     frames = np.arange(start, stop)
     if odometry is None:

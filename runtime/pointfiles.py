@@ -15,6 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import SnowloError
+
 INTENSITY_FIELDS = ("intensity", "intensities", "reflectance", "reflectivity", "scalar_intensity", "signal")
 MAX_HEADER_BYTES = 1 << 16
 
@@ -25,7 +27,7 @@ _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short":
               "double": "f8", "float64": "f8"}  # fmt: skip
 
 
-class PointFileError(ValueError):
+class PointFileError(SnowloError, ValueError):
     """A PCD / PLY file that cannot be read; the message names the file and the problem."""
 
 

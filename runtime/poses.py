@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from .errors import SnowloError
 
-class PoseFileError(ValueError):
+
+class PoseFileError(SnowloError, ValueError):
     pass
 
 

@@ -19,13 +19,14 @@ from pykdtree.kdtree import KDTree
 
 from ._kernels import pca_normals
 from .config import ModelConfig
+from .errors import SnowloError
 from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
 from .voxels import voxel_downsample
 
 
-class PreprocessError(ValueError):
+class PreprocessError(SnowloError, ValueError):
     """A scan that yields no usable frame; the message names the frame."""
 
 

@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from ..runtime.errors import UsageError
 from ..runtime.files import atomic_directory
 from ..runtime.poses import format_kitti
 
@@ -69,11 +70,11 @@ class SimConfig:
 
     def __post_init__(self):
         if self.snow not in SNOW_LEVELS:
-            raise ValueError(f"snow must be one of {', '.join(SNOW_LEVELS)}, got {self.snow!r}")
+            raise UsageError(f"snow must be one of {', '.join(SNOW_LEVELS)}, got {self.snow!r}")
         if self.sensor not in SENSORS:
-            raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
+            raise UsageError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
         if self.frames < 1:
-            raise ValueError("frames must be >= 1")
+            raise UsageError("frames must be >= 1")
 
 
 # ---------------------------------------------------------------- city

@@ -218,3 +218,30 @@ def test_negative_intensities_are_a_clear_error(tmp_path, exported_small):
 
     with pytest.raises(PreprocessError, match=r"neg\.bin: intensity has negative values \(min -"):
         preprocess(read_scan(tmp_path / "neg.bin"), 512)
+
+
+def test_only_domain_errors_become_one_line_messages(tmp_path, monkeypatch):
+    # a SnowloError (the user's to fix) is one line and exit 2; any other exception is a bug and keeps
+    # its traceback (in-process it propagates; the console script prints it)
+    from snowlo.model.checkpoint import CheckpointError
+    from snowlo.runtime import metrics
+    from snowlo.runtime.dataset import DatasetError
+    from snowlo.runtime.errors import SnowloError
+    from snowlo.runtime.files import OutputExistsError
+    from snowlo.runtime.poses import PoseFileError
+    from snowlo.runtime.preprocess import PreprocessError
+
+    for error in (ScanError, ModelDirError, CheckpointError, DatasetError, PoseFileError, PreprocessError, OutputExistsError):
+        assert issubclass(error, SnowloError), error
+    poses = "1 0 0 0 0 1 0 0 0 0 1 0\n1 0 0 1 0 1 0 0 0 0 1 0\n"
+    for name in ("gt.txt", "est.txt"):
+        (tmp_path / name).write_text(poses)
+    bad = run_cli("eval", str(tmp_path / "gt.txt"), str(tmp_path / "missing.txt"))
+    assert bad.returncode == 2 and "missing.txt: no such pose file" in bad.stderr
+
+    def bug(*_args):
+        raise ValueError("an internal invariant broke")
+
+    monkeypatch.setattr(metrics, "evaluate_trajectory", bug)
+    with pytest.raises(ValueError, match="an internal invariant broke"):
+        run_cli("eval", str(tmp_path / "gt.txt"), str(tmp_path / "est.txt"))
