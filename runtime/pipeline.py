@@ -148,7 +148,8 @@ class _StopRequest:
 @contextmanager
 def stop_requests():
     """While inside: the first SIGINT / SIGTERM only sets ``.requested`` (the caller finishes the frame in
-    hand and stops); a second one raises KeyboardInterrupt. Outside the main thread: never requested."""
+    hand and stops); a second one raises KeyboardInterrupt. Outside the main thread: never requested;
+    signals the process ignores (nohup) stay ignored."""
     stop = _StopRequest()
     if threading.current_thread() is not threading.main_thread():
         yield stop
@@ -159,7 +160,9 @@ def stop_requests():
             raise KeyboardInterrupt
         stop.requested = True
 
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # a signal the process was started ignoring (nohup, a background job) stays ignored
+    watched = [sig for sig in (signal.SIGINT, signal.SIGTERM) if signal.getsignal(sig) is not signal.SIG_IGN]
+    previous = {sig: signal.signal(sig, handler) for sig in watched}
     try:
         yield stop
     finally:

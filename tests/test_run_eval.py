@@ -152,12 +152,29 @@ def test_a_signal_ends_the_run_with_a_complete_folder_of_the_frames_done(sequenc
     run_sequence(model_dir, sequence, out, max_frames=2)  # an earlier, complete run: latest points at it
     before = (out / "latest").resolve()
     stop_after_three = lambda done, total: os.kill(os.getpid(), signum) if done == 3 else None  # noqa: E731
-    result = run_sequence(model_dir, sequence, out, on_frame=stop_after_three)
+    outer = signal.signal(signum, signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL)  # as in a terminal
+    try:
+        result = run_sequence(model_dir, sequence, out, on_frame=stop_after_three)
+        restored = signal.getsignal(signum)
+    finally:
+        signal.signal(signum, outer)
     assert result.interrupted and len(result.frames) == 3
     meta = json.loads((result.run_dir / "metadata.json").read_text())
     assert meta["interrupted"] is True and meta["frames"] == [0, 2]
     assert len((result.run_dir / "poses_kitti.txt").read_text().splitlines()) == 3
     assert (out / "latest").resolve() == before  # latest never points at the interrupted run
     assert not list(out.glob(".*partial"))
-    # the handlers are back: a signal now would be Python's default again
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert restored in (signal.default_int_handler, signal.SIG_DFL)  # the handler the run found is back
+
+
+def test_an_ignored_sigint_stays_ignored(sequence, exported_small, tmp_path):
+    # started under nohup or as a background job: SIGINT is ignored, and the run does not take it up
+    from snowlo.runtime.pipeline import run_sequence
+
+    _, model_dir = exported_small
+    outer = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        result = run_sequence(model_dir, sequence, tmp_path / "runs", max_frames=3, on_frame=lambda done, total: os.kill(os.getpid(), signal.SIGINT))
+        assert not result.interrupted and len(result.frames) == 3 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+    finally:
+        signal.signal(signal.SIGINT, outer)
