@@ -65,6 +65,7 @@ def _mutate(data: bytes, draw) -> bytes:
     return head + number + body if sep else data
 
 
+@pytest.mark.filterwarnings("ignore:.*no intensity field")  # a mutated header may drop the field: a valid scan
 @FUZZ
 @given(data=st.data())
 def test_scan_readers_end_in_a_scan_or_a_scan_error(seeds, tmp_path, data):
