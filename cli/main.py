@@ -45,6 +45,7 @@ console = Console()
 if not console.is_terminal and "COLUMNS" not in os.environ:
     console = Console(width=120)  # piped into a log or a CI job: wide tables rather than wrapped cells
 err_console = Console(stderr=True, soft_wrap=True)
+TOPIC_HELP = "The sensor_msgs/PointCloud2 topic of a recording (needed only when it has several)."
 
 
 @app.callback()
@@ -80,10 +81,14 @@ def bench(
     torch_model: bool = typer.Option(True, "--torch/--no-torch", help="Also time the torch eager forward of the same checkpoint (needs snowlo[export])."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
+    sources: bool = typer.Option(False, "--sources", help="Instead: read throughput of the scans as a KITTI folder, ROS 1 / ROS 2 bag and MCAP file."),
 ) -> None:
     """Median time of every stage of a deployed frame, beside Open3D ICP-po2pl and torch on the same scans."""
     import json
     import tempfile
+
+    if sources:
+        return _bench_sources(data, scans, repeat, as_json)
 
     from snowlo.evaluation.bench import export_in_child, folder_scans, run_bench, simulated_scans
     from snowlo.evaluation.compare import bundled_checkpoint
@@ -107,6 +112,26 @@ def bench(
     rows.append(("peak RSS of this process (MB)", f"{report.peak_rss_mb:.0f}"))
     title = f"snowlo bench: {source} ({report.points // 1000}k points), median of {repeat}, {os.cpu_count()} cores"
     console.print(_table(title, ("item", "ms"), rows, right=(1,)))
+
+
+def _bench_sources(data: Path | None, scans: int, repeat: int, as_json: bool) -> None:
+    import json
+    import tempfile
+
+    from snowlo.evaluation.bench import folder_scans, simulated_scans, source_read_rates
+
+    _need("bench --sources", "bags", "rosbags")
+    if data is None:
+        _need("bench --sources without --data (simulated scans)", "sim", "open3d")
+    with tempfile.TemporaryDirectory() as tmp, console.status("writing the scans as each source, then timing reads (medians)..."):
+        chosen = folder_scans(data, scans) if data else simulated_scans(scans)
+        rows = source_read_rates(chosen, Path(tmp), repeat)
+    if as_json:
+        print(json.dumps({name: {"open_ms": o, "scans_per_s": r, "mb_per_s": mb} for name, o, r, mb in rows}, indent=2))
+        return
+    title = f"reading {len(chosen)} scans ({len(chosen[0].xyz) // 1000}k points each) in order, median of {repeat}"
+    table = ((name, f"{o:.1f}", f"{r:.0f}", f"{mb:.0f}") for name, o, r, mb in rows)
+    console.print(_table(title, ("source", "open (index) ms", "scans / s", "MB / s"), table, right=(1, 2, 3)))
 
 
 def _installed(*modules: str) -> bool:
@@ -152,7 +177,8 @@ def parity(
     checkpoint: Path = typer.Argument(..., help="The checkpoint the model directory claims to be."),
     model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
     frames: int = typer.Option(3, "--frames", min=2, help="Test frames (consecutive pairs are compared)."),
-    data: Path = typer.Option(None, "--data", help="Use the first --frames scans of this folder instead of synthetic frames."),
+    data: Path = typer.Option(None, "--data", help="Use the first --frames scans of this folder, KITTI sequence or recording instead of synthetic frames."),
+    topic: str = typer.Option(None, "--topic", help=TOPIC_HELP),
     json_file: Path = typer.Option(None, "--json", help="Also write the full report as JSON to this new file."),
     force: bool = typer.Option(False, "--force", help="Replace an existing --json file."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
@@ -167,7 +193,7 @@ def parity(
     if json_file is not None and json_file.exists() and not force:
         raise fail(f"{json_file}: already exists; not overwriting it (pass --force)")
     with console.status("running torch and the runtime on the same frames..."):
-        report = check_parity(checkpoint, model_dir, frames=frames, threads=threads, data=data)
+        report = check_parity(checkpoint, model_dir, frames=frames, threads=threads, data=data, topic=topic)
     tol = report.tolerances
     for note in report.notes:
         console.print(f"[yellow]note:[/yellow] {note}")
@@ -193,7 +219,11 @@ def parity(
 @app.command()
 def run(
     model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
-    data: Path = typer.Argument(..., help="A folder of scans, or a KITTI sequence folder (velodyne/, poses.txt, times.txt, calib.txt)."),
+    data: Path = typer.Argument(
+        ...,
+        help="A folder of scans, a KITTI sequence folder (velodyne/, poses.txt, times.txt, calib.txt), or a recording (.bag, .mcap, .db3, ROS 2 bag folder).",
+    ),
+    topic: str = typer.Option(None, "--topic", help=TOPIC_HELP),
     out: Path = typer.Option(Path("runs"), "--out", help="Where new run folders are created (never overwritten)."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
     start: int = typer.Option(0, "--start", min=0, help="First scan index."),
@@ -203,6 +233,7 @@ def run(
         True, "--ground-alignment/--no-ground-alignment", help="Take each step's z, roll and pitch from the two scans' ground planes (runtime/ground.py)."
     ),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while the graphs of this one run (same poses)."),
+    prior: bool = typer.Option(True, "--prior/--no-prior", help="Start each step's estimate from the previous step (constant velocity), not the identity."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
@@ -221,11 +252,12 @@ def run(
             progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
         options = dict(threads=threads, start=start, max_frames=max_frames, guard=guard, ground_alignment=ground_alignment, overlap=overlap)
+        options.update(topic=topic, prior=prior)
         result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
     if as_json:
         print(json.dumps(summary, indent=2))
-        raise typer.Exit(130 if result.interrupted else 0)
+        raise typer.Exit(2 if result.stopped_by not in (None, "signal") else 130 if result.interrupted else 0)
     title = f"{result.sequence.name}: {len(result.frames)} frames, {result.frames_per_second:.1f} frames/s"
     console.print(_table(title, ("stage", "median ms / frame"), ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()), right=(1,)))
     replaced = result.replaced_steps
@@ -237,6 +269,10 @@ def run(
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
+    if result.stopped_by not in (None, "signal"):  # a scan that cannot be read: what came before it is kept
+        err_console.print(f"[bold red]error:[/bold red] {result.stopped_by}")
+        err_console.print(f"the {len(result.frames)} frames before it are in {result.run_dir} (latest not moved)")
+        raise typer.Exit(2)
     if result.interrupted:
         err_console.print(f"[yellow]interrupted:[/yellow] stopped after {len(result.frames)} frames; their results are in {result.run_dir} (latest not moved)")
         raise typer.Exit(130)
@@ -300,19 +336,27 @@ def simulate(
 
 @app.command()
 def train(
-    data: list[Path] = typer.Argument(..., help="KITTI-layout sequence folders to train on."),
+    data: list[Path] = typer.Argument(..., help="Sequences to train on: folders of scans, KITTI sequences, recordings (.bag, .mcap, .db3)."),
+    topic: str = typer.Option(None, "--topic", help=TOPIC_HELP),
     out: Path = typer.Option(Path("training"), "--out", help="Folder for checkpoints (last.pt, epoch_NNN.pt) and train_log.csv."),
     config: Path = typer.Option(None, "--config", help="JSON/TOML with optional 'model' and 'train' tables (ModelConfig / TrainConfig fields)."),
     epochs: int = typer.Option(None, "--epochs", min=1, help="Total epochs (overrides the config)."),
     val: Path = typer.Option(None, "--val", help="Held-out sequence with ground truth: t_rel / r_rel each epoch."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out exactly where it stopped."),
     init: Path = typer.Option(None, "--init", help="Start from this checkpoint's weights (fine-tuning), e.g. the bundled one."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available) | cpu | cuda | cuda:N; under torchrun, each process its local rank's GPU."),
+    amp: str = typer.Option("off", "--amp", help="Mixed precision for the networks: off | bf16 | fp16 (CUDA); geometry and the solve stay float32/64."),
+    profile_steps: int = typer.Option(None, "--profile-steps", min=1, help="Only measure: pairs per second over N steps (after one warm-up); writes nothing."),
 ) -> None:
-    """Train the network unsupervised (point-to-plane loss) on scans; a checkpoint each epoch."""
+    """Train the network unsupervised (point-to-plane loss) on scans; a checkpoint each epoch.
+    Data-parallel: torchrun --nproc_per_node K -m snowlo train ... (rank 0 writes)."""
     _need_export_extra("train")
+    import os
+
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from snowlo.model.train import TrainConfig
+    from snowlo.model.distributed import check as check_placement
+    from snowlo.model.train import TrainConfig, measure_throughput
     from snowlo.model.train import train as run_training
     from snowlo.runtime.config import ModelConfig, read_config_file
 
@@ -321,8 +365,16 @@ def train(
         tables = read_config_file(config)
         model_cfg = ModelConfig.from_dict(tables["model"]) if "model" in tables else None
         train_cfg = TrainConfig.from_dict(tables.get("train", {}))
+    check_placement(device, amp)  # before anything is shown or opened
+    main_rank = os.environ.get("RANK", "0") == "0"
+    if profile_steps is not None:
+        figures = measure_throughput(data, profile_steps, model_cfg, train_cfg, topic=topic, device=device, amp=amp)
+        if main_rank:
+            rows = [(k, f"{v:.3g}" if isinstance(v, float) else str(v)) for k, v in figures.items()]
+            console.print(_table("training throughput", ("", ""), rows, right=(1,)))
+        return
     columns = (TextColumn("[bold]epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn())
-    with Progress(*columns, console=err_console) as progress:
+    with Progress(*columns, console=err_console, disable=not main_rank) as progress:
         task = progress.add_task("train", total=None, epoch=1, loss="-")
         state = {"epoch": 1}
 
@@ -339,8 +391,10 @@ def train(
             )
             progress.console.print(f"epoch {log.epoch}: loss {log.train_loss:.4f}, lr {log.lr:.2g}, {log.seconds:.0f} s{val_text}")
 
-        history = run_training(data, out, model_cfg, train_cfg, val_data=val, resume=resume, epochs=epochs, init=init, on_step=on_step, on_epoch=on_epoch)
-    console.print(f"{len(history)} epochs; checkpoints in {out} (last.pt), log {out / 'train_log.csv'}")
+        options = dict(val_data=val, resume=resume, epochs=epochs, init=init, on_step=on_step, on_epoch=on_epoch, topic=topic, device=device, amp=amp)
+        history = run_training(data, out, model_cfg, train_cfg, **options)
+    if main_rank:
+        console.print(f"{len(history)} epochs; checkpoints in {out} (last.pt), log {out / 'train_log.csv'}")
 
 
 @app.command()
@@ -434,7 +488,10 @@ def fail(message: str, code: int = 2) -> typer.Exit:
 
 
 def main() -> None:
-    """Console entry point (``snowlo``)."""
+    """Console entry point (``snowlo``). Warnings (a scan without intensity, a recording cut short) are one line each."""
+    import warnings
+
+    warnings.showwarning = lambda message, category, *_, **__: err_console.print(f"[yellow]warning:[/yellow] {message}", highlight=False)
     app()
 
 

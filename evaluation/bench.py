@@ -17,7 +17,7 @@ import numpy as np
 from ..runtime.config import ModelConfig
 from ..runtime.errors import UsageError
 from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
-from ..runtime.io import Scan, read_scan
+from ..runtime.io import Scan
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
 
 
@@ -63,12 +63,12 @@ def simulated_scans(count: int) -> list[Scan]:
 
 
 def folder_scans(data: Path, count: int) -> list[Scan]:
-    from ..runtime.dataset import open_sequence
+    from ..runtime.sources import open_sequence
 
-    paths = open_sequence(data).scans[:count]
-    if len(paths) < 2:
-        raise UsageError(f"{data}: bench needs at least 2 scans, found {len(paths)}")
-    return [read_scan(p) for p in paths]
+    sequence = open_sequence(data)
+    if len(sequence) < 2:
+        raise UsageError(f"{data}: bench needs at least 2 scans, found {len(sequence)}")
+    return [sequence.read(i) for i in range(min(count, len(sequence)))]
 
 
 def host_rows(scans: list[Scan], cfg: ModelConfig, repeat: int) -> list[tuple[str, float]]:
@@ -200,3 +200,27 @@ def run_bench(
             report.ratios.append(("torch eager pair / runtime pair", torch_ms / figures["pair"]))
     report.peak_rss_mb = peak_rss_mb()
     return report
+
+
+def source_read_rates(scans: list[Scan], workdir: Path, repeat: int) -> list[tuple[str, float, float, float]]:
+    """The same scans as a KITTI folder, a ROS 1 bag, a ROS 2 bag (sqlite3) and an MCAP file:
+    (source, ms to open it (indexing a recording), scans read per second in order, MB read per second)."""
+    from ..runtime.sources import open_sequence
+    from ..sim.recordings import write_recording
+
+    stamps = 1.7e9 + 0.1 * np.arange(len(scans))
+    folder = workdir / "kitti" / "velodyne"
+    folder.mkdir(parents=True)
+    for i, scan in enumerate(scans):
+        np.hstack([scan.xyz, scan.intensity[:, None]]).astype(np.float32).tofile(folder / f"{i:06d}.bin")
+    sources = {"KITTI folder (.bin)": folder.parent}
+    for kind, name in (("ros1", "ROS 1 bag"), ("ros2", "ROS 2 bag (sqlite3)"), ("mcap", "MCAP file")):
+        sources[name] = write_recording(workdir / (f"{kind}.bag" if kind == "ros1" else kind), scans, stamps, kind=kind, layout="velodyne")
+    megabytes = sum(s.xyz.nbytes * 4 / 3 for s in scans) / 1e6  # x, y, z, intensity as float32
+    rows = []
+    for name, path in sources.items():
+        open_ms = median_ms(lambda: open_sequence(path), repeat)
+        sequence = open_sequence(path)
+        read_ms = median_ms(lambda: [sequence.read(i) for i in range(len(sequence))], repeat)
+        rows.append((name, open_ms, len(sequence) / read_ms * 1e3, megabytes / read_ms * 1e3))
+    return rows

@@ -13,15 +13,18 @@ from rich.table import Table
 from ..runtime.errors import UsageError
 from ..runtime.files import OutputExistsError
 
-# snowlo rows: (intensity mask, ground alignment (runtime/ground.py), motion guard (runtime/motion_guard.py)).
-# The deployment's steps after the network only post-process its step, so every row that shares the
-# mask setting replays one network run: the network runs at most twice per sequence.
+# snowlo rows: (intensity mask, ground alignment (runtime/ground.py), motion guard (runtime/motion_guard.py),
+# constant-velocity prior (each step's estimate starts from the previous step used)). Without the prior
+# the deployment's steps after the network only post-process its step, so the rows that share the mask
+# setting replay one network run; with it the network's input depends on the previous step used, so
+# each such row is its own streaming run, exactly as ``snowlo run`` does it.
 SNOWLO_VARIANTS = {
-    "snowlo (runtime)": (True, True, True),
-    "snowlo, mask off": (False, True, True),
-    "network + ground alignment": (True, True, False),
-    "network only": (True, False, False),
-    "network only, mask off": (False, False, False),
+    "snowlo (runtime)": (True, True, True, True),
+    "snowlo, mask off": (False, True, True, True),
+    "snowlo, no prior": (True, True, True, False),
+    "network + ground alignment": (True, True, False, False),
+    "network only": (True, False, False, False),
+    "network only, mask off": (False, False, False, False),
 }
 METHODS = ("snowlo (runtime)", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
 REPORT_METHODS = (*SNOWLO_VARIANTS, "ICP-po2pl (Open3D)", "constant velocity")
@@ -65,16 +68,15 @@ def checkpoint_or_untrained(out: Path, console: Console) -> Path:
 def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, methods=METHODS) -> tuple[np.ndarray, dict[str, MethodResult], tuple]:
     """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, the segments used)."""
     from snowlo.evaluation.baselines import IcpPointToPlane, constant_velocity
-    from snowlo.runtime.dataset import open_sequence
     from snowlo.runtime.ground import GroundAlignment
-    from snowlo.runtime.io import read_scan
     from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry, StepPostprocess
     from snowlo.runtime.poses import compose_steps
+    from snowlo.runtime.sources import open_sequence
 
     seq = open_sequence(seq_dir)
-    scans = [read_scan(p) for p in seq.scans]
+    scans = [seq.read(i) for i in range(len(seq))]
     gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
     results: dict[str, MethodResult] = {}
     network: dict[bool, tuple[list, float]] = {}  # use_mask -> (step records, ms per frame)
@@ -86,21 +88,20 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             poses = np.stack([icp.register(s) for s in scans])
             results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
         else:
-            mask, ground, guard = SNOWLO_VARIANTS[name]
-            if mask not in network:
-                # the network's steps only: every row's post-processing is replayed below
-                odometry = Odometry(model_dir, threads=threads, use_mask=mask, motion_limits=None, ground_alignment=None)
-                t0, records = time.perf_counter(), []
-                for scan in scans:
-                    odometry.register(scan)
-                    records.append(odometry.last)
-                network[mask] = records[1:], (time.perf_counter() - t0) / len(scans) * 1e3
-            records, ms = network[mask]
-            post = StepPostprocess(GroundAlignment() if ground else None, MotionLimits() if guard else None)
-            steps = [post(r.raw, *r.planes) for r in records]
-            poses = compose_steps([s.step for s in steps])
+            mask, ground, guard, prior = SNOWLO_VARIANTS[name]
+            alignment, limits = GroundAlignment() if ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if guard else None
+            if prior:  # a streaming run of its own, as snowlo run does it
+                odometry = Odometry(model_dir, threads=threads, use_mask=mask, motion_limits=limits, ground_alignment=alignment)
+                steps, ms = _stream(odometry, scans)
+            else:  # the network's steps from the identity, run once per mask setting; this row's post-processing replayed
+                if mask not in network:
+                    odometry = Odometry(model_dir, threads=threads, use_mask=mask, motion_limits=None, ground_alignment=None, constant_velocity_prior=False)
+                    network[mask] = _stream(odometry, scans)
+                records, ms = network[mask]
+                post = StepPostprocess(alignment, limits)
+                steps = [post(r.raw, *r.planes) for r in records]
             results[name] = MethodResult(
-                poses, ms,
+                compose_steps([s.step for s in steps]), ms,
                 replaced=sum(s.replaced is not None for s in steps) if guard else None,
                 aligned=sum(s.ground_aligned for s in steps) if ground else None,
             )  # fmt: skip
@@ -108,6 +109,15 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         m = evaluate_trajectory(gt, r.poses)
         r.t_rel, r.r_rel, r.ate = m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
     return gt, results, segments_label(fitting_lengths(gt))
+
+
+def _stream(odometry, scans) -> tuple[list, float]:
+    """The StepRecord of every pair of a streaming run over ``scans``, and its ms per frame."""
+    t0, records = time.perf_counter(), []
+    for scan in scans:
+        odometry.register(scan)
+        records.append(odometry.last)
+    return records[1:], (time.perf_counter() - t0) / len(scans) * 1e3
 
 
 def results_table(title: str, results: dict[str, MethodResult]) -> Table:

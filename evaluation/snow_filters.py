@@ -53,11 +53,13 @@ class FilterScore:
 def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[str, FilterScore]]:
     """Each filter against the labels of a labelled sequence (SemanticKITTI ``labels/``, as ``snowlo
     simulate`` writes): (sequence name, scans used, name -> score)."""
-    from ..runtime.dataset import open_sequence
     from ..runtime.io import read_scan
+    from ..runtime.sources import open_sequence
     from ..sim.simulator import FALLING_SNOW, SENSORS
 
     seq = open_sequence(data)
+    if not hasattr(seq.frames, "paths"):
+        raise UsageError(f"{data}: a {seq.kind} has no labels; snow filters are scored on a folder of scans with a labels/ folder")
     label_dir = seq.folder / "labels"
     if not label_dir.is_dir():
         raise UsageError(f"{label_dir}: no labels folder (SemanticKITTI .label files, as 'snowlo simulate' writes)")
@@ -73,7 +75,7 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
     }
     ms: dict[str, list[float]] = {name: [] for name in methods}
     removed, hits, snow = dict.fromkeys(methods, 0), dict.fromkeys(methods, 0), 0
-    used = seq.scans[:frames]
+    used = seq.frames.paths[:frames]
     for path in used:
         scan = read_scan(path)
         label_file = label_dir / (path.stem + ".label")

@@ -78,9 +78,11 @@ def check_parity(
     threads: int | None = None,
     test_frames: list[Frame] | None = None,
     data: str | os.PathLike | None = None,
+    topic: str | None = None,
 ) -> ParityReport:
     """Run both sides on ``frames`` frames (consecutive pairs): synthetic ones, the first scans of
-    ``data`` (a folder of scans), or the given ``test_frames``."""
+    ``data`` (a folder of scans, KITTI sequence or recording; ``topic`` for a recording with several
+    PointCloud2 topics), or the given ``test_frames``."""
     model = load_checkpoint(checkpoint_path)
     odometry = Odometry(model_dir, threads=threads)
     tol = odometry.model_dir.tolerances
@@ -92,7 +94,7 @@ def check_parity(
         report.problems.append(f"model config of {checkpoint_path} differs from the config in {model_dir}/manifest.json")
         return report
     if test_frames is None and data is not None:
-        test_frames = frames_from_scans(data, model.config, frames)
+        test_frames = frames_from_scans(data, model.config, frames, topic)
     if test_frames is None:
         if frames < 2:
             raise UsageError("parity needs at least 2 frames (one pair)")
@@ -111,13 +113,13 @@ def check_parity(
     return report
 
 
-def frames_from_scans(data: str | os.PathLike, config, count: int) -> list[Frame]:
-    """The first ``count`` scans of a folder or KITTI sequence, preprocessed as the runtime does."""
-    from ..runtime.dataset import open_sequence
-    from ..runtime.io import read_scan
+def frames_from_scans(data: str | os.PathLike, config, count: int, topic: str | None = None) -> list[Frame]:
+    """The first ``count`` scans of a folder, KITTI sequence or recording, preprocessed as the runtime does."""
     from ..runtime.preprocess import frame_from_scan
+    from ..runtime.sources import open_sequence
 
-    frames = [frame_from_scan(read_scan(path), config) for path in open_sequence(data).scans[:count]]
+    sequence = open_sequence(data, topic)
+    frames = [frame_from_scan(sequence.read(i), config) for i in range(min(count, len(sequence)))]
     if len(frames) < 2:
         raise UsageError(f"{data}: parity needs at least 2 scans")
     return frames

@@ -65,7 +65,7 @@ def load_checkpoint(path: str | os.PathLike) -> SnowLO:
     """Rebuild the model from its stored config and load the weights strictly."""
     payload = read_checkpoint(path)
     try:
-        config = ModelConfig.from_dict(payload["config"])
+        config = ModelConfig.from_saved(payload["config"])
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"{path}: invalid model config: {exc}") from None
     model = SnowLO(config)

@@ -45,6 +45,13 @@ class FrameInputs:
         arrays = [frame.arrays() for frame in frames]
         return cls(**{f.name: torch.from_numpy(np.stack([a[f.name] for a in arrays])) for f in fields(cls)})
 
+    def to(self, device: torch.device, non_blocking: bool = False) -> FrameInputs:
+        return FrameInputs(**{f.name: getattr(self, f.name).to(device, non_blocking=non_blocking) for f in fields(self)})
+
+    def pin_memory(self) -> FrameInputs:
+        """Page-locked copies (DataLoader(pin_memory=True) calls this), so host -> GPU copies overlap compute."""
+        return FrameInputs(**{f.name: getattr(self, f.name).pin_memory() for f in fields(self)})
+
     def select(self, names: Sequence[str]) -> tuple[torch.Tensor, ...]:
         return tuple(getattr(self, name) for name in names)
 

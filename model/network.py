@@ -22,10 +22,16 @@ from torch import nn
 
 from ..runtime.config import ModelConfig
 from ..runtime.graphs import ENCODER_INPUTS
+from .distributed import autocast
 from .inputs import FrameInputs
 from .layers import MLP, PointConv, attention, gather, gather_scalar, init_weights, scatter_max, upsample_idw
 from .neighbours import NeighbourSearch, TorchKnn
 from .solver import rotate_vectors, solve_point_to_plane, transform_points
+
+
+def attention_norm(channels: int, prenorm: bool) -> nn.Module:
+    """LayerNorm before an attention's projections (``attention_prenorm``), else the identity."""
+    return nn.LayerNorm(channels) if prenorm else nn.Identity()
 
 
 class NonLocalBlock(nn.Module):
@@ -35,18 +41,21 @@ class NonLocalBlock(nn.Module):
     superpoints only (N0 x N3 instead of N0 x N0). ``none``: identity.
     """
 
-    def __init__(self, channels: int, width: int, variant: str):
+    def __init__(self, channels: int, width: int, variant: str, prenorm: bool = True):
         super().__init__()
         self.variant = variant
         if variant != "none":
-            self.query, self.key, self.value = (nn.Linear(channels, width) for _ in range(3))
+            self.norm = attention_norm(channels, prenorm)
+            self.query, self.value = nn.Linear(channels, width), nn.Linear(channels, width)
+            self.key = nn.Linear(channels, width, bias=not prenorm)  # softmax ignores a bias shared by all keys
             self.out = nn.Linear(width, channels)
 
     def forward(self, x: torch.Tensor, superpoint_idx: torch.Tensor) -> torch.Tensor:
         if self.variant == "none":
             return x
-        context = gather(x, superpoint_idx) if self.variant == "superpoint" else x
-        return x + self.out(attention(self.query(x), self.key(context), self.value(context)))
+        h = self.norm(x)
+        context = gather(h, superpoint_idx) if self.variant == "superpoint" else h
+        return x + self.out(attention(self.query(h), self.key(context), self.value(context)))
 
 
 class FeaturePyramid(nn.Module):
@@ -56,7 +65,7 @@ class FeaturePyramid(nn.Module):
         super().__init__()
         c0, c1 = cfg.normal_conv_widths
         self.input_conv = MLP((3, c0, c1), cfg.leaky_slope)
-        self.non_local = NonLocalBlock(c1, cfg.nonlocal_width, cfg.nonlocal_variant)
+        self.non_local = NonLocalBlock(c1, cfg.nonlocal_width, cfg.nonlocal_variant, cfg.attention_prenorm)
         self.lift = MLP((c1, cfg.feature_widths[0]), cfg.leaky_slope)
         widths = cfg.feature_widths
         self.down = nn.ModuleList(PointConv(widths[l - 1], widths[l], cfg.weightnet_width, cfg.leaky_slope) for l in (1, 2, 3))
@@ -87,7 +96,10 @@ class MPWP(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
+        self.cfg = cfg
         c, dk = cfg.feature_widths[0], cfg.attention_dk
+        # attention_prenorm: F_2, F_gf and the F_pf part of F_group are layer-normed before their projections
+        self.norm_patch, self.norm_global, self.norm_point = (attention_norm(c, cfg.attention_prenorm) for _ in range(3))
         # self-attention inside each patch: F_gf = softmax(Q2 K2^T / sqrt(dk)) V2 W_O
         self.w_q2, self.w_k2, self.w_v2 = (nn.Linear(c, dk, bias=False) for _ in range(3))
         self.w_o = nn.Linear(dk, c, bias=False)
@@ -101,11 +113,17 @@ class MPWP(nn.Module):
         self.post_pool = nn.Sequential(*_conv_stack(nn.Conv1d, post, cfg.leaky_slope), nn.Conv1d(post[-1], 1, 1), nn.Sigmoid())
 
     def forward(self, point_features: torch.Tensor, intensity: torch.Tensor, distance: torch.Tensor, patch_idx: torch.Tensor) -> torch.Tensor:
-        f2 = gather(point_features, patch_idx)  # F_2 (B, S, M, C)
+        prenorm = self.cfg.attention_prenorm
+        f2 = gather(self.norm_patch(point_features), patch_idx)  # F_2 (B, S, M, C), normed per point
         f_gf = self.w_o(attention(self.w_q2(f2), self.w_k2(f2), self.w_v2(f2)))
-        fused_input = torch.cat([point_features, intensity.unsqueeze(-1), distance.unsqueeze(-1)], -1)
-        f_group = gather(fused_input, patch_idx)  # (B, S, M, C + 2)
-        f_fused = attention(self.w_q(f_gf), self.w_k(f_group), self.w_v(f_group))  # (B, S, M, dk)
+        if prenorm:  # residual: each point's query keeps its own feature, not only the patch's mean
+            f_gf = f_gf + gather(point_features, patch_idx)
+        fused_input = torch.cat([self.norm_point(point_features), intensity.unsqueeze(-1), distance.unsqueeze(-1)], -1)
+        f_group = gather(fused_input, patch_idx)  # (B, S, M, C + 2): [F_pf, I, R]
+        values = self.w_v(f_group)
+        f_fused = attention(self.w_q(self.norm_global(f_gf)), self.w_k(f_group), values)  # (B, S, M, dk)
+        if prenorm:  # residual: each point's fused feature keeps its own [F_pf, I, R]
+            f_fused = f_fused + values
         # PrePool: Conv2d over (patch, point); pool the patch; PostPool: Conv1d over its points
         x = self.pre_pool(f_fused.permute(0, 3, 1, 2))  # (B, C', S, M)
         pooled = x.amax(dim=-1, keepdim=True).expand_as(x)
@@ -244,12 +262,16 @@ class SnowLO(nn.Module):
         self.encoder = Encoder(self.config)
         self.flow_heads = nn.ModuleList(FlowHead(self.config, l) for l in range(4))
         self.neighbour_search: NeighbourSearch = neighbour_search or TorchKnn()
+        # training with --amp: the encoder and flow heads run under autocast in this dtype; points,
+        # kNN, the solve (float64) and the loss stay in full precision, outside it
+        self.autocast_dtype: torch.dtype | None = None
         init_weights(self)
         for head in self.flow_heads:  # start near zero flow so an untrained model is near identity
             nn.init.uniform_(head.to_flow.weight, -1e-3, 1e-3)
 
     def encode(self, frame: FrameInputs) -> Encoded:
-        out = self.encoder(*frame.select(ENCODER_INPUTS))
+        with autocast(frame.xyz.device, self.autocast_dtype):
+            out = [o.float() for o in self.encoder(*frame.select(ENCODER_INPUTS))]
         idx = [frame.fps_idx1, frame.fps_idx2, frame.fps_idx3]
         xyz, normals = [frame.xyz], [frame.normals]
         for i in idx:
@@ -257,20 +279,25 @@ class SnowLO(nn.Module):
             normals.append(gather(normals[-1], i))
         return Encoded(xyz, normals, list(out[:4]), list(out[4:]))
 
-    def estimate(self, source: Encoded, target: Encoded, source_inputs: FrameInputs) -> Estimate:
-        """Coarse to fine pose of source in target's frame (paper III-C)."""
+    def estimate(self, source: Encoded, target: Encoded, source_inputs: FrameInputs, initial: torch.Tensor | None = None) -> Estimate:
+        """Coarse to fine pose of source in target's frame (paper III-C), from ``initial`` (B, 4, 4)
+        (the runtime's constant-velocity prior) or the identity."""
         batch = source.xyz[0].shape[0]
-        pose = torch.eye(4, dtype=torch.float64).repeat(batch, 1, 1)
+        pose = torch.eye(4, dtype=torch.float64, device=source.xyz[0].device).repeat(batch, 1, 1)
+        if initial is not None:
+            pose = initial.to(pose).expand_as(pose).clone()
         level_poses, flows = [None] * 4, [None] * 4
         coarse: tuple = ()
         for l in (3, 2, 1, 0):
             warped = transform_points(pose, source.xyz[l])  # P_l^warp (eq. svd2), float64
             normals = rotate_vectors(pose, source.normals[l])
             knn_idx = self.neighbour_search(target.xyz[l], warped.float(), self.config.cost_volume_k)
-            flow, flow_features = self.flow_heads[l](
-                warped.float(), source.features[l], target.xyz[l], target.features[l],
-                knn_idx, source_inputs.flow_idx(l), *coarse,
-            )  # fmt: skip
+            with autocast(warped.device, self.autocast_dtype):
+                flow, flow_features = self.flow_heads[l](
+                    warped.float(), source.features[l], target.xyz[l], target.features[l],
+                    knn_idx, source_inputs.flow_idx(l), *coarse,
+                )  # fmt: skip
+            flow, flow_features = flow.float(), flow_features.float()
             pseudo_target = warped + flow.double()  # D_l = P_l + SF_l (eq. warpflow)
             delta = solve_point_to_plane(warped, pseudo_target, normals, source.weights[l])  # eq. svd
             pose = delta @ pose  # R^l = dR R^{l+1}, t^l = dR t^{l+1} + dt
@@ -280,8 +307,8 @@ class SnowLO(nn.Module):
             level_poses[l], flows[l] = pose, flow
         return Estimate(pose, level_poses, flows, source.weights)
 
-    def forward(self, source: FrameInputs, target: FrameInputs) -> Estimate:
-        return self.estimate(self.encode(source), self.encode(target), source)
+    def forward(self, source: FrameInputs, target: FrameInputs, initial: torch.Tensor | None = None) -> Estimate:
+        return self.estimate(self.encode(source), self.encode(target), source, initial)
 
     def parameter_count(self) -> int:
         return sum(p.numel() for p in self.parameters())

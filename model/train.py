@@ -1,8 +1,14 @@
 """Unsupervised training with the point-to-plane loss (paper III-D, IV-B; DESIGN sections 3, 4).
 
-Pairs of consecutive frames (plus frame skips as augmentation) from KITTI-layout folders; host
-indices are computed in data-loader workers by the same runtime geometry the deployment uses.
-Adam (lr 1e-3, betas (0.9, 0.99), weight decay 1e-5) with a step decay every 20 epochs.
+Pairs of consecutive frames (plus frame skips as augmentation) from any source (folders, KITTI,
+recordings); host indices are computed in data-loader workers by the same runtime geometry the
+deployment uses, and copied to the training device (``--device``, pinned memory on CUDA). Under
+``torchrun`` the run is data-parallel (DDP; ``model/distributed.py``).
+AdamW (lr 1e-3, betas (0.9, 0.99), decoupled weight decay 1e-5) with a step decay every 20 epochs:
+Adam's coupled L2 decay (the paper's Adam) adds lambda * w to each gradient and then normalises, so a
+parameter whose loss gradient is tiny moves by ~lr per step towards 0 and decays to denormals (what
+killed MPWP's attention in the first shipped checkpoint); decoupled decay shrinks every weight by the
+same small factor instead. ``optimiser = "adam"`` keeps the coupled form (runs started before AdamW).
 A checkpoint is written atomically after every epoch; ``resume`` continues exactly: the shuffling
 of epoch e depends only on (seed, e), and the model, optimiser and scheduler states are restored.
 """
@@ -12,6 +18,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -23,16 +30,17 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ..runtime.config import ModelConfig, config_from_dict
-from ..runtime.dataset import ScanSequence, open_sequence
 from ..runtime.errors import MissingFileError, UsageError
 from ..runtime.files import OutputExistsError, atomic_write_text
 from ..runtime.geometry import Frame
 from ..runtime.ground import align_to_ground
-from ..runtime.io import read_scan
 from ..runtime.metrics import evaluate_trajectory
 from ..runtime.poses import compose_steps
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan
+from ..runtime.sources import ScanSequence, open_sequences
+from . import distributed
 from .checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+from .distributed import Placement
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
 from .network import SnowLO
@@ -45,12 +53,13 @@ class TrainConfig:
     lr: float = 1e-3
     betas: tuple[float, float] = (0.9, 0.99)
     weight_decay: float = 1e-5
+    optimiser: str = "adamw"  # adamw (decoupled weight decay) | adam (L2 added to the gradient, as the paper's Adam)
     lr_step_epochs: int = 20  # paper: step decay every 20 epochs
     lr_gamma: float = 0.5  # paper silent on the factor
     frame_skips: tuple[int, ...] = (1, 2)  # pair (t + s, t) for each s: skips augment motion size
     pairs_per_epoch: int | None = None  # a random subset per epoch (None: all pairs)
     seed: int = 0
-    workers: int = 1
+    workers: int | None = None  # data-loader processes per training process; None: from the core count
     grad_clip: float = 10.0  # max gradient norm: the SVD solve can give rare gradient spikes
 
     @classmethod
@@ -67,7 +76,7 @@ class PairDataset(Dataset):
         self.sequences = list(sequences)
         self.cfg = model_config
         self.pre = preprocess_config or PreprocessConfig.for_model(model_config)
-        self.pairs = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq.scans) - s)]
+        self.pairs = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq) - s)]
         if not self.pairs:
             raise UsageError("no frame pairs: every sequence needs at least 2 scans")
 
@@ -75,7 +84,7 @@ class PairDataset(Dataset):
         return len(self.pairs)
 
     def frame(self, seq: int, index: int) -> Frame:
-        return frame_from_scan(read_scan(self.sequences[seq].scans[index]), self.cfg, self.pre)
+        return frame_from_scan(self.sequences[seq].read(index), self.cfg, self.pre)
 
     def __getitem__(self, i: int) -> tuple[Frame, Frame]:
         seq, src, tgt = self.pairs[i]
@@ -104,13 +113,17 @@ class EpochLog:
 
 @dataclass
 class RunState:
-    """What a run carries from epoch to epoch: the model, its optimiser and schedule, the epochs so far."""
+    """What a run carries from epoch to epoch: the model, its optimiser and schedule, the epochs so
+    far, and where it runs (``network`` is the model, or DDP around it, for the forward)."""
 
     model: SnowLO
     config: TrainConfig
-    optimiser: torch.optim.Optimizer
-    scheduler: torch.optim.lr_scheduler.StepLR
+    optimiser: torch.optim.Optimizer | None
+    scheduler: torch.optim.lr_scheduler.StepLR | None
     history: list[EpochLog]
+    place: Placement = distributed.CPU
+    network: torch.nn.Module | None = None
+    scaler: torch.amp.GradScaler | None = None
 
 
 def train(
@@ -124,40 +137,109 @@ def train(
     init: str | Path | None = None,
     on_step: Callable[[int, int, float], None] | None = None,
     on_epoch: Callable[[EpochLog], None] | None = None,
+    topic: str | None = None,
+    device: str = "auto",
+    amp: str = "off",
 ) -> list[EpochLog]:
     """Train (or resume) into ``out_dir``: last.pt (every epoch), epoch_NNN.pt, train_log.csv.
 
     ``resume`` continues from ``out_dir/last.pt`` with the stored training config; ``epochs``
     (also when not resuming) sets the total number of epochs, e.g. to extend a finished run.
-    ``init`` starts a new run from a checkpoint's weights and config (fine-tuning).
+    ``init`` starts a new run from a checkpoint's weights and config (fine-tuning). ``topic``: the
+    PointCloud2 topic of the recordings among ``data`` (needed only where one has several).
+    ``device``: auto | cpu | cuda | cuda:N; ``amp``: off | bf16 | fp16 (autocast of the networks).
+    Started by torchrun, every process calls this; rank 0 writes and validates.
     """
     out_dir = Path(out_dir)
-    sequences = [open_sequence(p) for p in data]
-    val_seq = open_sequence(val_data) if val_data else None
-    if resume:
-        run = resume_run(out_dir / "last.pt", model_config, train_config, epochs)
-    else:
-        run = start_run(out_dir / "last.pt", model_config, train_config, epochs, init)
-    loader = pair_loader(PairDataset(sequences, run.model.config, run.config.frame_skips), run.config)
-    created = not out_dir.exists()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    for epoch in range(len(run.history), run.config.epochs):
-        try:
-            log = train_epoch(run, loader, epoch, on_step)
-        except (ValueError, OSError) as exc:  # a bad scan: no empty run folder is left behind
-            if created and not any(out_dir.iterdir()):
-                out_dir.rmdir()
-            raise _from_worker(exc) from None
-        if val_seq is not None:
-            network, aligned = validate(run.model, val_seq)
-            log.val_t_rel, log.val_r_rel, log.val_ate = network
-            log.val_aligned_t_rel, log.val_aligned_r_rel, log.val_aligned_ate = aligned
-            run.model.train()
-        run.history.append(log)
-        save_epoch(run, out_dir, epoch, data, init)
-        if on_epoch:
-            on_epoch(log)
-    return run.history
+    place = distributed.start(device, amp)
+    try:
+        sequences = open_sequences(data, topic)
+        val_seq = open_sequences([val_data], topic)[0] if val_data else None
+        if resume:
+            run = resume_run(out_dir / "last.pt", model_config, train_config, epochs, place)
+        else:
+            run = start_run(out_dir / "last.pt", model_config, train_config, epochs, init, place)
+        loader = pair_loader(PairDataset(sequences, run.model.config, run.config.frame_skips), run.config, place)
+        created = not out_dir.exists()
+        if place.is_main:
+            out_dir.mkdir(parents=True, exist_ok=True)
+        for epoch in range(len(run.history), run.config.epochs):
+            try:
+                log = train_epoch(run, loader, epoch, on_step if place.is_main else None)
+            except (ValueError, OSError) as exc:  # a bad scan: no empty run folder is left behind
+                if place.is_main and created and not any(out_dir.iterdir()):
+                    out_dir.rmdir()
+                raise _from_worker(exc) from None
+            if place.is_main:
+                if val_seq is not None:
+                    network, aligned = validate(run.model, val_seq)
+                    log.val_t_rel, log.val_r_rel, log.val_ate = network
+                    log.val_aligned_t_rel, log.val_aligned_r_rel, log.val_aligned_ate = aligned
+                    run.model.train()
+            run.history.append(log)
+            if place.is_main:
+                save_epoch(run, out_dir, epoch, data, init)
+                if on_epoch:
+                    on_epoch(log)
+            place.barrier()  # the others wait while rank 0 validates and writes
+        return run.history
+    finally:
+        distributed.stop(place)
+
+
+def measure_throughput(
+    data: Sequence[str | Path],
+    steps: int,
+    model_config: ModelConfig | None = None,
+    train_config: TrainConfig | None = None,
+    topic: str | None = None,
+    device: str = "auto",
+    amp: str = "off",
+) -> dict:
+    """Training pairs per second over ``steps`` optimisation steps after one warm-up step (all
+    processes together under torchrun), and the share of that time spent waiting for data. Writes nothing."""
+    place = distributed.start(device, amp)
+    try:
+        run = start_run(None, model_config, train_config, None, None, place)
+        loader = pair_loader(PairDataset(open_sequences(data, topic), run.model.config, run.config.frame_skips), run.config, place)
+        timing = {"wait": 0.0, "steps": 0}
+        batches = iter(loader)
+        for step in range(steps + 1):
+            t0 = time.perf_counter()
+            try:
+                source, target = next(batches)
+            except StopIteration:
+                loader.sampler.epoch += 1
+                batches = iter(loader)
+                source, target = next(batches)
+            waited = time.perf_counter() - t0
+            if step == 1:  # the clock starts after the warm-up step
+                started = time.perf_counter()
+            if step >= 1:
+                timing["wait"] += waited
+            _optimisation_step(run, source, target)
+        _synchronise(place)
+        seconds = time.perf_counter() - started
+        pairs = steps * run.config.batch_size * place.world
+        return {
+            "device": str(place.device),
+            "processes": place.world,
+            "amp": amp,
+            "batch_size_per_process": run.config.batch_size,
+            "workers_per_process": loader.num_workers,
+            "steps": steps,
+            "seconds": seconds,
+            "pairs_per_second": pairs / seconds,
+            "data_wait_share": place.mean(timing["wait"]) / seconds,
+        }
+    finally:
+        distributed.stop(place)
+
+
+def _synchronise(place: Placement) -> None:
+    if place.device.type == "cuda":
+        torch.cuda.synchronize(place.device)
+    place.barrier()
 
 
 def _from_worker(exc: Exception) -> Exception:
@@ -171,13 +253,18 @@ def _from_worker(exc: Exception) -> Exception:
 
 
 def _optimiser(model: SnowLO, cfg: TrainConfig) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.StepLR]:
-    optimiser = torch.optim.Adam(model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
+    kinds = {"adamw": torch.optim.AdamW, "adam": torch.optim.Adam}
+    if cfg.optimiser not in kinds:
+        raise UsageError(f"optimiser {cfg.optimiser!r}: expected adamw or adam")
+    optimiser = kinds[cfg.optimiser](model.parameters(), lr=cfg.lr, betas=cfg.betas, weight_decay=cfg.weight_decay)
     return optimiser, torch.optim.lr_scheduler.StepLR(optimiser, cfg.lr_step_epochs, cfg.lr_gamma)
 
 
-def start_run(last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None, init) -> RunState:
+def start_run(
+    last: Path | None, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None, init, place: Placement = distributed.CPU
+) -> RunState:
     """A new run: a fresh model (or ``init``'s weights and config), seeded by the training config."""
-    if last.exists():
+    if last is not None and last.exists():
         raise OutputExistsError(f"{last}: a training run already lives in {last.parent}; pass --resume or choose a new --out")
     train_config = train_config or TrainConfig()
     if epochs is not None:
@@ -189,11 +276,12 @@ def start_run(last: Path, model_config: ModelConfig | None, train_config: TrainC
             raise UsageError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
     else:
         model = SnowLO(model_config or ModelConfig())
-    model.train()
-    return RunState(model, train_config, *_optimiser(model, train_config), history=[])
+    return _placed(RunState(model, train_config, None, None, history=[]), place)
 
 
-def resume_run(last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None) -> RunState:
+def resume_run(
+    last: Path, model_config: ModelConfig | None, train_config: TrainConfig | None, epochs: int | None, place: Placement = distributed.CPU
+) -> RunState:
     """The run stored in ``last``, exactly where it stopped (weights, optimiser, schedule, history)."""
     if not last.is_file():
         raise MissingFileError(f"{last}: nothing to resume (no checkpoint from an earlier run)")
@@ -203,71 +291,98 @@ def resume_run(last: Path, model_config: ModelConfig | None, train_config: Train
         raise CheckpointError(f"{last}: not a resumable training checkpoint (no optimiser state); start a new run with --init {last}")
     if model_config is not None and model_config != model.config:
         raise UsageError(f"{last}: was trained with a different model config than the one given")
-    stored = TrainConfig.from_dict(json.loads(state["train_config"]))
+    stored = TrainConfig.from_dict({"optimiser": "adam", **json.loads(state["train_config"])})  # runs before AdamW used Adam
     if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
         raise UsageError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
     if epochs is not None:
         stored = dataclasses.replace(stored, epochs=epochs)
-    model.train()
-    optimiser, scheduler = _optimiser(model, stored)
-    optimiser.load_state_dict(state["optimiser"])
-    scheduler.load_state_dict(state["scheduler"])
-    return RunState(model, stored, optimiser, scheduler, [EpochLog(**row) for row in json.loads(state["history"])])
+    run = _placed(RunState(model, stored, None, None, [EpochLog(**row) for row in json.loads(state["history"])]), place)
+    run.optimiser.load_state_dict(state["optimiser"])  # its tensors follow the parameters to the device
+    run.scheduler.load_state_dict(state["scheduler"])
+    return run
+
+
+def _placed(run: RunState, place: Placement) -> RunState:
+    """The model on the device (in train mode, autocast set), the optimiser on its parameters, DDP around it."""
+    run.model.to(place.device).train()
+    run.model.autocast_dtype = place.amp
+    run.optimiser, run.scheduler = _optimiser(run.model, run.config)
+    run.place, run.network = place, place.wrap(run.model)
+    run.scaler = torch.amp.GradScaler(place.device.type, enabled=place.amp == torch.float16)
+    return run
 
 
 class EpochOrder(torch.utils.data.Sampler):
-    """Each epoch's pairs: a permutation (and subset) seeded by (seed, epoch); ``epoch`` is set per pass."""
+    """Each epoch's pairs: a permutation (and subset) seeded by (seed, epoch); ``epoch`` is set per
+    pass. Of ``world`` processes, rank r takes every world-th pair from the r-th: one process with
+    batch K x b sees, step for step, the union of what K processes with batch b see."""
 
-    def __init__(self, pairs: int, cfg: TrainConfig):
-        self.pairs, self.cfg, self.epoch = pairs, cfg, 0
+    def __init__(self, pairs: int, cfg: TrainConfig, rank: int = 0, world: int = 1):
+        self.pairs, self.cfg, self.epoch, self.rank, self.world = pairs, cfg, 0, rank, world
 
     def order(self) -> list[int]:
         order = np.random.default_rng([self.cfg.seed, self.epoch]).permutation(self.pairs)
-        return order[: self.cfg.pairs_per_epoch].tolist() if self.cfg.pairs_per_epoch else order.tolist()
+        order = order[: self.cfg.pairs_per_epoch] if self.cfg.pairs_per_epoch else order
+        return order[: len(order) // self.world * self.world][self.rank :: self.world].tolist()  # equal shards: DDP steps in lockstep
 
     def __iter__(self):
         return iter(self.order())
 
     def __len__(self) -> int:
-        return min(self.pairs, self.cfg.pairs_per_epoch or self.pairs)
+        return min(self.pairs, self.cfg.pairs_per_epoch or self.pairs) // self.world
 
 
-def pair_loader(dataset: PairDataset, cfg: TrainConfig) -> DataLoader:
+def default_workers(world: int = 1) -> int:
+    """Data-loader processes per training process: the cores left after the training processes, at most 8 each."""
+    return max(1, min(8, (os.cpu_count() or 2) // world - 1))
+
+
+def pair_loader(dataset: PairDataset, cfg: TrainConfig, place: Placement = distributed.CPU) -> DataLoader:
     """One loader for the whole run. Its workers are started once, from a fresh forkserver process:
     workers forked from the training process itself deadlock in OpenMP (pykdtree's kd-tree, used by
-    validation in the parent) on their first parallel query."""
-    workers = cfg.workers > 0
+    validation in the parent) on their first parallel query. On CUDA batches come in pinned memory."""
+    workers = default_workers(place.world) if cfg.workers is None else cfg.workers
     return DataLoader(
         dataset,
         batch_size=cfg.batch_size,
-        sampler=EpochOrder(len(dataset), cfg),
-        num_workers=cfg.workers,
+        sampler=EpochOrder(len(dataset), cfg, place.rank, place.world),
+        num_workers=workers,
         collate_fn=collate,
-        persistent_workers=workers,
-        multiprocessing_context="forkserver" if workers else None,
+        pin_memory=place.device.type == "cuda",
+        persistent_workers=workers > 0,
+        multiprocessing_context="forkserver" if workers > 0 else None,
     )
 
 
 def train_epoch(run: RunState, loader: DataLoader, epoch: int, on_step: Callable[[int, int, float], None] | None) -> EpochLog:
     """One pass over this epoch's pairs (an order, and a subset, seeded by (seed, epoch))."""
-    cfg, model = run.config, run.model
+    cfg = run.config
     t0 = time.perf_counter()
     loader.sampler.epoch = epoch
     torch.manual_seed(cfg.seed * 1000 + epoch)
     losses = []
     for step, (source, target) in enumerate(loader):
-        run.optimiser.zero_grad(set_to_none=True)
-        out = model(source, target)
-        loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
-        run.optimiser.step()
-        losses.append(loss.item())
+        losses.append(_optimisation_step(run, source, target))
         if on_step:
             on_step(step + 1, len(loader), losses[-1])
     lr = run.optimiser.param_groups[0]["lr"]
     run.scheduler.step()
     return EpochLog(epoch + 1, float(np.mean(losses)), lr, time.perf_counter() - t0, step_losses=losses)
+
+
+def _optimisation_step(run: RunState, source: FrameInputs, target: FrameInputs) -> float:
+    """Forward (through DDP when distributed), the point-to-plane loss, backward, clip, step; the loss."""
+    device, model = run.place.device, run.model
+    source, target = source.to(device, non_blocking=True), target.to(device, non_blocking=True)
+    run.optimiser.zero_grad(set_to_none=True)
+    out = run.network(source, target)
+    loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
+    run.scaler.scale(loss).backward()
+    run.scaler.unscale_(run.optimiser)
+    torch.nn.utils.clip_grad_norm_(model.parameters(), run.config.grad_clip)
+    run.scaler.step(run.optimiser)
+    run.scaler.update()
+    return run.place.mean(loss.item())  # of all processes' pairs: the loss the equivalent single process sees
 
 
 def save_epoch(run: RunState, out_dir: Path, epoch: int, data, init) -> None:
@@ -280,6 +395,7 @@ def save_epoch(run: RunState, out_dir: Path, epoch: int, data, init) -> None:
             "history": json.dumps([dataclasses.asdict(h) for h in run.history]),
             "data": json.dumps([str(p) for p in data]),
             "init": str(init) if init is not None else "",
+            "placement": json.dumps({"device": str(run.place.device), "processes": run.place.world, "amp": str(run.place.amp)}),
         }
     }
     save_checkpoint(run.model, out_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)
@@ -294,12 +410,14 @@ def validate(model: SnowLO, sequence: ScanSequence, max_frames: int | None = Non
     if sequence.gt_poses is None:
         raise UsageError(f"{sequence.folder}: validation needs ground truth (poses.txt)")
     model.eval()
+    device = next(model.parameters()).device
     data = PairDataset([sequence], model.config)
-    n = len(sequence.scans) if max_frames is None else min(max_frames, len(sequence.scans))
+    n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
     frames = [data.frame(0, i) for i in range(n)]
     steps = []
     for older, newer in zip(frames, frames[1:]):
-        steps.append(model(FrameInputs.from_frames([newer]), FrameInputs.from_frames([older])).pose[0].numpy())
+        estimate = model(FrameInputs.from_frames([newer]).to(device), FrameInputs.from_frames([older]).to(device))
+        steps.append(estimate.pose[0].cpu().numpy())
     aligned = [align_to_ground(step, newer.ground_plane, older.ground_plane)[0] for step, older, newer in zip(steps, frames, frames[1:])]
     gt = sequence.gt_poses[:n]
 
@@ -321,4 +439,4 @@ def _write_log(path: Path, history: list[EpochLog]) -> None:
     atomic_write_text(path, buf.getvalue(), overwrite=True)
 
 
-__all__ = ["EpochLog", "PairDataset", "TrainConfig", "train", "validate"]
+__all__ = ["EpochLog", "PairDataset", "TrainConfig", "measure_throughput", "train", "validate"]

@@ -51,6 +51,11 @@ class ModelConfig:
     use_mask: bool = True
     # --- pose estimator ---
     flow_widths: tuple[int, int, int, int] = (32, 32, 64, 64)  # scene-flow hidden width per level
+    # LayerNorm before the projections of every attention (non-local block, MPWP self- and cross-
+    # attention) and no key bias (softmax ignores a shift shared by all keys). Without it the features'
+    # small scale gives near-zero logits, uniform attention and vanishing gradients: MPWP collapses
+    # to a per-patch constant (docs/paper-silent.md). False: the architecture of checkpoints before it.
+    attention_prenorm: bool = True
 
     def __post_init__(self) -> None:
         n = self.points_per_level
@@ -73,9 +78,17 @@ class ModelConfig:
     def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
         return config_from_dict(cls, data)
 
+    @classmethod
+    def from_saved(cls, data: dict[str, Any]) -> ModelConfig:
+        """The config stored in a checkpoint or manifest: a field it lacks was added after it was
+        written, so the model has that field's earlier behaviour (``BEFORE_FIELD``), not today's default."""
+        return config_from_dict(cls, {**BEFORE_FIELD, **data} if isinstance(data, dict) else data)
+
     def config_hash(self) -> str:
-        """sha256 of the canonical JSON form; stamped into every exported graph."""
-        text = json.dumps(self.to_dict(), sort_keys=True, separators=(",", ":"))
+        """sha256 of the canonical JSON form; stamped into every exported graph. A field added later is
+        left out while it has its earlier behaviour, so configs written before it keep their hash."""
+        fields = {k: v for k, v in self.to_dict().items() if not (k in BEFORE_FIELD and v == BEFORE_FIELD[k])}
+        text = json.dumps(fields, sort_keys=True, separators=(",", ":"))
         return hashlib.sha256(text.encode()).hexdigest()
 
     @classmethod
@@ -99,6 +112,9 @@ class ModelConfig:
         )
         base.update(overrides)
         return cls(**base)
+
+
+BEFORE_FIELD: dict[str, Any] = {"attention_prenorm": False}  # ModelConfig fields added later -> the behaviour before them
 
 
 def config_from_dict(cls: type, data: dict[str, Any]):

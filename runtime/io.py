@@ -37,7 +37,9 @@ class Scan:
                 raise ScanError(f"{self.name}: {len(self.intensity)} intensities for {len(self.xyz)} points")
 
 
-def read_scan(path: str | Path) -> Scan:
+def read_scan(path: str | Path, warn_no_intensity: bool = True) -> Scan:
+    """One scan file. Without an intensity field, ``intensity`` is None and (unless ``warn_no_intensity``
+    is False: a sequence says it once) a warning says the mask is off for it."""
     path = Path(path)
     if not path.is_file():
         raise ScanError(f"{path}: no such scan file")
@@ -59,9 +61,9 @@ def read_scan(path: str | Path) -> Scan:
             raise ScanError(f"{path}: expected an N x 3 or N x 4 array, got shape {data.shape}")
         if not np.issubdtype(data.dtype, np.number):
             raise ScanError(f"{path}: array dtype {data.dtype} is not numeric")
-        return Scan(data[:, :3], data[:, 3] if data.shape[1] == 4 else _no_intensity(path), name=str(path))
+        return Scan(data[:, :3], data[:, 3] if data.shape[1] == 4 else _no_intensity(path, warn_no_intensity), name=str(path))
     if suffix in (".pcd", ".ply"):
-        return _read_point_file(path)
+        return _read_point_file(path, warn_no_intensity)
     raise ScanError(f"{path}: unsupported scan format {suffix!r} (supported: {', '.join(SCAN_SUFFIXES)})")
 
 
@@ -105,16 +107,17 @@ def _check_npy_header(path: Path) -> None:
         raise ScanError(f"{path}: header says shape {tuple(shape)} {dtype} ({need} bytes), the file holds {held}")
 
 
-def _read_point_file(path: Path) -> Scan:
+def _read_point_file(path: Path, warn_no_intensity: bool) -> Scan:
     try:
         xyz, intensity = read_point_file(path)
     except PointFileError as exc:
         raise ScanError(str(exc)) from None
-    return Scan(xyz, intensity if intensity is not None else _no_intensity(path), name=str(path))
+    return Scan(xyz, intensity if intensity is not None else _no_intensity(path, warn_no_intensity), name=str(path))
 
 
-def _no_intensity(path: Path) -> None:
-    warnings.warn(f"{path}: no intensity field; the intensity mask is disabled for this scan", stacklevel=3)
+def _no_intensity(path: Path, warn: bool) -> None:
+    if warn:
+        warnings.warn(f"{path}: no intensity field; the intensity mask is disabled for this scan", stacklevel=3)
     return None
 
 

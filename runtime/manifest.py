@@ -74,7 +74,7 @@ def open_model_dir(path: str | Path) -> ModelDir:
             "Re-export the checkpoint with this snowlo version ('snowlo export CKPT OUT_DIR')."
         )
     try:
-        config = ModelConfig.from_dict(manifest["config"])
+        config = ModelConfig.from_saved(manifest["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelDirError(f"{manifest_path}: invalid model config ({exc})") from None
     specs = {spec.name: spec for spec in graph_specs(config)}

@@ -7,7 +7,8 @@ previous accepted step (constant velocity) and the frame is flagged. After ``max
 replacements in a row the estimate is trusted again if it is within the absolute limits, so that a
 real change of motion (a dropped scan, a hard stop) cannot lock the guard onto an old step.
 
-The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md).
+The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md), and
+``MotionLimits.for_frame_rate`` scales them to the data's frame rate.
 """
 
 from __future__ import annotations
@@ -26,6 +27,24 @@ class MotionLimits:
     max_translation_change_m: float = 1.0  # vs the previous step: 100 m/s^2, 10 g, at 10 Hz
     max_rotation_change_deg: float = 3.0  # a car's yaw rate changes by well under 1 deg per frame
     max_consecutive: int = 5  # replacements in a row before the absolute limits alone decide
+
+    @classmethod
+    def for_frame_rate(cls, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:
+        """The defaults (set for ``reference_hz``) at ``hz`` frames per second (None: the reference).
+        A step is velocity x dt, so the absolute limits scale with dt; a change between consecutive
+        steps is acceleration x dt^2, so the change limits scale with dt^2 (2 Hz: 5x and 25x)."""
+        if hz is None:
+            return cls()
+        if not hz > 0:
+            raise ValueError(f"frame rate {hz} Hz: must be positive")
+        scale, base = reference_hz / hz, cls()
+        return cls(
+            max_translation_m=base.max_translation_m * scale,
+            max_rotation_deg=min(base.max_rotation_deg * scale, 180.0),
+            max_translation_change_m=base.max_translation_change_m * scale**2,
+            max_rotation_change_deg=min(base.max_rotation_change_deg * scale**2, 180.0),
+            max_consecutive=base.max_consecutive,
+        )
 
 
 class MotionGuard:

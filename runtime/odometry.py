@@ -176,10 +176,14 @@ class Odometry:
         use_mask: bool | None = None,
         motion_limits: MotionLimits | None = MotionLimits(),
         ground_alignment: GroundAlignment | None = GroundAlignment(),
+        constant_velocity_prior: bool = True,
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
         ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); ``motion_limits=None``
-        switches the streaming plausibility guard off (motion_guard.py). Both None: the network's poses."""
+        switches the streaming plausibility guard off (motion_guard.py). Both None: the network's poses.
+        ``constant_velocity_prior``: ``register`` starts each pair's coarse-to-fine estimate from the
+        previous step (as ICP-po2pl and KISS-ICP do), so the network estimates only the change of
+        motion; False starts from the identity. ``estimate`` (one pair) always starts from the identity."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
@@ -191,6 +195,7 @@ class Odometry:
         }
         self.timings_ms: dict[str, float] = {}
         self.postprocess = StepPostprocess(ground_alignment, motion_limits)
+        self.constant_velocity_prior = constant_velocity_prior
         self.reset()
 
     # ----- streaming -----
@@ -198,6 +203,7 @@ class Odometry:
         self._previous: EncodedFrame | None = None
         self._world = np.eye(4)
         self.last = StepRecord()
+        self.last_step: np.ndarray | None = None  # the previous pair's step as used (the prior of the next)
         self.postprocess.reset()
 
     def register(self, scan: Scan) -> np.ndarray:
@@ -210,9 +216,11 @@ class Odometry:
         self.last = StepRecord()
         if self._previous is not None:
             t0 = time.perf_counter()
-            raw = self.estimate_encoded(current, self._previous).pose
+            prior = self.last_step if self.constant_velocity_prior else None  # the previous step used
+            raw = self.estimate_encoded(current, self._previous, prior).pose
             self.last = self.postprocess(raw, current.frame.ground_plane, self._previous.frame.ground_plane)
             self._world = self._world @ self.last.step
+            self.last_step = self.last.step
             self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
@@ -252,8 +260,10 @@ class Odometry:
             [frame.level_normals(l) for l in range(4)],
         )
 
-    def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame) -> PairResult:
-        pose = np.eye(4)
+    def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None) -> PairResult:
+        """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by
+        it before the coarsest level, and each level's solve refines it (paper III-C)."""
+        pose = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64).copy()
         level_poses: list[np.ndarray] = [np.eye(4)] * 4
         outputs: dict[str, np.ndarray] = {}
         neighbours: dict[int, np.ndarray] = {}

@@ -25,13 +25,13 @@ import numpy as np
 
 import snowlo
 
-from .dataset import ScanSequence, open_sequence
 from .errors import UsageError
 from .files import atomic_directory
-from .io import Scan, read_scan
+from .io import Scan, ScanError
 from .metrics import evaluate_trajectory
 from .odometry import GroundAlignment, MotionLimits, Odometry
 from .poses import format_kitti, format_tum
+from .sources import ScanSequence, open_sequence
 
 TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose")
 
@@ -47,7 +47,8 @@ class RunResult:
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
     metrics: dict | None = None  # TrajectoryMetrics.to_dict()
     wall_s: float = 0.0
-    interrupted: bool = False  # stopped by SIGINT / SIGTERM before the last scan
+    interrupted: bool = False  # stopped before the last scan: by SIGINT / SIGTERM, or a scan that cannot be read
+    stopped_by: str | None = None  # "signal", or the read error
 
     @property
     def frames_per_second(self) -> float:
@@ -59,6 +60,7 @@ class RunResult:
             "run_dir": str(self.run_dir),
             "frames": len(self.frames),
             "interrupted": self.interrupted,
+            "stopped_by": self.stopped_by,
             "frames_per_second": self.frames_per_second,
             "median_ms": {c: float(np.median([row[c] for row in self.timings_ms])) for c in (*TIMING_COLUMNS, "total")},
             "ground_aligned_steps": self.ground_aligned_steps,
@@ -89,43 +91,59 @@ def run_sequence(
     guard: bool = True,
     ground_alignment: bool = True,
     overlap: bool = True,
+    topic: str | None = None,
+    prior: bool = True,
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
     queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
 
     SIGINT or SIGTERM (Ctrl-C, a service stop) ends the run after the frame in hand: the frames done
     are written as a complete run folder marked ``"interrupted": true`` in metadata.json, and
-    ``latest`` is left where it was. A second signal stops at once, writing nothing."""
-    sequence = open_sequence(data)
-    count = len(sequence.scans)
+    ``latest`` is left where it was. A second signal stops at once, writing nothing.
+
+    A scan that cannot be read after the first (a damaged file, a recording cut short mid-message)
+    ends the run the same way: the frames before it are written, ``stopped_by`` says why.
+
+    ``topic``: the PointCloud2 topic of a recording with several. The motion guard's limits are
+    scaled to the frame rate of the sequence's timestamps (10 Hz when it has none)."""
+    sequence = open_sequence(data, topic)
+    count = len(sequence)
     if not 0 <= start < count:
         raise UsageError(f"--start {start} is outside the {count} scans of {data}")
     stop = count if max_frames is None else min(count, start + max_frames)
     frames = np.arange(start, stop)
     if odometry is None:
-        limits, alignment = MotionLimits() if guard else None, GroundAlignment() if ground_alignment else None
-        odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment)
+        limits = MotionLimits.for_frame_rate(sequence.frame_rate_hz) if guard else None
+        alignment = GroundAlignment() if ground_alignment else None
+        odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior)
     lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     t0 = time.perf_counter()
-    scans = prepared_frames(odometry, frames, lambda index: read_scan(sequence.scans[index]), overlap)
+    scans = prepared_frames(odometry, frames, sequence.read, overlap)
+    stopped_by = None
     with stop_requests() as signals, closing(scans):
-        for i, (index, frame, prepared_ms) in enumerate(scans):
-            lidar_poses.append(_register(odometry, frame, index, replaced, timings, prepared_ms, t0))
-            aligned += odometry.last.ground_aligned
-            t0 = time.perf_counter()
-            if on_frame:
-                on_frame(i + 1, len(frames))
-            if signals.requested:
-                break
+        try:
+            for i, (index, frame, prepared_ms) in enumerate(scans):
+                lidar_poses.append(_register(odometry, frame, index, replaced, timings, prepared_ms, t0))
+                aligned += odometry.last.ground_aligned
+                t0 = time.perf_counter()
+                if on_frame:
+                    on_frame(i + 1, len(frames))
+                if signals.requested:
+                    stopped_by = "signal"
+                    break
+        except ScanError as damage:
+            if not lidar_poses:
+                raise
+            stopped_by = str(damage)
     wall = time.perf_counter() - t_start
     interrupted = len(lidar_poses) < len(frames)
     frames = frames[: len(lidar_poses)]
     poses = sequence.to_gt_frame(np.stack(lidar_poses))
-    result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall, interrupted=interrupted)
+    result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall, interrupted=interrupted, stopped_by=stopped_by)
     if sequence.gt_poses is not None:
         result.metrics = evaluate_trajectory(sequence.gt_poses[frames], poses).to_dict()
-    result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry.postprocess)
+    result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry)
     return result
 
 
@@ -194,7 +212,7 @@ def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object]
             yield current
 
 
-def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
+def _write_run(out_root: Path, r: RunResult, model_dir, threads, odometry: Odometry) -> Path:
     final = new_run_dir(out_root, r.sequence.name)
     with atomic_directory(final) as staging:  # a run folder is complete, or it does not exist
         stamps = r.sequence.stamps(r.frames)
@@ -206,7 +224,7 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
         for row in r.timings_ms:
             writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}})
         (staging / "timings.csv").write_text(buf.getvalue())
-        (staging / "metadata.json").write_text(json.dumps(_metadata(r, model_dir, threads, post), indent=2) + "\n")
+        (staging / "metadata.json").write_text(json.dumps(_metadata(r, model_dir, threads, odometry), indent=2) + "\n")
     latest = out_root / "latest"
     if r.interrupted:  # complete for the frames it has, but not the run that was asked for
         return final
@@ -219,19 +237,25 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads, post) -> Path:
     return final
 
 
-def _metadata(r: RunResult, model_dir, threads, post) -> dict:
+def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
+    post = odometry.postprocess
     return {
         "snowlo_version": snowlo.__version__,
         "created": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "model_dir": str(Path(model_dir).resolve()),
         "data": str(r.sequence.folder.resolve()),
+        "source": r.sequence.kind,
+        "source_damage": r.sequence.damage,
         "frames": [int(r.frames[0]), int(r.frames[-1])],
         "threads": threads,
         "timestamps": r.sequence.timestamp_source,
+        "frame_rate_hz": r.sequence.frame_rate_hz,
         "pose_frame": "camera-0 (KITTI calib.txt Tr)" if r.sequence.calib_tr is not None else "LiDAR (first scan's sensor frame)",
         "ground_truth": str(r.sequence.gt_file) if r.sequence.gt_file else None,
         "frames_per_second": r.frames_per_second,
         "interrupted": r.interrupted,
+        "stopped_by": r.stopped_by,
+        "motion_prior": "constant velocity" if odometry.constant_velocity_prior else "identity",
         "ground_alignment": dataclasses.asdict(post.ground_alignment) if post.ground_alignment else "off",
         "ground_aligned_steps": r.ground_aligned_steps,
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up snowlo in ./.venv from this checkout.
-#   bash scripts/setup.sh          runtime + CLI + export (torch, onnx)
+#   bash scripts/setup.sh          runtime + CLI + export (torch, onnx) + bags (rosbags)
 #   bash scripts/setup.sh --dev    ... + test tools
 # Torch: installs are constrained by constraints/cpu-torch.txt (torch==2.13.0, the CPU build that
 # lies on the project's build machines). Elsewhere, skip the pin with SNOWLO_CONSTRAINTS= (empty)
@@ -8,10 +8,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-extras="export"
+extras="export,bags"
 for arg in "$@"; do
   case "$arg" in
-    --dev) extras="export,dev" ;;
+    --dev) extras="export,bags,dev" ;;
     *) echo "usage: scripts/setup.sh [--dev]" >&2; exit 2 ;;
   esac
 done

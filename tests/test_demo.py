@@ -20,7 +20,8 @@ def test_bundled_checkpoint_is_the_default_architecture():
         pytest.skip("this checkout ships no trained checkpoint")
     assert ckpt.stat().st_size <= 20 * 2**20
     payload = read_checkpoint(ckpt)
-    assert ModelConfig.from_dict(payload["config"]) == ModelConfig()
+    # the default architecture as it was trained: before attention_prenorm (the MPWP fix) existed
+    assert ModelConfig.from_saved(payload["config"]) == ModelConfig(attention_prenorm=False)
     assert "training" not in payload["meta"]  # shipped without optimiser state
     assert {"recipe", "epochs"} <= set(payload["meta"])
 

@@ -229,6 +229,8 @@ def test_runtime_runs_where_torch_open3d_and_matplotlib_cannot_be_imported(small
                 paths.append(folder / f"{{i}}.bin")
                 cloud.tofile(paths[-1])
         scans = [read_scan(p) for p in paths]
+        from snowlo.runtime.sources import open_sequence  # every source module, the recording reader included
+        assert len(open_sequence(folder)) == 3
         odo = Odometry({str(model_dir)!r}, threads=1)
         pose = odo.estimate(scans[1], scans[0])
         assert pose.shape == (4, 4) and np.isfinite(pose).all()
@@ -245,7 +247,8 @@ def test_runtime_runs_where_torch_open3d_and_matplotlib_cannot_be_imported(small
 
 def test_streaming_register_runs_the_encoder_once_per_frame(small):
     _, model_dir = small
-    odo = Odometry(model_dir, threads=1, motion_limits=None)  # the guard needs history that estimate() has not
+    # the guard needs history that estimate() has not; estimate() starts from the identity, so no prior here
+    odo = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False)
     rng = np.random.default_rng(3)
     from snowlo.runtime import Scan
 
@@ -266,8 +269,33 @@ def test_streaming_register_runs_the_encoder_once_per_frame(small):
         want = want @ rel
         np.testing.assert_allclose(worlds[i + 1], want, atol=1e-9)
     # and a second run over the same scans gives the same poses, bit for bit
-    again = Odometry(model_dir, threads=1, motion_limits=None)
+    again = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False)
     np.testing.assert_array_equal(np.array([again.register(s) for s in scans]), np.array(worlds))
+
+
+def test_the_constant_velocity_prior_starts_each_step_from_the_previous_one_as_torch_does(small):
+    ckpt, model_dir = small
+    model = load_checkpoint(ckpt).eval()
+    cfg = model.config
+    rng = np.random.default_rng(8)
+    frames = []
+    for i in range(3):  # 0.8 m and 0.02 rad per frame
+        xyz, n = scene_points(cfg.points_per_level[0], rng)
+        inv = np.linalg.inv(se3(rz=0.02 * i, t=(0.8 * i, 0, 0)))
+        frames.append(prepare_frame(xyz @ inv[:3, :3].T + inv[:3, 3], n @ inv[:3, :3].T, rng.uniform(0.1, 1, len(xyz)), cfg))
+    odo = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None)  # the prior is on by default
+    worlds = [odo.register_frame(f) for f in frames]
+    first = np.linalg.inv(worlds[0]) @ worlds[1]
+    second = np.linalg.inv(worlds[1]) @ worlds[2]
+    encoded = [odo.encode(f) for f in frames]
+    np.testing.assert_allclose(first, odo.estimate_encoded(encoded[1], encoded[0]).pose, atol=1e-12)  # no prior yet
+    from_prior = odo.estimate_encoded(encoded[2], encoded[1], initial=first).pose
+    np.testing.assert_allclose(second, from_prior, atol=1e-12)
+    assert not np.allclose(from_prior, odo.estimate_encoded(encoded[2], encoded[1]).pose, atol=1e-9)  # the start matters
+    with torch.no_grad():  # the torch model, started from the same prior, gives the same step
+        inputs = [FrameInputs.from_frames([f]) for f in frames]
+        torch_pose = model(inputs[2], inputs[1], initial=torch.from_numpy(first)[None]).pose[0].numpy()
+    np.testing.assert_allclose(from_prior, torch_pose, atol=1e-5)
 
 
 @pytest.mark.slow

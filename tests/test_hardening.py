@@ -225,11 +225,11 @@ def test_only_domain_errors_become_one_line_messages(tmp_path, monkeypatch):
     # its traceback (in-process it propagates; the console script prints it)
     from snowlo.model.checkpoint import CheckpointError
     from snowlo.runtime import metrics
-    from snowlo.runtime.dataset import DatasetError
     from snowlo.runtime.errors import SnowloError
     from snowlo.runtime.files import OutputExistsError
     from snowlo.runtime.poses import PoseFileError
     from snowlo.runtime.preprocess import PreprocessError
+    from snowlo.runtime.sources import DatasetError
 
     for error in (ScanError, ModelDirError, CheckpointError, DatasetError, PoseFileError, PreprocessError, OutputExistsError):
         assert issubclass(error, SnowloError), error

@@ -6,10 +6,10 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from snowlo.runtime.dataset import DatasetError, open_sequence
 from snowlo.runtime.io import Scan, ScanError, list_scans, read_scan
 from snowlo.runtime.poses import PoseFileError, format_kitti, format_tum, read_poses
 from snowlo.runtime.preprocess import PreprocessConfig, PreprocessError, preprocess
+from snowlo.runtime.sources import DatasetError, open_sequence
 from snowlo.sim.synthetic import scene_points, se3
 
 

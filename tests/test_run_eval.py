@@ -35,7 +35,7 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     assert evaluated.returncode == 0, evaluated.stderr
     evaluated = json.loads(evaluated.stdout)  # from the poses as written (9 significant digits)
     assert evaluated.pop("frames") == 6 and evaluated.pop("segments") == summary["metrics"].pop("segments")
-    assert evaluated == pytest.approx(summary["metrics"], rel=1e-5)
+    assert evaluated == pytest.approx(summary["metrics"], rel=1e-4)  # 9 digits per pose; r_rel of a 6-frame path amplifies them
     kitti = (run_dir / "poses_kitti.txt").read_text().splitlines()
     assert len(kitti) == 6 and all(len(line.split()) == 12 for line in kitti)
     np.testing.assert_allclose(read_poses(run_dir / "poses_kitti.txt")[0], np.eye(4), atol=1e-9)

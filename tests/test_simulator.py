@@ -8,9 +8,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from snowlo.runtime.dataset import open_sequence
-from snowlo.runtime.io import read_scan
 from snowlo.runtime.solver import rotation_angle
+from snowlo.runtime.sources import open_sequence
 from snowlo.sim.simulator import ACCUMULATED_SNOW, FALLING_SNOW, SimConfig, Simulator, write_sequence
 
 
@@ -21,7 +20,7 @@ def clear(tmp_path_factory):
 
 def test_layout_and_proper_se3_poses(clear):
     seq = open_sequence(clear)
-    assert len(seq.scans) == 12 and seq.gt_poses.shape == (12, 4, 4) and seq.times is not None
+    assert len(seq) == 12 and seq.gt_poses.shape == (12, 4, 4) and seq.times is not None
     np.testing.assert_allclose(seq.gt_poses[0], np.eye(4), atol=1e-12)
     for p in seq.gt_poses:
         r = p[:3, :3]
@@ -29,7 +28,7 @@ def test_layout_and_proper_se3_poses(clear):
         assert np.linalg.det(r) == pytest.approx(1.0, abs=1e-9)
         np.testing.assert_array_equal(p[3], [0, 0, 0, 1])
     labels = np.fromfile(clear / "labels" / "000000.label", dtype=np.uint32)
-    assert len(labels) == len(read_scan(seq.scans[0]).xyz)
+    assert len(labels) == len(seq.read(0).xyz)
     steps = np.linalg.norm(np.diff(seq.gt_poses[:, :3, 3], axis=0), axis=1)
     assert 0.3 < steps.mean() < 1.2  # 4..11 m/s at 10 Hz
 
@@ -38,7 +37,7 @@ def test_icp_between_clear_frames_recovers_ground_truth_motion(clear):
     seq = open_sequence(clear)
 
     def cloud(i):
-        xyz = read_scan(seq.scans[i]).xyz.astype(np.float64)
+        xyz = seq.read(i).xyz.astype(np.float64)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz[np.linalg.norm(xyz, axis=1) < 50])).voxel_down_sample(0.2)
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
         return pcd

@@ -68,3 +68,82 @@ def test_fine_tuning_starts_from_the_given_weights(data, tmp_path):
     a, b = load_checkpoint(start).state_dict(), load_checkpoint(tmp_path / "tune" / "last.pt").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are exactly the initial ones
     assert len(tuned) == 1
+
+
+def _tiny_config_file(path, batch_size: int) -> str:
+    import json
+
+    tables = {"model": dataclasses.asdict(TINY), "train": {**dataclasses.asdict(dataclasses.replace(FAST, epochs=1, batch_size=batch_size, frame_skips=(1,)))}}
+    path.write_text(json.dumps(tables))
+    return str(path)
+
+
+def test_two_processes_train_as_one_with_twice_the_batch_and_resume(data, tmp_path):
+    # torchrun, 2 CPU processes (DDP over gloo), batch 1 each == 1 process, batch 2: every step sees the same pairs
+    import subprocess
+    import sys
+
+    from snowlo.export import export_model
+
+    seq, _ = data
+    config = _tiny_config_file(tmp_path / "tiny.json", batch_size=1)
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "snowlo", "train", str(seq), "--config", config]
+    for extra in ((), ("--resume", "--epochs", "2")):
+        done = subprocess.run([*torchrun, "--out", str(tmp_path / "ddp"), "--device", "cpu", *extra], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr[-3000:]
+    one = train([seq], tmp_path / "one", TINY, dataclasses.replace(FAST, epochs=2, batch_size=2, frame_skips=(1,)))
+    ddp = load_checkpoint(tmp_path / "ddp" / "last.pt")
+    a, b = ddp.state_dict(), load_checkpoint(tmp_path / "one" / "last.pt").state_dict()
+    assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-5  # float rounding of the gradient all-reduce only
+    log = (tmp_path / "ddp" / "train_log.csv").read_text().splitlines()
+    assert len(log) == 3 and [float(row.split(",")[1]) for row in log[1:]] == pytest.approx([h.train_loss for h in one], rel=1e-5)
+    assert not list((tmp_path / "ddp").glob("*.tmp*"))  # rank 0 alone wrote, atomically
+    export_model(tmp_path / "ddp" / "last.pt", tmp_path / "model")  # the distributed checkpoint deploys
+    assert (tmp_path / "model" / "manifest.json").is_file()
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        (("--device", "cuda"), "no CUDA device is available to torch"),
+        (("--device", "tpu"), "expected auto, cpu, cuda or cuda:N"),
+        (("--device", "cpu", "--amp", "fp16"), "--amp fp16 is for CUDA devices"),
+        (("--amp", "fp8"), "expected one of off, bf16, fp16"),
+    ],
+)
+def test_device_and_precision_mistakes_are_one_line_errors(data, tmp_path, option, message):
+    from .conftest import run_cli
+
+    if option[:2] == ("--device", "cuda") and torch.cuda.is_available():
+        pytest.skip("this machine has CUDA")
+    seq, _ = data
+    result = run_cli("train", str(seq), "--out", str(tmp_path / "run"), *option)
+    assert result.returncode == 2 and message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "run").exists()
+
+
+def test_mixed_precision_runs_the_networks_in_bf16_and_the_geometry_in_float64(data):
+    from snowlo.model import SnowLO
+    from snowlo.model.inputs import FrameInputs
+    from snowlo.model.train import PairDataset
+    from snowlo.runtime.sources import open_sequence
+
+    seq, _ = data
+    torch.manual_seed(0)
+    model = SnowLO(TINY)
+    source, target = (FrameInputs.from_frames([f]) for f in PairDataset([open_sequence(seq)], TINY)[0])
+    full = model(source, target)
+    model.autocast_dtype = torch.bfloat16
+    mixed = model(source, target)
+    assert mixed.pose.dtype == torch.float64 and all(w.dtype == torch.float32 for w in mixed.weights)
+    assert not torch.equal(mixed.scene_flow[0], full.scene_flow[0])  # autocast is on: the networks ran in bf16
+    torch.testing.assert_close(mixed.pose, full.pose, atol=2e-3, rtol=0)  # ... and the pose barely moves
+
+
+def test_profile_steps_prints_the_training_throughput(data, tmp_path):
+    from .conftest import run_cli
+
+    seq, _ = data
+    result = run_cli("train", str(seq), "--config", _tiny_config_file(tmp_path / "tiny.json", 2), "--profile-steps", "2", "--device", "cpu")
+    assert result.returncode == 0, result.stderr
+    assert "pairs_per_second" in result.stdout and "data_wait_share" in result.stdout and not (tmp_path / "training").exists()

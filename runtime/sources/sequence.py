@@ -1,0 +1,112 @@
+"""A sequence of scans, whatever holds them: what every source (folder, KITTI, recording) returns.
+
+A source supplies the frames (``FrameSource``: how many, read one, name one) and what it knows
+beside them: timestamps, ground truth, a LiDAR -> camera extrinsic. Everything downstream (run,
+train, parity, bench) reads frames through ``ScanSequence.read`` and never asks where they came from.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from ..errors import SnowloError
+from ..io import Scan
+from ..poses import read_poses
+
+ASSUMED_FRAME_RATE_HZ = 10.0  # KITTI's, used when a sequence has no timestamps
+
+
+class DatasetError(SnowloError, ValueError):
+    pass
+
+
+class FrameSource(Protocol):
+    def __len__(self) -> int: ...
+    def read(self, index: int) -> Scan: ...  # raises ScanError naming the file (and message) on damage; no warning for a missing intensity
+
+
+@dataclass
+class ScanSequence:
+    name: str
+    folder: Path  # what was opened: the sequence folder, or the recording
+    frames: FrameSource
+    kind: str = "folder of scans"  # what the source is, for messages and metadata.json
+    times: np.ndarray | None = None  # seconds, one per frame
+    times_from: str = "times.txt"  # where ``times`` came from
+    calib_tr: np.ndarray | None = None  # (4, 4) LiDAR -> camera-0
+    gt_file: Path | None = None
+    gt_poses: np.ndarray | None = None  # (N, 4, 4) in the ground-truth file's frame
+    damage: str | None = None  # a recording cut short: where, and why (its intact frames are the sequence)
+    warned_no_intensity: bool = False
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def read(self, index: int) -> Scan:
+        """Frame ``index``. A sequence without intensity says so once, not once per frame (the mask is off for it)."""
+        scan = self.frames.read(index)
+        if scan.intensity is None and not self.warned_no_intensity:
+            self.warned_no_intensity = True
+            warnings.warn(f"{self.folder}: scans without an intensity field (first: {scan.name}); the intensity mask is disabled for them", stacklevel=2)
+        return scan
+
+    def to_gt_frame(self, lidar_poses: np.ndarray) -> np.ndarray:
+        """LiDAR-frame trajectory -> the frame of the ground-truth file (camera-0 with a calib)."""
+        if self.calib_tr is None:
+            return lidar_poses
+        return self.calib_tr @ lidar_poses @ np.linalg.inv(self.calib_tr)
+
+    @property
+    def timestamp_source(self) -> str:
+        return self.times_from if self.times is not None else f"frame index / {ASSUMED_FRAME_RATE_HZ:g} Hz (no timestamps)"
+
+    @property
+    def frame_rate_hz(self) -> float | None:
+        """From the median time between frames; None without timestamps (or with fewer than two)."""
+        if self.times is None or len(self.times) < 2:
+            return None
+        dt = float(np.median(np.diff(self.times)))
+        return 1.0 / dt if dt > 0 else None
+
+    def stamps(self, indices: np.ndarray) -> np.ndarray:
+        return self.times[indices] if self.times is not None else indices / ASSUMED_FRAME_RATE_HZ
+
+    def attach_side_files(self, folder: Path, gt_candidates: tuple[Path, ...] = ()) -> ScanSequence:
+        """times.txt, calib.txt and poses.txt (or one of ``gt_candidates``) of ``folder``, checked against the frame count."""
+        calib = folder / "calib.txt"
+        if calib.is_file():
+            self.calib_tr = read_calib_tr(calib)
+        times = folder / "times.txt"
+        if times.is_file():
+            try:
+                self.times = np.loadtxt(times, ndmin=1).astype(np.float64).reshape(-1)
+            except ValueError as exc:
+                raise DatasetError(f"{times}: not a column of numbers ({exc})") from None
+            if len(self.times) != len(self):
+                raise DatasetError(f"{times}: {len(self.times)} timestamps for {len(self)} scans in {self.folder}")
+        for gt in (folder / "poses.txt", *gt_candidates):
+            if gt.is_file():
+                poses = read_poses(gt)
+                if len(poses) != len(self):
+                    raise DatasetError(f"{gt}: {len(poses)} ground-truth poses for {len(self)} scans in {self.folder}")
+                self.gt_file, self.gt_poses = gt, poses
+                break
+        return self
+
+
+def read_calib_tr(path: Path) -> np.ndarray:
+    for line in path.read_text().splitlines():
+        key, _, values = line.partition(":")
+        if key.strip() in ("Tr", "Tr_velo_to_cam"):
+            numbers = values.split()
+            if len(numbers) != 12:
+                raise DatasetError(f"{path}: 'Tr' has {len(numbers)} numbers, expected 12")
+            tr = np.eye(4)
+            tr[:3] = np.asarray(numbers, dtype=np.float64).reshape(3, 4)
+            return tr
+    raise DatasetError(f"{path}: no 'Tr:' line (LiDAR -> camera extrinsic)")

@@ -1,0 +1,68 @@
+"""Every parameter of the default model learns: no zero or vanishing gradient on a real-layout pair,
+no collapse of any weight in a short training run (the failure that killed MPWP's attention in the
+first shipped checkpoint: near-uniform attention, gradients of 1e-13..1e-17, and Adam's coupled
+weight decay shrinking those weights to denormals)."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from snowlo.model import ModelConfig, SnowLO
+from snowlo.model.inputs import FrameInputs
+from snowlo.model.loss import point_to_plane_loss
+from snowlo.model.train import PairDataset, TrainConfig, train
+from snowlo.runtime.sources import open_sequence
+from snowlo.sim.simulator import SimConfig, write_sequence
+
+VANISHING = 1e-5  # a gradient this many times smaller than the model's median gradient carries no signal
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    return write_sequence(tmp_path_factory.mktemp("grad") / "drive", SimConfig(frames=4, snow="heavy", seed=41))
+
+
+def gradient_rms(config: ModelConfig, drive) -> dict[str, float]:
+    torch.manual_seed(0)
+    model = SnowLO(config)
+    source, target = (FrameInputs.from_frames([f]) for f in PairDataset([open_sequence(drive)], config)[1])
+    out = model(source, target)
+    point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search).backward()
+    return {name: (p.grad.pow(2).mean().sqrt().item() if p.grad is not None else 0.0) for name, p in model.named_parameters()}
+
+
+def weak(rms: dict[str, float]) -> list[str]:
+    median = torch.tensor(list(rms.values())).median().item()
+    return [f"{name} ({value:.1e} vs median {median:.1e})" for name, value in rms.items() if not value > VANISHING * median]
+
+
+@pytest.mark.slow
+def test_every_parameter_of_the_default_model_gets_a_gradient_on_a_real_layout_pair(drive):
+    rms = gradient_rms(ModelConfig(), drive)  # a full hdl64-layout scan, 8192 points at l0
+    assert not weak(rms), weak(rms)
+    assert any(name.startswith("encoder.ppwp.mpwp.w_q2") for name in rms)  # MPWP's attention is among them
+
+
+def test_the_checker_sees_the_dead_attention_of_the_architecture_before_the_fix(drive):
+    # the same check on the architecture of the first shipped checkpoint: its attention gets no signal
+    rms = gradient_rms(ModelConfig.small(attention_prenorm=False), drive)
+    dead = weak(rms)
+    assert any("mpwp.w_q2" in d for d in dead) and any("non_local.key.bias" in d for d in dead), dead
+    assert not weak(gradient_rms(ModelConfig.small(), drive))  # and none with it, on the small model too
+
+
+@pytest.mark.parametrize(("optimiser", "collapses"), [("adamw", False), ("adam", True)])
+def test_no_weight_collapses_in_a_short_run_with_decoupled_weight_decay(drive, tmp_path, optimiser, collapses):
+    # strong decay makes 3 steps show what 10^4 steps of the default do: coupled decay (Adam) moves a
+    # weight whose loss gradient is tiny by ~lr towards 0 each step; decoupled decay (AdamW) by lr * wd * w
+    config = ModelConfig.small(attention_prenorm=False)
+    cfg = TrainConfig(epochs=1, batch_size=1, frame_skips=(1,), workers=0, lr=0.01, weight_decay=0.5, optimiser=optimiser)  # 3 pairs
+    torch.manual_seed(cfg.seed)
+    before = {k: v.clone() for k, v in SnowLO(config).state_dict().items()}  # the run's initial weights (same seed)
+    train([drive], tmp_path / "run", config, cfg)
+    from snowlo.model import load_checkpoint
+
+    after = load_checkpoint(tmp_path / "run" / "last.pt").state_dict()
+    shrunk = [k for k in before if before[k].abs().mean() > 0 and after[k].abs().mean() < 0.5 * before[k].abs().mean()]
+    assert bool(shrunk) == collapses, shrunk

@@ -1,0 +1,215 @@
+"""ROS 1 bags, ROS 2 bags and MCAP files, written here with rosbags' writers from simulated scans,
+run through ``snowlo run`` and held to the poses of the same scans read from a KITTI folder."""
+
+from __future__ import annotations
+
+import json
+import re
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from rosbags.rosbag1 import Writer as Ros1Writer  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from snowlo.runtime.io import Scan  # noqa: E402
+from snowlo.runtime.sources import DatasetError, open_sequence  # noqa: E402
+from snowlo.sim.recordings import FIELD_LAYOUTS, pointcloud2_message, write_recording  # noqa: E402
+from snowlo.sim.simulator import SimConfig, write_sequence  # noqa: E402
+
+from .conftest import run_cli as run  # noqa: E402
+
+EPOCH = 1_700_000_000.0  # recordings carry wall-clock stamps
+CASES = [("ros1", "velodyne"), ("ros2", "float64"), ("mcap", "ouster"), ("ros2", "no-intensity")]
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    seq = open_sequence(write_sequence(tmp_path_factory.mktemp("sim") / "drive", SimConfig(frames=6, snow="heavy", seed=21)))
+    return [seq.read(i) for i in range(len(seq))], EPOCH + seq.times
+
+
+def as_stored(scan: Scan, layout: str) -> Scan:
+    """What a recording in ``layout`` holds of ``scan``, as float32: NaN rows, intensity in its scale and type."""
+    spec = FIELD_LAYOUTS[layout]
+    xyz = scan.xyz.copy()
+    if spec.nan_rows:
+        xyz[:: spec.nan_rows] = np.nan
+    names = [n for n, _ in spec.fields]
+    if not {"intensity", "reflectivity"} & set(names):
+        return Scan(xyz, None)
+    scale = spec.intensity_scale
+    return Scan(xyz, np.round(scan.intensity * scale) if scale != 1.0 else scan.intensity)
+
+
+def kitti_folder(root, scans: list[Scan], stamps) -> str:
+    """The reference: the same scans as a KITTI folder (.bin, or .npy x, y, z without intensity)."""
+    velodyne = root / "velodyne"
+    velodyne.mkdir(parents=True)
+    for i, scan in enumerate(scans):
+        if scan.intensity is None:
+            np.save(velodyne / f"{i:06d}.npy", scan.xyz)
+        else:
+            np.hstack([scan.xyz, scan.intensity[:, None]]).astype(np.float32).tofile(velodyne / f"{i:06d}.bin")
+    np.savetxt(root / "times.txt", stamps, fmt="%.9f")
+    return str(root)
+
+
+def run_json(model_dir, data, out, *extra) -> tuple[dict, dict]:
+    result = run("run", str(model_dir), str(data), "--out", str(out), "--threads", "1", "--json", *extra)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    run_dir = out / summary["run_dir"].split("/")[-1]
+    return summary, {"kitti": (run_dir / "poses_kitti.txt").read_text(), "tum": (run_dir / "poses_tum.txt").read_text(), "dir": run_dir}
+
+
+@pytest.mark.parametrize(("kind", "layout"), CASES)
+def test_a_recording_gives_the_poses_of_the_same_scans_in_a_kitti_folder(scans, exported_small, tmp_path, kind, layout):
+    _, model_dir = exported_small
+    clouds, stamps = scans
+    recording = write_recording(tmp_path / ("drive.bag" if kind == "ros1" else "drive"), clouds, stamps, kind=kind, layout=layout)
+    reference = kitti_folder(tmp_path / "kitti", [as_stored(s, layout) for s in clouds], stamps)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        from_bag, bag = run_json(model_dir, recording, tmp_path / "runs")
+    notices = [str(w.message) for w in caught if "intensity" in str(w.message)]
+    assert len(notices) == (1 if layout == "no-intensity" else 0), notices  # once per sequence, not once per frame
+    _, folder = run_json(model_dir, reference, tmp_path / "runs-ref")
+    assert bag["kitti"] == folder["kitti"]  # identical poses, to the last printed digit
+    assert [float(line.split()[0]) for line in bag["tum"].splitlines()] == pytest.approx(stamps, abs=1e-6)  # header stamps
+    meta = json.loads((bag["dir"] / "metadata.json").read_text())
+    assert meta["timestamps"] == "/points header stamps" and meta["frame_rate_hz"] == pytest.approx(10.0)
+    assert from_bag["frames"] == 6 and meta["source"] in ("ROS 1 bag", "ROS 2 bag", "MCAP file")
+
+
+def test_the_frame_rate_of_the_recording_scales_the_motion_guard(scans, tmp_path):
+    clouds, _ = scans
+    bag = write_recording(tmp_path / "slow.bag", clouds[:3], EPOCH + np.arange(3) * 0.5, kind="ros1")
+    seq = open_sequence(bag)
+    assert seq.frame_rate_hz == pytest.approx(2.0) and len(seq) == 3
+    from snowlo.runtime.motion_guard import MotionLimits
+
+    limits = MotionLimits.for_frame_rate(2.0)
+    assert limits.max_translation_m == pytest.approx(25.0) and limits.max_translation_change_m == pytest.approx(25.0)
+    assert MotionLimits.for_frame_rate(None) == MotionLimits() == MotionLimits.for_frame_rate(10.0)
+
+
+def test_training_and_parity_read_recordings(scans, exported_small, tmp_path):
+    checkpoint, model_dir = exported_small
+    clouds, stamps = scans
+    bag = write_recording(tmp_path / "drive.mcap-bag", clouds[:3], stamps[:3], kind="mcap", layout="velodyne")
+    parity = run("parity", str(checkpoint), str(model_dir), "--data", str(bag), "--frames", "3", "--threads", "1")
+    assert parity.returncode == 0, parity.stdout + parity.stderr
+    from snowlo.model.train import PairDataset
+
+    data = PairDataset([open_sequence(bag)], json_free_config(checkpoint))
+    source, target = data[0]
+    assert len(data) == 2 and source.xyz.shape == target.xyz.shape
+
+
+def json_free_config(checkpoint):
+    from snowlo.model import load_checkpoint
+
+    return load_checkpoint(checkpoint).config
+
+
+def _write_ros1(path, topics: dict[str, str], clouds, stamps):
+    """A ROS 1 bag with the given topics (name -> type); PointCloud2 topics get ``clouds``, String ones a text."""
+    store = get_typestore(Stores.ROS1_NOETIC)
+    with Ros1Writer(path) as writer:
+        for topic, msgtype in topics.items():
+            conn = writer.add_connection(topic, msgtype, typestore=store)
+            for scan, stamp in zip(clouds, stamps):
+                if msgtype.endswith("PointCloud2"):
+                    msg = pointcloud2_message(store, scan, stamp, FIELD_LAYOUTS["velodyne"])
+                else:
+                    msg = store.types[msgtype](data="hello")
+                writer.write(conn, int(stamp * 1e9), store.serialize_ros1(msg, msgtype))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("topics", "option", "message"),
+    [
+        ({"/chatter": "std_msgs/msg/String"}, (), r"no sensor_msgs/PointCloud2 topic \(topics: /chatter \[std_msgs/msg/String\]\)"),
+        ({"/a": "sensor_msgs/msg/PointCloud2", "/b": "sensor_msgs/msg/PointCloud2"}, (), r"2 PointCloud2 topics \(/a, /b\); choose one with --topic"),
+        ({"/points": "sensor_msgs/msg/PointCloud2"}, ("--topic", "/lidar"), r"no topic '/lidar' \(topics: /points"),
+        ({"/points": "sensor_msgs/msg/PointCloud2", "/chatter": "std_msgs/msg/String"}, ("--topic", "/chatter"), "carries std_msgs/msg/String, not"),
+    ],
+)
+def test_topic_problems_are_one_line_errors(scans, exported_small, tmp_path, topics, option, message):
+    _, model_dir = exported_small
+    clouds, stamps = scans
+    bag = _write_ros1(tmp_path / "rec.bag", topics, clouds[:2], stamps[:2])
+    result = run("run", str(model_dir), str(bag), "--out", str(tmp_path / "runs"), *option)
+    assert result.returncode == 2 and str(bag) in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert re.search(message, result.stderr), result.stderr
+    assert not (tmp_path / "runs").exists()
+
+
+def test_the_topic_option_picks_one_of_several(scans, exported_small, tmp_path):
+    _, model_dir = exported_small
+    clouds, stamps = scans
+    bag = _write_ros1(tmp_path / "two.bag", {"/a": "sensor_msgs/msg/PointCloud2", "/b": "sensor_msgs/msg/PointCloud2"}, clouds[:3], stamps[:3])
+    summary, _ = run_json(model_dir, bag, tmp_path / "runs", "--topic", "/b")
+    assert summary["frames"] == 3
+
+
+@pytest.mark.parametrize("kind", ["ros1", "mcap", "ros1-active"])
+def test_a_truncated_recording_keeps_the_poses_of_the_messages_before_the_damage(scans, exported_small, tmp_path, kind):
+    _, model_dir = exported_small
+    clouds, stamps = scans
+    whole = write_recording(tmp_path / ("whole.bag" if kind.startswith("ros1") else "whole"), clouds, stamps, kind=kind.split("-")[0])
+    _, full = run_json(model_dir, whole, tmp_path / "runs-full")
+    cut = tmp_path / ("cut.bag.active" if kind == "ros1-active" else f"cut{whole.suffix}")
+    data = whole.read_bytes()
+    cut.write_bytes(data[: int(len(data) * 0.6)])  # the recorder died 60 % of the way through
+    with pytest.warns(UserWarning, match=r"damaged after message 3 of /points"):
+        summary, kept = run_json(model_dir, cut, tmp_path / "runs-cut")
+    assert summary["frames"] == 3 and kept["kitti"] == "".join(full["kitti"].splitlines(keepends=True)[:3])
+
+
+def test_a_truncated_sqlite_bag_is_a_one_line_error(scans, exported_small, tmp_path):
+    _, model_dir = exported_small
+    clouds, stamps = scans
+    bag = write_recording(tmp_path / "rec", clouds[:3], stamps[:3], kind="ros2")
+    db = next(bag.glob("*.db3"))
+    db.write_bytes(db.read_bytes()[: db.stat().st_size // 2])
+    result = run("run", str(model_dir), str(db), "--out", str(tmp_path / "runs"))
+    assert result.returncode == 2 and "damaged ROS 2 bag (sqlite3)" in result.stderr and str(db) in result.stderr
+
+
+def test_a_scan_that_breaks_mid_run_keeps_the_frames_before_it(scans, exported_small, tmp_path):
+    _, model_dir = exported_small
+    clouds, _ = scans
+    folder = tmp_path / "npy"
+    folder.mkdir()
+    for i, scan in enumerate(clouds):
+        np.save(folder / f"{i:02d}.npy", np.hstack([scan.xyz, scan.intensity[:, None]]))
+    (folder / "03.npy").write_bytes(b"\x93NUMPY garbage")
+    result = run("run", str(model_dir), str(folder), "--out", str(tmp_path / "runs"), "--threads", "1")
+    assert result.returncode == 2 and "03.npy: not a numpy array file" in result.stderr and "the 3 frames before it are in" in result.stderr
+    (run_dir,) = [p for p in (tmp_path / "runs").iterdir() if p.name != "latest"]
+    meta = json.loads((run_dir / "metadata.json").read_text())
+    assert meta["interrupted"] and "03.npy" in meta["stopped_by"] and len((run_dir / "poses_kitti.txt").read_text().splitlines()) == 3
+    assert not (tmp_path / "runs" / "latest").exists()
+
+
+def test_without_rosbags_a_recording_says_what_to_install(tmp_path, monkeypatch):
+    bag = tmp_path / "rec.bag"
+    bag.write_bytes(b"#ROSBAG V2.0\n")
+    monkeypatch.setitem(sys.modules, "rosbags", None)  # import rosbags -> ImportError
+    with pytest.raises(Exception, match=r"pip install 'snowlo\[bags\]'"):
+        open_sequence(bag)
+
+
+def test_a_folder_refuses_a_topic(tmp_path):
+    (tmp_path / "a.npy").write_bytes(b"")
+    with pytest.raises(Exception, match="--topic is for recordings"):
+        open_sequence(tmp_path, topic="/points")
+    with pytest.raises(DatasetError, match="no such file or folder"):
+        open_sequence(tmp_path / "missing.bag")
