@@ -82,6 +82,7 @@ def bench(
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads (default: all cores)."),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
     sources: bool = typer.Option(False, "--sources", help="Instead: read throughput of the scans as a KITTI folder, ROS 1 / ROS 2 bag and MCAP file."),
+    points: str = typer.Option(None, "--points", help="Instead: the deployed frame at these N0 (e.g. 4096,8192,16384): ms per frame and peak RSS each."),
 ) -> None:
     """Median time of every stage of a deployed frame, beside Open3D ICP-po2pl and torch on the same scans."""
     import json
@@ -89,6 +90,8 @@ def bench(
 
     if sources:
         return _bench_sources(data, scans, repeat, as_json)
+    if points:
+        return _bench_points(points, model_dir, data, scans, repeat, threads, as_json)
 
     from snowlo.evaluation.bench import export_in_child, folder_scans, run_bench, simulated_scans
     from snowlo.evaluation.compare import bundled_checkpoint
@@ -112,6 +115,33 @@ def bench(
     rows.append(("peak RSS of this process (MB)", f"{report.peak_rss_mb:.0f}"))
     title = f"snowlo bench: {source} ({report.points // 1000}k points), median of {repeat}, {os.cpu_count()} cores"
     console.print(_table(title, ("item", "ms"), rows, right=(1,)))
+
+
+def _bench_points(points: str, model_dir: Path | None, data: Path | None, scans: int, repeat: int, threads: int | None, as_json: bool) -> None:
+    import json
+    import tempfile
+
+    from snowlo.evaluation.bench import export_in_child, folder_scans, point_scaling_rows, simulated_scans
+    from snowlo.evaluation.compare import bundled_checkpoint
+
+    try:
+        counts = [int(p) for p in points.split(",")]
+    except ValueError:
+        raise fail(f"--points {points!r}: expected point counts separated by commas, e.g. 4096,8192,16384") from None
+    if data is None:
+        _need("bench --points without --data (simulated scans)", "sim", "open3d")
+    with tempfile.TemporaryDirectory() as tmp, console.status("timing each N0 in a process of its own (medians)..."):
+        if model_dir is None:
+            _need_export_extra("bench --points without --model-dir")
+            model_dir = export_in_child(bundled_checkpoint(), Path(tmp) / "model")
+        chosen = folder_scans(data, scans) if data else simulated_scans(scans)
+        rows = point_scaling_rows(model_dir, chosen, counts, Path(tmp), repeat, threads)
+    if as_json:
+        print(json.dumps({str(n): figures for n, figures in rows}, indent=2))
+        return
+    table = ((str(n), f"{f['overlapped_ms']:.0f}", f"{f['register_ms']:.0f}", f"{f['peak_rss_mb']:.0f}") for n, f in rows)
+    title = f"the same graphs at other N0: {len(chosen)} scans, median of {repeat}, {os.cpu_count()} cores"
+    console.print(_table(title, ("N0", "snowlo run loop ms / frame", "register() ms / frame", "peak RSS MB"), table, right=(1, 2, 3)))
 
 
 def _bench_sources(data: Path | None, scans: int, repeat: int, as_json: bool) -> None:
@@ -255,6 +285,8 @@ def run(
         options.update(topic=topic, prior=prior)
         result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
+    if result.sequence.times is None:
+        err_console.print(f"[yellow]note:[/yellow] {data} has no timestamps: TUM stamps are frame index / 10 Hz, and the motion guard's limits assume 10 Hz")
     if as_json:
         print(json.dumps(summary, indent=2))
         raise typer.Exit(2 if result.stopped_by not in (None, "signal") else 130 if result.interrupted else 0)
@@ -420,13 +452,24 @@ def snow(
     data: Path = typer.Argument(..., help="A simulated sequence (velodyne/ + labels/ in SemanticKITTI format)."),
     frames: int = typer.Option(10, "--frames", min=1, help="Scans to evaluate."),
     as_json: bool = typer.Option(False, "--json", help="Print the results as JSON."),
+    stats: bool = typer.Option(False, "--stats", help="Instead: what the snow looks like (shares, ranges, intensities), e.g. simulated vs WADS."),
 ) -> None:
     """Snow filters against the labels: the intensity mask (and its threshold), DROR and DSOR."""
     _need("snow", "sim", "open3d")
+    import dataclasses
     import json
 
-    from snowlo.evaluation.snow_filters import score_snow_filters
+    from snowlo.evaluation.snow_filters import score_snow_filters, snow_statistics
     from snowlo.sim.simulator import FALLING_SNOW
+
+    if stats:
+        figures = snow_statistics(data, frames)
+        if as_json:
+            print(json.dumps(dataclasses.asdict(figures), indent=2))
+            return
+        rows = [(name, ", ".join(f"{v:.3g}" for v in value) if isinstance(value, tuple) else f"{value:.3g}") for name, value in vars(figures).items()]
+        console.print(_table(f"snow in {data}", ("", ""), rows, right=(1,)))
+        return
 
     name, used, scores = score_snow_filters(data, frames)
     if as_json:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from ..runtime.geometry import intensity_mask
 from ..runtime.io import Scan
 from ..runtime.poses import compose_steps
 
@@ -16,8 +17,10 @@ class IcpPointToPlane:
     previous relative motion (constant velocity), as KISS-ICP does; correspondences within 1 m.
     """
 
-    def __init__(self, voxel: float = 0.2, max_range: float = 60.0, max_distance: float = 1.0, iterations: int = 30):
+    def __init__(self, voxel: float = 0.2, max_range: float = 60.0, max_distance: float = 1.0, iterations: int = 30, mask_ratio: float | None = None):
+        """``mask_ratio``: drop the points the paper's intensity mask drops (I < ratio * max I) first."""
         self.voxel, self.max_range, self.max_distance, self.iterations = voxel, max_range, max_distance, iterations
+        self.mask_ratio = mask_ratio
         self.reset()
 
     def reset(self) -> None:
@@ -26,7 +29,10 @@ class IcpPointToPlane:
         self._world = np.eye(4)
 
     def cloud(self, scan: Scan) -> o3d.geometry.PointCloud:
-        xyz = scan.xyz[np.isfinite(scan.xyz).all(1)]
+        xyz = scan.xyz
+        if self.mask_ratio is not None and scan.intensity is not None:
+            xyz = xyz[intensity_mask(np.nan_to_num(scan.intensity), self.mask_ratio)]
+        xyz = xyz[np.isfinite(xyz).all(1)]
         xyz = xyz[np.linalg.norm(xyz, axis=1) <= self.max_range]
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64))).voxel_down_sample(self.voxel)
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
@@ -53,3 +59,27 @@ def constant_velocity(gt_poses: np.ndarray) -> np.ndarray:
     """The trajectory that repeats the first ground-truth step forever (a lower bar than any odometry)."""
     step = np.linalg.inv(gt_poses[0]) @ gt_poses[1]
     return compose_steps([step] * (len(gt_poses) - 1))
+
+
+class KissIcp:
+    """KISS-ICP (PRBonn/kiss-icp, ``pip install kiss-icp``), the peer robotics users already run:
+    its defaults for a 100 m sensor (voxels of max_range / 100, adaptive threshold, local map),
+    deskewing off (the simulated scans are instantaneous)."""
+
+    def __init__(self, max_range: float = 100.0):
+        self.max_range = max_range
+        self.reset()
+
+    def reset(self) -> None:
+        from kiss_icp.config import load_config
+        from kiss_icp.kiss_icp import KissICP
+
+        config = load_config(None)
+        config.data.max_range, config.data.deskew = self.max_range, False
+        config.mapping.voxel_size = self.max_range / 100.0
+        self._odometry = KissICP(config)
+
+    def register(self, scan: Scan) -> np.ndarray:
+        xyz = scan.xyz[np.isfinite(scan.xyz).all(1)].astype(np.float64)
+        self._odometry.register_frame(xyz, np.zeros(len(xyz)))
+        return self._odometry.last_pose.copy()

@@ -224,3 +224,38 @@ def source_read_rates(scans: list[Scan], workdir: Path, repeat: int) -> list[tup
         read_ms = median_ms(lambda: [sequence.read(i) for i in range(len(sequence))], repeat)
         rows.append((name, open_ms, len(sequence) / read_ms * 1e3, megabytes / read_ms * 1e3))
     return rows
+
+
+_SCALING_CHILD = """
+import json, resource, sys
+from pathlib import Path
+from snowlo.evaluation.bench import overlapped_ms, streaming_ms
+from snowlo.runtime.odometry import Odometry
+from snowlo.runtime.sources import open_sequence
+model_dir, data, points, repeat, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
+sequence = open_sequence(data)
+scans = [sequence.read(i) for i in range(len(sequence))]
+odo = Odometry(model_dir, threads=int(threads) if threads != "-" else None, points_l0=points)
+register = streaming_ms(odo.register, odo.reset, scans, repeat)
+overlapped = overlapped_ms(odo, scans, repeat)
+print(json.dumps({"register_ms": register, "overlapped_ms": overlapped, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def point_scaling_rows(model_dir: Path, scans: list[Scan], counts: list[int], workdir: Path, repeat: int, threads: int | None) -> list[tuple[int, dict]]:
+    """(N0, {register_ms, overlapped_ms, peak_rss_mb}) of the same graphs at each N0, each in a process of
+    its own, so that the peak RSS is that N0's and not the largest one's so far."""
+    import json
+
+    folder = workdir / "scans"
+    folder.mkdir(parents=True)
+    for i, scan in enumerate(scans):
+        np.hstack([scan.xyz, scan.intensity[:, None]]).astype(np.float32).tofile(folder / f"{i:06d}.bin")
+    rows = []
+    for count in counts:
+        args = [str(model_dir), str(folder), str(count), str(repeat), str(threads) if threads else "-"]
+        done = subprocess.run([sys.executable, "-c", _SCALING_CHILD, *args], capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"timing N0 = {count} failed:\n{done.stderr[-2000:]}")
+        rows.append((count, json.loads(done.stdout.strip().splitlines()[-1])))
+    return rows

@@ -26,8 +26,33 @@ SNOWLO_VARIANTS = {
     "network only": (True, False, False, False),
     "network only, mask off": (False, False, False, False),
 }
+BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")  # KISS-ICP where installed
 METHODS = ("snowlo (runtime)", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
-REPORT_METHODS = (*SNOWLO_VARIANTS, "ICP-po2pl (Open3D)", "constant velocity")
+REPORT_METHODS = (*SNOWLO_VARIANTS, *BASELINES)
+HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, mask off", "snowlo, no prior", "network only", *BASELINES)
+
+
+@dataclass(frozen=True)
+class EvaluationSet:
+    """One sequence of the accuracy report: a simulated drive (``step`` > 1 keeps every step-th scan:
+    step x the inter-frame motion, at 10 / step Hz) and whether the shipped model's training saw its kind."""
+
+    key: str
+    label: str
+    snow: str
+    sensor: str = "hdl64"
+    frames: int = 300
+    step: int = 1
+    held_out: bool = False
+
+
+EVALUATION_SETS = (
+    EvaluationSet("none", "clear", "none"),
+    EvaluationSet("heavy", "heavy snow", "heavy"),
+    EvaluationSet("vlp32-none", "clear, vlp32 (held-out sensor)", "none", "vlp32", 150, held_out=True),
+    EvaluationSet("vlp32-heavy", "heavy snow, vlp32 (held-out sensor)", "heavy", "vlp32", 150, held_out=True),
+    EvaluationSet("heavy-step3", "heavy snow, every 3rd scan (3.3 Hz, 3x the motion; held out)", "heavy", frames=450, step=3, held_out=True),
+)
 
 
 @dataclass
@@ -67,7 +92,9 @@ def checkpoint_or_untrained(out: Path, console: Console) -> Path:
 
 def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, methods=METHODS) -> tuple[np.ndarray, dict[str, MethodResult], tuple]:
     """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, the segments used)."""
-    from snowlo.evaluation.baselines import IcpPointToPlane, constant_velocity
+    import importlib.util
+
+    from snowlo.evaluation.baselines import IcpPointToPlane, KissIcp, constant_velocity
     from snowlo.runtime.ground import GroundAlignment
     from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
     from snowlo.runtime.motion_guard import MotionLimits
@@ -83,9 +110,12 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     for name in methods:
         if name == "constant velocity":
             results[name] = MethodResult(constant_velocity(gt), 0.0)
-        elif name == "ICP-po2pl (Open3D)":
-            icp, t0 = IcpPointToPlane(), time.perf_counter()
-            poses = np.stack([icp.register(s) for s in scans])
+        elif name in BASELINES:
+            if name == "KISS-ICP" and importlib.util.find_spec("kiss_icp") is None:
+                continue  # an optional peer (pip install kiss-icp), not a dependency
+            method = KissIcp() if name == "KISS-ICP" else IcpPointToPlane(mask_ratio=0.01 if name.endswith("mask") else None)
+            t0 = time.perf_counter()
+            poses = np.stack([method.register(s) for s in scans])
             results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
         else:
             mask, ground, guard, prior = SNOWLO_VARIANTS[name]
@@ -173,45 +203,78 @@ def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, thr
 REPORT_START, REPORT_END = "<!-- accuracy-results:start -->", "<!-- accuracy-results:end -->"
 
 
+def evaluation_sequence(data_root: Path, chosen: EvaluationSet, seed: int, frames: int) -> Path:
+    """The simulated drive of ``chosen`` under ``data_root`` (simulated once, then reused). ``frames``
+    (the report's --frames) sets the length of the sets at the default 300; the others scale with it."""
+    from snowlo.sim.simulator import SimConfig, write_sequence
+
+    count = max(20, chosen.frames * frames // 300)
+    seq_dir = data_root / f"eval-seed{seed}-{chosen.key}-{count}"
+    if (seq_dir / "poses.txt").is_file():
+        return seq_dir
+    if chosen.step == 1:
+        return write_sequence(seq_dir, SimConfig(frames=count, snow=chosen.snow, seed=seed, sensor=chosen.sensor))
+    full = write_sequence(data_root / f"eval-seed{seed}-{chosen.key}-all-{count}", SimConfig(frames=count, snow=chosen.snow, seed=seed, sensor=chosen.sensor))
+    return every_nth(full, seq_dir, chosen.step)
+
+
+def every_nth(source: Path, out: Path, step: int) -> Path:
+    """A KITTI-layout copy of ``source`` with every ``step``-th scan (and its label, pose and time)."""
+    import shutil
+
+    from snowlo.runtime.files import atomic_directory
+
+    with atomic_directory(out) as staging:
+        for sub in ("velodyne", "labels"):
+            files = sorted((source / sub).iterdir()) if (source / sub).is_dir() else []
+            if files:
+                (staging / sub).mkdir()
+            for i, path in enumerate(files[::step]):
+                shutil.copyfile(path, staging / sub / f"{i:06d}{path.suffix}")
+        for name in ("poses.txt", "times.txt"):
+            rows = (source / name).read_text().splitlines()
+            (staging / name).write_text("".join(line + "\n" for line in rows[::step]))
+        for name in ("calib.txt", "simulation.json"):
+            if (source / name).is_file():
+                shutil.copyfile(source / name, staging / name)
+    return out
+
+
 def run_accuracy_report(
     checkpoint: Path, report: Path, data_root: Path, frames: int, seed: int, console: Console, threads: int | None = None
 ) -> dict[str, dict[str, MethodResult]]:
-    """Clear and heavy-snow sequences of one unseen seed (same city and drive, so the snow is the only
-    difference); every method on both; the results block of ``report`` (markdown) rewritten in place."""
+    """The ``EVALUATION_SETS`` of one unseen seed: clear and heavy snow on the training sensor (the same
+    city and drive, so the snow is the only difference), and held-out kinds: a sensor the shipped
+    model never saw (vlp32), and 3x the inter-frame motion; the results block of ``report`` rewritten."""
     import datetime
     import tempfile
 
     from snowlo.evaluation.plot import plot_trajectories
     from snowlo.export import export_model
-    from snowlo.sim.simulator import SimConfig, write_sequence
 
     t_start = time.perf_counter()
-    conditions = {}
-    for snow in ("none", "heavy"):
-        seq_dir = data_root / f"eval-seed{seed}-{snow}-{frames}"
-        if not (seq_dir / "poses.txt").is_file():
-            write_sequence(seq_dir, SimConfig(frames=frames, snow=snow, seed=seed))
-        conditions[snow] = seq_dir
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = export_model(checkpoint, Path(tmp) / "model")
         all_results = {}
         lines = []
-        for snow, seq_dir in conditions.items():
-            gt, results, segments = compare_methods(model_dir, seq_dir, threads, REPORT_METHODS)
-            all_results[snow] = results
-            label = "clear" if snow == "none" else f"{snow} snow"
-            console.print(results_table(f"{label}: {frames} scans, seed {seed}, segments {segments}", results))
+        for chosen in EVALUATION_SETS:
+            seq_dir = evaluation_sequence(data_root, chosen, seed, frames)
+            methods = HELD_OUT_METHODS if chosen.held_out else REPORT_METHODS
+            gt, results, segments = compare_methods(model_dir, seq_dir, threads, methods)
+            all_results[chosen.key] = results
+            scans = len(gt)
+            console.print(results_table(f"{chosen.label}: {scans} scans, seed {seed}, segments {segments}", results))
             plot = plot_trajectories(
-                report.parent / f"accuracy-{snow}.png", gt, plotted(results),
-                title=f"{label}, {frames} simulated scans, seed {seed} (top view)",
+                report.parent / f"accuracy-{chosen.key}.png", gt, plotted(results),
+                title=f"{chosen.label}, {scans} simulated scans, seed {seed} (top view)",
             )  # fmt: skip
-            lines += [f"### {label} ({frames} scans, seed {seed}, segments {segments})", ""]
+            lines += [f"### {chosen.label} ({scans} scans, seed {seed}, segments {segments})", ""]
             lines += [
                 "| method | t_rel (%) | r_rel (deg/100 m) | ATE (m) | ms / frame | ground-aligned steps | guard-replaced steps |",
                 "|---|---:|---:|---:|---:|---:|---:|",
             ]
             lines += ["| " + " | ".join(result_cells(name, r)) + " |" for name, r in results.items()]
-            lines += ["", f"![{label}]({plot.name})", ""]
+            lines += ["", f"![{chosen.label}]({plot.name})", ""]
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines.append(f"_Generated {stamp} by `snowlo accuracy {checkpoint.name}` in {time.perf_counter() - t_start:.0f} s._")
     block = "\n".join([REPORT_START, *lines, REPORT_END])

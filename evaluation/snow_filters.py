@@ -78,10 +78,7 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
     used = seq.frames.paths[:frames]
     for path in used:
         scan = read_scan(path)
-        label_file = label_dir / (path.stem + ".label")
-        labels = np.fromfile(label_file, dtype=np.uint32) & 0xFFFF
-        if len(labels) != len(scan.xyz):
-            raise UsageError(f"{label_file}: {len(labels)} labels for {len(scan.xyz)} points")
+        labels = _labels(label_dir / (path.stem + ".label"), len(scan.xyz))
         is_snow = labels == FALLING_SNOW
         snow += int(is_snow.sum())
         for name, method in methods.items():
@@ -92,3 +89,58 @@ def score_snow_filters(data: str | Path, frames: int) -> tuple[str, int, dict[st
             hits[name] += int((dropped & is_snow).sum())
     scores = {name: FilterScore(float(np.median(ms[name])), hits[name] / max(removed[name], 1), hits[name] / max(snow, 1)) for name in methods}
     return seq.name, len(used), scores
+
+
+@dataclass
+class SnowStatistics:
+    """What the snow in a labelled sequence looks like: to hold the simulator's snow against real snow (WADS)."""
+
+    scans: int
+    points_per_scan: float
+    falling_share: float  # of all returns, label 110
+    accumulated_share: float  # label 111
+    falling_range_m: tuple[float, float, float]  # 5th, 50th, 95th percentile of the falling snow's range
+    falling_intensity: tuple[float, float]  # median, 95th percentile, as a share of the scan's max intensity
+    scene_intensity: float  # median of the other returns, as a share of the scan's max intensity
+    falling_below_mask: float  # of the falling snow, the share under the paper's mask (1 % of max I)
+
+
+def snow_statistics(data: str | Path, frames: int | None = None) -> SnowStatistics:
+    """Falling / accumulated snow shares, the falling snow's ranges and intensities, over the labelled
+    scans of ``data`` (a folder with velodyne/ and SemanticKITTI labels/, as WADS and ``snowlo simulate``)."""
+    from ..runtime.io import read_scan
+    from ..runtime.sources import open_sequence
+    from ..sim.simulator import ACCUMULATED_SNOW, FALLING_SNOW
+
+    seq = open_sequence(data)
+    paths = getattr(seq.frames, "paths", [])[:frames]
+    counts, falling_r, falling_i, scene_i = [], [], [], []
+    falling = accumulated = 0
+    for path in paths:
+        scan = read_scan(path)
+        labels = _labels(seq.folder / "labels" / (path.stem + ".label"), len(scan.xyz))
+        relative = scan.intensity / max(float(scan.intensity.max()), 1e-12)
+        is_falling = labels == FALLING_SNOW
+        counts.append(len(labels))
+        falling += int(is_falling.sum())
+        accumulated += int((labels == ACCUMULATED_SNOW).sum())
+        falling_r.append(np.linalg.norm(scan.xyz[is_falling], axis=1))
+        falling_i.append(relative[is_falling])
+        scene_i.append(relative[~is_falling & (labels != ACCUMULATED_SNOW)])
+    r, i = np.concatenate(falling_r), np.concatenate(falling_i)
+    total = sum(counts)
+    return SnowStatistics(
+        len(paths), total / max(len(paths), 1), falling / total, accumulated / total,
+        tuple(float(v) for v in np.percentile(r, [5, 50, 95])) if len(r) else (float("nan"),) * 3,
+        (float(np.median(i)), float(np.percentile(i, 95))) if len(i) else (float("nan"),) * 2,
+        float(np.median(np.concatenate(scene_i))), float((i < 0.01).mean()) if len(i) else float("nan"),
+    )  # fmt: skip
+
+
+def _labels(label_file: Path, points: int) -> np.ndarray:
+    if not label_file.is_file():
+        raise UsageError(f"{label_file}: no label file (SemanticKITTI .label, uint32 per point)")
+    labels = np.fromfile(label_file, dtype=np.uint32) & 0xFFFF
+    if len(labels) != points:
+        raise UsageError(f"{label_file}: {len(labels)} labels for {points} points")
+    return labels

@@ -177,17 +177,23 @@ class Odometry:
         motion_limits: MotionLimits | None = MotionLimits(),
         ground_alignment: GroundAlignment | None = GroundAlignment(),
         constant_velocity_prior: bool = True,
+        points_l0: int | None = None,
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
         ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); ``motion_limits=None``
         switches the streaming plausibility guard off (motion_guard.py). Both None: the network's poses.
         ``constant_velocity_prior``: ``register`` starts each pair's coarse-to-fine estimate from the
         previous step (as ICP-po2pl and KISS-ICP do), so the network estimates only the change of
-        motion; False starts from the identity. ``estimate`` (one pair) always starts from the identity."""
+        motion; False starts from the identity. ``estimate`` (one pair) always starts from the identity.
+        ``points_l0``: run the same graphs at another N0 (point counts are dynamic dims), the levels
+        below scaled alike (N0 / 4, / 16, / 64): a speed / accuracy trade-off, timed by ``snowlo bench --points``."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
             self.config = dataclasses.replace(self.config, use_mask=use_mask)
+        if points_l0 is not None:
+            n = self.config.points_per_level
+            self.config = dataclasses.replace(self.config, points_per_level=tuple(max(1, points_l0 * p // n[0]) for p in n))
         self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
         options = session_options(threads)
         self.sessions = {

@@ -5,8 +5,10 @@
     drive     a 10 Hz vehicle trajectory along the streets with 90-degree turns and speed changes
     sensor    the chosen beam pattern (hdl64 / vlp32 / os1-128), range noise and dropouts
     intensity reflectivity x |cos incidence| x range fall-off, on the sensor's 0..255 scale
-    snow      falling-snow returns with intensity 0..2, dense 4-11 m from the sensor and sparser
-              farther out (~5 % of returns at 'heavy'), low-intensity accumulated snow on the ground
+    snow      as measured on real WADS scans (docs/accuracy.md, "Simulated snow vs real snow"): falling-
+              snow returns dense 4-11 m from the sensor and sparser farther out (~5 % of returns at
+              'heavy'), 99 % of them at intensity 0 and a few brighter (0.2 % above the paper's mask);
+              accumulated snow on most of the ground at 'heavy', dimmer than the road
 
 Writes the KITTI layout (velodyne/*.bin, poses.txt, times.txt, calib.txt) and per-point labels in
 SemanticKITTI .label format. The same seed gives identical bytes.
@@ -30,7 +32,7 @@ from ..runtime.poses import format_kitti
 # SemanticKITTI label ids (lower 16 bits of a .label entry)
 LABELS = {"car": 10, "road": 40, "sidewalk": 48, "building": 50, "vegetation": 70, "trunk": 71, "pole": 80, "traffic-sign": 81, "moving-car": 252}
 # retroreflective sheeting returns far more than any diffuse surface: signs saturate the 0..255 scale,
-# as in real scans, which is what puts the paper's tau = 0.01 max(I) at ~2.55 (above the 0..2 of snow)
+# as in real scans, which is what puts the paper's tau = 0.01 max(I) at ~2.55 (above almost all snow)
 RETROREFLECTIVE = 5.0
 FALLING_SNOW = 110
 ACCUMULATED_SNOW = 111
@@ -54,7 +56,10 @@ SENSORS = {
     "os1-128": Sensor("os1-128", (-22.5, 22.5), 128, 1024, 120.0, 1.80, 0.02, 0.03),
 }
 # fraction of returns that are falling snow, and fraction of ground covered by accumulated snow
-SNOW_LEVELS = {"none": (0.0, 0.0), "light": (0.015, 0.05), "heavy": (0.05, 0.15)}
+# (heavy: WADS sequence 36 has 5.5 % falling snow and 38 % accumulated snow among its returns)
+SNOW_LEVELS = {"none": (0.0, 0.0), "light": (0.015, 0.2), "heavy": (0.05, 0.65)}
+# falling-snow intensity on the 0..255 scale, as on WADS: (share of flakes, low, high); the rest return 0
+FLAKE_INTENSITY = ((0.008, 1.0, 5.0), (0.002, 10.0, 25.0))
 
 
 @dataclass(frozen=True)
@@ -380,7 +385,7 @@ class Simulator:
         alive = rng.random(n, dtype=np.float32) >= self.sensor.dropout
         surface = np.where((t > 0.5) & (t < self.sensor.max_range), t, np.float32(np.inf))  # misses are inf
         # falling snow: a flake in front of the surface returns first (any ray, sky rays included);
-        # 75 % of flakes 4-11 m out, a few closer, the rest thinning out with range
+        # 75 % of flakes 4-11 m out, 2 % closer (2-4 m), the rest thinning out with range
         r = surface.copy()
         snow = np.zeros(n, bool)
         fraction = SNOW_LEVELS[self.cfg.snow][0]
@@ -391,7 +396,7 @@ class Simulator:
             k = len(which)
             band = rng.random(k, dtype=np.float32)
             r_snow = np.where(band < 0.75, rng.uniform(4.0, 11.0, k), 11.0 + rng.exponential(8.0, k))
-            r_snow = np.where(band > 0.96, rng.uniform(1.5, 4.0, k), r_snow).astype(np.float32)
+            r_snow = np.where(band > 0.98, rng.uniform(2.0, 4.0, k), r_snow).astype(np.float32)
             visible = np.flatnonzero(r_snow < surface[which])[:target]
             snow[which[visible]] = True
             r[which[visible]] = r_snow[visible]
@@ -407,9 +412,9 @@ class Simulator:
             g = np.flatnonzero(((label == LABELS["road"]) | (label == LABELS["sidewalk"])) & ~snow & returns)
             x, y = pose[0, 3] + dirs[g, 0] * r[g], pose[1, 3] + dirs[g, 1] * r[g]  # world x, y
             snowed = g[_value_noise(x / 4.0, y / 4.0, self.cfg.seed) < coverage]
-            intensity[snowed] = rng.uniform(2.0, 8.0, len(snowed))
+            intensity[snowed] = rng.uniform(4.0, 14.0, len(snowed))  # WADS: median 9 of 255
             label[snowed] = ACCUMULATED_SNOW
-        intensity[snow] = rng.uniform(0.0, 2.0, np.count_nonzero(snow))
+        intensity[snow] = _flake_intensity(rng, np.count_nonzero(snow))
         label[snow] = FALLING_SNOW
         points = np.empty((n, 4), np.float32)
         points[:, :3] = self.directions * r[:, None]  # the sensor frame directly
@@ -417,6 +422,18 @@ class Simulator:
         keep = np.flatnonzero(returns)
         rows = points.view(np.complex128).reshape(n)[keep]  # one 16-byte gather per return
         return rows.view(np.float32).reshape(-1, 4), label[keep]
+
+
+def _flake_intensity(rng: np.random.Generator, count: int) -> np.ndarray:
+    """Falling-snow intensities: 0 for most flakes, ``FLAKE_INTENSITY``'s shares uniform in their ranges."""
+    out = np.zeros(count, np.float32)
+    draw = rng.random(count)
+    start = 0.0
+    for share, low, high in FLAKE_INTENSITY:
+        chosen = (draw >= start) & (draw < start + share)
+        out[chosen] = rng.uniform(low, high, int(chosen.sum()))
+        start += share
+    return out
 
 
 def _value_noise(x: np.ndarray, y: np.ndarray, seed: int) -> np.ndarray:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import pytest
@@ -41,3 +42,18 @@ def test_demo_prints_the_table_and_writes_the_plot(tmp_path):
     if WADS.is_dir() and bundled_checkpoint() is not None:
         parity = run("parity", str(bundled_checkpoint()), str(out / "model"), "--data", str(WADS), "--frames", "3")
         assert parity.returncode == 0 and "PARITY OK" in parity.stdout, parity.stdout
+        # ... and runs on them (ten scans, no timestamps: 10 Hz assumed, and said)
+        ran = run("run", str(out / "model"), str(WADS), "--out", str(tmp_path / "runs"), "--json")
+        assert ran.returncode == 0 and json.loads(ran.stdout)["frames"] == 10 and "no timestamps" in ran.stderr, ran.stderr
+
+
+@pytest.mark.skipif(not WADS.is_dir(), reason="the WADS scans are not beside this checkout")
+def test_snow_filters_and_snow_statistics_on_real_snow():
+    scored = run("snow", str(WADS), "--frames", "2", "--json")
+    assert scored.returncode == 0, scored.stderr
+    scores = json.loads(scored.stdout)
+    assert scores["mask 0.01 (paper)"]["recall"] > 0.9  # the paper's mask removes nearly all real falling snow
+    stats = run("snow", str(WADS), "--stats", "--json")
+    assert stats.returncode == 0, stats.stderr
+    figures = json.loads(stats.stdout)
+    assert figures["scans"] == 10 and 0.04 < figures["falling_share"] < 0.07 and 3.0 < figures["falling_range_m"][1] < 10.0

@@ -74,7 +74,10 @@ def test_run_without_times_txt_uses_10_hz_and_says_so(sequence, exported_small, 
     result = run("run", str(model_dir), str(data), "--out", str(tmp_path / "runs"), "--max-frames", "3", "--json")
     assert result.returncode == 0, result.stderr
     run_dir = tmp_path / "runs" / "latest"
-    assert json.loads((run_dir / "metadata.json").read_text())["timestamps"].startswith("frame index / 10 Hz")
+    meta = json.loads((run_dir / "metadata.json").read_text())
+    assert meta["timestamps"].startswith("frame index / 10 Hz") and meta["frame_rate_hz"] is None
+    assert meta["motion_guard"]["max_translation_m"] == 5.0  # the 10 Hz limits, as the notice says
+    assert "no timestamps" in result.stderr and "motion guard's limits assume 10 Hz" in result.stderr
     assert json.loads(result.stdout)["metrics"] is None
 
 
@@ -178,3 +181,18 @@ def test_an_ignored_sigint_stays_ignored(sequence, exported_small, tmp_path):
         assert not result.interrupted and len(result.frames) == 3 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, outer)
+
+
+def test_bench_times_the_same_graphs_at_other_point_counts_and_the_scan_sources(sequence, exported_small):
+    _, model_dir = exported_small
+    scaled = run("bench", "--points", "256,1024", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
+    assert scaled.returncode == 0, scaled.stderr
+    rows = json.loads(scaled.stdout)
+    assert set(rows) == {"256", "1024"} and all(r["overlapped_ms"] > 0 and r["peak_rss_mb"] > 50 for r in rows.values())
+    bad = run("bench", "--points", "many", "--model-dir", str(model_dir))
+    assert bad.returncode == 2 and "expected point counts" in bad.stderr
+    pytest.importorskip("rosbags")
+    read = run("bench", "--sources", "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
+    assert read.returncode == 0, read.stderr
+    rates = json.loads(read.stdout)
+    assert set(rates) == {"KITTI folder (.bin)", "ROS 1 bag", "ROS 2 bag (sqlite3)", "MCAP file"} and all(r["scans_per_s"] > 0 for r in rates.values())

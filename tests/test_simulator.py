@@ -65,18 +65,21 @@ def test_snow_statistics_match_the_level(level, fraction):
     if level == "none":
         assert not (labels == ACCUMULATED_SNOW).any()
         return
-    assert points[falling, 3].max() <= 2.0  # ...which returns 0..2 of 255
+    flakes = points[falling, 3]
+    assert (flakes == 0).mean() > 0.97 and flakes.max() <= 25.0  # ...which mostly returns 0 (WADS: 99 %)
     near = ((r[falling] >= 4) & (r[falling] <= 11)).mean()
     assert near > 0.6  # dense 4-11 m from the sensor
     per_metre_near = ((r[falling] >= 4) & (r[falling] <= 11)).sum() / 7
     per_metre_far = ((r[falling] > 11) & (r[falling] <= 30)).sum() / 19
     assert per_metre_far < 0.3 * per_metre_near  # and sparser farther out
     accumulated = labels == ACCUMULATED_SNOW
-    assert accumulated.any() and points[accumulated, 3].max() <= 8.0
+    assert accumulated.any() and 4.0 <= points[accumulated, 3].min() and points[accumulated, 3].max() <= 14.0
+    if level == "heavy":  # most of the ground (WADS: 38 % of all returns are accumulated snow)
+        assert 0.25 < accumulated.mean() < 0.5
     # retroreflective signs saturate the scale, as in real scans: the paper's tau = 0.01 max(I) then
-    # lies above every flake's 0..2
+    # lies above all but a few flakes (WADS: 0.1-2 % of them), which PSM and MPWP are left to judge
     assert points[labels == 81, 3].max() == pytest.approx(255.0) and points[r <= 30, 3].max() == pytest.approx(255.0)
-    assert (points[falling, 3] < 0.01 * points[r <= 30, 3].max()).all()
+    assert (flakes < 0.01 * points[r <= 30, 3].max()).mean() > 0.97
 
 
 def test_same_seed_gives_identical_bytes(tmp_path):
@@ -98,3 +101,16 @@ def test_other_sensors(sensor, beams):
     lo, hi = sim.sensor.elevations_deg
     assert elevation.min() > lo - 1.0 and elevation.max() < hi + 1.0
     assert sim.sensor.beams == beams and len(points) > 10000
+
+
+def test_every_nth_scan_keeps_the_scans_labels_poses_and_times_of_those_frames(tmp_path):
+    from snowlo.evaluation.compare import every_nth
+
+    full = write_sequence(tmp_path / "full", SimConfig(frames=7, snow="light", seed=5))
+    thinned = open_sequence(every_nth(full, tmp_path / "thin", 3))
+    source = open_sequence(full)
+    assert len(thinned) == 3 and thinned.frame_rate_hz == pytest.approx(10 / 3)
+    for i, j in enumerate((0, 3, 6)):
+        np.testing.assert_array_equal(thinned.read(i).xyz, source.read(j).xyz)
+        np.testing.assert_array_equal(thinned.gt_poses[i], source.gt_poses[j])
+        assert (tmp_path / "thin" / "labels" / f"{i:06d}.label").read_bytes() == (full / "labels" / f"{j:06d}.label").read_bytes()
