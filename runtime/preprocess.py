@@ -41,6 +41,11 @@ class PreprocessConfig:
     # drop the points the intensity mask would zero (I < ratio * max I of the cropped scan) before
     # voxelisation, so that they do not take places among the N0 points (None: keep them)
     drop_below_mask: float | None = None
+    # drop voxels with fewer than isolated_neighbours others within isolated_radius: the few flakes
+    # bright enough to pass the mask (WADS: ~2 % of them) stand alone in the air, every surface
+    # voxel has neighbours (docs/paper-silent.md). None: keep them
+    isolated_radius: float | None = 0.5  # m
+    isolated_neighbours: int = 2
     seed: int = 0  # sampling seed: the same scan gives the same frame
     min_points: int = 256  # fewer points after voxelisation is an error (too little to register)
 
@@ -101,6 +106,12 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     kept = raw[keep]
     vox, vox_i = voxel_downsample(kept, cfg.voxel_size, intensity[keep] if intensity is not None else None)
     lap("voxel")
+    if cfg.isolated_radius is not None and len(vox) > cfg.isolated_neighbours:
+        vox32 = np.ascontiguousarray(vox, dtype=np.float32)
+        dist, _ = KDTree(vox32, leafsize=16).query(vox32, k=cfg.isolated_neighbours + 1, distance_upper_bound=cfg.isolated_radius)
+        connected = np.isfinite(dist[:, -1])  # the first neighbour is the voxel itself
+        vox, vox_i = vox[connected], (vox_i[connected] if vox_i is not None else None)
+    lap("isolated")
     if len(vox) < cfg.min_points:
         raise PreprocessError(f"{scan.name}: only {len(vox)} points after voxelisation (need >= {cfg.min_points})")
     # sample / pad to exactly num_points, deterministically

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import open3d as o3d
 import pytest
@@ -185,9 +187,34 @@ def test_masked_points_are_dropped_before_voxelisation(rng):
     flakes = (flakes / np.linalg.norm(flakes, axis=1, keepdims=True) * rng.uniform(4, 11, (3000, 1))).astype(np.float32)
     flakes[:, 2] = np.abs(flakes[:, 2])  # above the ground
     scan = Scan(np.r_[xyz, flakes], np.r_[i, rng.uniform(0, 2, 3000).astype(np.float32)])
-    kept = preprocess(scan, 4096, PreprocessConfig.for_model(ModelConfig()))
-    plain = preprocess(scan, 4096, PreprocessConfig.for_model(ModelConfig(use_mask=False)))
+    alone = {"isolated_radius": None}  # the mask's drop by itself (the isolated-voxel filter would take most flakes too)
+    kept = preprocess(scan, 4096, PreprocessConfig.for_model(ModelConfig(), **alone))
+    plain = preprocess(scan, 4096, PreprocessConfig.for_model(ModelConfig(use_mask=False), **alone))
     tau = 0.01 * 255
     assert kept.intensity.min() >= tau * 0.99  # voxel averages of kept points only
     assert (plain.intensity < tau).mean() > 0.1  # kept without the drop: far more than their 5 % of the raw cloud
     assert PreprocessConfig.for_model(ModelConfig(use_mask=False)).drop_below_mask is None
+
+
+def test_flakes_bright_enough_to_pass_the_mask_are_dropped_as_isolated_voxels(rng):
+    """The few flakes the mask lets through (WADS: ~2 %) stand alone in the air: the isolated-voxel
+    filter drops them and keeps the surfaces, whose voxels all have neighbours."""
+    from snowlo.runtime.config import ModelConfig
+
+    xyz, i = _cloud(rng)
+    flakes = rng.normal(size=(300, 3))
+    flakes = (flakes / np.linalg.norm(flakes, axis=1, keepdims=True) * rng.uniform(4, 11, (300, 1))).astype(np.float32)
+    flakes[:, 2] = np.abs(flakes[:, 2]) + 1.0  # in the air above the ground band
+    bright = np.full(300, 200.0, np.float32)  # far above the mask's threshold
+    scan = Scan(np.r_[xyz, flakes], np.r_[i, bright])
+    cfg = PreprocessConfig.for_model(ModelConfig())
+    filtered = preprocess(scan, 4096, cfg)
+    unfiltered = preprocess(scan, 4096, dataclasses.replace(cfg, isolated_radius=None))
+    from scipy.spatial import cKDTree
+
+    def flake_points(pre):  # N0 points that sit on a flake (a voxel of its own: its mean is the flake)
+        return int((cKDTree(flakes).query(pre.xyz)[0] < 1e-3).sum())
+
+    assert flake_points(unfiltered) > 50 and flake_points(filtered) <= 3  # (N0 is a random subset of the voxels)
+    scene = cKDTree(xyz)
+    assert (scene.query(filtered.xyz)[0] < 0.3).mean() > 0.99  # what is left is the scene
