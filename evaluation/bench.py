@@ -202,6 +202,14 @@ def run_bench(
     return report
 
 
+def write_bin_folder(scans: list[Scan], folder: Path) -> Path:
+    """The scans as KITTI .bin files (x, y, z, intensity float32) in a new ``folder``."""
+    folder.mkdir(parents=True)
+    for i, scan in enumerate(scans):
+        np.hstack([scan.xyz, scan.intensity[:, None]]).astype(np.float32).tofile(folder / f"{i:06d}.bin")
+    return folder
+
+
 def source_read_rates(scans: list[Scan], workdir: Path, repeat: int) -> list[tuple[str, float, float, float]]:
     """The same scans as a KITTI folder, a ROS 1 bag, a ROS 2 bag (sqlite3) and an MCAP file:
     (source, ms to open it (indexing a recording), scans read per second in order, MB read per second)."""
@@ -209,11 +217,7 @@ def source_read_rates(scans: list[Scan], workdir: Path, repeat: int) -> list[tup
     from ..sim.recordings import write_recording
 
     stamps = 1.7e9 + 0.1 * np.arange(len(scans))
-    folder = workdir / "kitti" / "velodyne"
-    folder.mkdir(parents=True)
-    for i, scan in enumerate(scans):
-        np.hstack([scan.xyz, scan.intensity[:, None]]).astype(np.float32).tofile(folder / f"{i:06d}.bin")
-    sources = {"KITTI folder (.bin)": folder.parent}
+    sources = {"KITTI folder (.bin)": write_bin_folder(scans, workdir / "kitti" / "velodyne").parent}
     for kind, name in (("ros1", "ROS 1 bag"), ("ros2", "ROS 2 bag (sqlite3)"), ("mcap", "MCAP file")):
         sources[name] = write_recording(workdir / (f"{kind}.bag" if kind == "ros1" else kind), scans, stamps, kind=kind, layout="velodyne")
     megabytes = sum(s.xyz.nbytes * 4 / 3 for s in scans) / 1e6  # x, y, z, intensity as float32
@@ -247,10 +251,7 @@ def point_scaling_rows(model_dir: Path, scans: list[Scan], counts: list[int], wo
     its own, so that the peak RSS is that N0's and not the largest one's so far."""
     import json
 
-    folder = workdir / "scans"
-    folder.mkdir(parents=True)
-    for i, scan in enumerate(scans):
-        np.hstack([scan.xyz, scan.intensity[:, None]]).astype(np.float32).tofile(folder / f"{i:06d}.bin")
+    folder = write_bin_folder(scans, workdir / "scans")
     rows = []
     for count in counts:
         args = [str(model_dir), str(folder), str(count), str(repeat), str(threads) if threads else "-"]

@@ -209,7 +209,6 @@ class Odometry:
         self._previous: EncodedFrame | None = None
         self._world = np.eye(4)
         self.last = StepRecord()
-        self.last_step: np.ndarray | None = None  # the previous pair's step as used (the prior of the next)
         self.postprocess.reset()
 
     def register(self, scan: Scan) -> np.ndarray:
@@ -219,14 +218,13 @@ class Odometry:
     def register_frame(self, frame: Frame) -> np.ndarray:
         """``register`` for a scan already through ``prepare`` (which may run ahead, in another thread)."""
         current = self.encode(frame)
+        prior = self.last.step if self.constant_velocity_prior else None  # the previous step used (None at first)
         self.last = StepRecord()
         if self._previous is not None:
             t0 = time.perf_counter()
-            prior = self.last_step if self.constant_velocity_prior else None  # the previous step used
             raw = self.estimate_encoded(current, self._previous, prior).pose
             self.last = self.postprocess(raw, current.frame.ground_plane, self._previous.frame.ground_plane)
             self._world = self._world @ self.last.step
-            self.last_step = self.last.step
             self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()

@@ -104,17 +104,12 @@ def test_training_and_parity_read_recordings(scans, exported_small, tmp_path):
     bag = write_recording(tmp_path / "drive.mcap-bag", clouds[:3], stamps[:3], kind="mcap", layout="velodyne")
     parity = run("parity", str(checkpoint), str(model_dir), "--data", str(bag), "--frames", "3", "--threads", "1")
     assert parity.returncode == 0, parity.stdout + parity.stderr
+    from snowlo.model import load_checkpoint
     from snowlo.model.train import PairDataset
 
-    data = PairDataset([open_sequence(bag)], json_free_config(checkpoint))
+    data = PairDataset([open_sequence(bag)], load_checkpoint(checkpoint).config)
     source, target = data[0]
     assert len(data) == 2 and source.xyz.shape == target.xyz.shape
-
-
-def json_free_config(checkpoint):
-    from snowlo.model import load_checkpoint
-
-    return load_checkpoint(checkpoint).config
 
 
 def _write_ros1(path, topics: dict[str, str], clouds, stamps):

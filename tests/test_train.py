@@ -73,7 +73,7 @@ def test_fine_tuning_starts_from_the_given_weights(data, tmp_path):
 def _tiny_config_file(path, batch_size: int) -> str:
     import json
 
-    tables = {"model": dataclasses.asdict(TINY), "train": {**dataclasses.asdict(dataclasses.replace(FAST, epochs=1, batch_size=batch_size, frame_skips=(1,)))}}
+    tables = {"model": dataclasses.asdict(TINY), "train": dataclasses.asdict(dataclasses.replace(FAST, epochs=1, batch_size=batch_size, frame_skips=(1,)))}
     path.write_text(json.dumps(tables))
     return str(path)
 

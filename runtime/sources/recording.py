@@ -72,9 +72,9 @@ class PointCloudMessages:
 
         try:
             return pointcloud2_scan(self._message(index), self.name(index))
+        except ScanError:
+            raise
         except (AnyReaderError, Ros1Error, Ros2Error, SerdeError, salvage.Cut, struct.error, ValueError, OSError) as exc:
-            if isinstance(exc, ScanError):
-                raise
             raise ScanError(f"{self.name(index)}: cannot be read ({type(exc).__name__}: {exc})") from None
 
     def _message(self, index: int):
