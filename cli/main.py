@@ -186,6 +186,9 @@ def export(
     checkpoint: Path = typer.Argument(..., help="A snowlo checkpoint (.pt) written by save_checkpoint / snowlo train."),
     out_dir: Path = typer.Argument(..., help="New model directory to write (graphs + manifest.json)."),
     force: bool = typer.Option(False, "--force", help="Replace OUT_DIR if it exists (swapped in only when complete)."),
+    attention: str = typer.Option(
+        "fused", "--attention", help="fused: the l0 attention as onnxruntime's flash MultiHeadAttention; portable: default-domain ONNX ops only (other runtimes)."
+    ),
 ) -> None:
     """Export CHECKPOINT to ONNX graphs in OUT_DIR and validate them against torch."""
     _need_export_extra("export")
@@ -195,7 +198,7 @@ def export(
 
     t0 = time.perf_counter()
     with console.status(f"exporting {checkpoint} (tracing, checking, validating each graph)..."):
-        out = export_model(checkpoint, out_dir, overwrite=force)
+        out = export_model(checkpoint, out_dir, overwrite=force, attention=attention)
     manifest = json.loads((out / "manifest.json").read_text())
     rows = [(name, g["file"], g["sha256"][:16], str(len(g["inputs"])), ", ".join(o["name"] for o in g["outputs"])) for name, g in manifest["graphs"].items()]
     console.print(_table(f"{out} (opset {manifest['opset']}, config {manifest['config_hash'][:12]})", ("graph", "file", "sha256", "inputs", "outputs"), rows))

@@ -10,6 +10,7 @@ The directory appears atomically: it is written under a temporary name and renam
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import logging
@@ -19,6 +20,7 @@ from pathlib import Path
 
 import onnx
 import onnxruntime as ort
+import onnxscript
 import torch
 from torch.export import Dim
 
@@ -26,6 +28,7 @@ import snowlo
 
 from ..model import FrameInputs, SnowLO, load_checkpoint
 from ..model.checkpoint import CheckpointError
+from ..model.layers import fused_attention_export
 from ..runtime.errors import SnowloError
 from ..runtime.files import atomic_directory
 from ..runtime.graphs import ENCODER_INPUTS, GraphSpec, graph_specs
@@ -39,6 +42,12 @@ OPSET = 18
 # float32 denormals (~1e-37), which change no output at any tolerance but make every MatMul that
 # touches them several times slower on CPUs that trap to microcode for denormal arithmetic.
 FLUSH_BELOW = 1e-30
+
+# How each softmax attention is written (model.layers.attention). "fused": one onnxruntime
+# MultiHeadAttention node (com.microsoft), whose CPU kernel is a flash attention: it never holds the
+# N0 x N0 score matrix (2 x 268 MB at N0 = 8192) and runs the l0 non-local block in ~3/4 of the time.
+# "portable": MatMul, Softmax, MatMul in the default ONNX domain, for runtimes other than onnxruntime.
+ATTENTION_KERNELS = ("fused", "portable")
 
 
 class ExportError(SnowloError, ValueError):
@@ -67,9 +76,36 @@ def graph_module(model: SnowLO, spec: GraphSpec) -> torch.nn.Module:
     return model.encoder if spec.name == "encoder" else model.flow_heads[int(spec.name.removeprefix("flow_head"))]
 
 
-def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: GraphSpec, path: Path, config_hash: str) -> None:
+def _multihead_attention_op() -> onnxscript.values.Op:
+    """onnxruntime's com.microsoft MultiHeadAttention as onnxscript can call it. onnx ships no schemas
+    for onnxruntime's contrib ops, so the part of its schema used here (query, key, value; num_heads,
+    scale) is registered with onnx once; onnxruntime checks the node against its own full schema."""
+    domain, name = "com.microsoft", "MultiHeadAttention"
+    if not onnx.defs.has(name, domain):
+        param = onnx.defs.OpSchema.FormalParameter
+        attr = onnx.defs.OpSchema.Attribute
+        schema = onnx.defs.OpSchema(
+            name,
+            domain,
+            1,
+            inputs=[param("query", "T"), param("key", "T"), param("value", "T")],
+            outputs=[param("output", "T")],
+            type_constraints=[("T", ["tensor(float)"], "")],
+            attributes=[attr("num_heads", onnx.defs.OpSchema.AttrType.INT, ""), attr("scale", onnx.defs.OpSchema.AttrType.FLOAT, "")],
+        )
+        onnx.defs.register_schema(schema)
+    return onnxscript.values.Opset(domain, 1)[name]
+
+
+def _attention_as_multihead(q, k, v, scale: float):
+    """snowlo::attention (B, L, d), (B, S, d), (B, S, d_v) -> onnxruntime's MultiHeadAttention, one head."""
+    return _multihead_attention_op()(q, k, v, num_heads=1, scale=scale)
+
+
+def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: GraphSpec, path: Path, config_hash: str, attention: str = "fused") -> None:
     dynamic = {t.name: {axis: Dim.DYNAMIC for axis, d in enumerate(t.dims) if isinstance(d, str)} for t in spec.inputs}
-    with warnings.catch_warnings(), _quiet_exporter():
+    fused = attention == "fused"
+    with warnings.catch_warnings(), _quiet_exporter(), fused_attention_export() if fused else contextlib.nullcontext():
         warnings.simplefilter("ignore")
         program = torch.onnx.export(
             module.eval(),
@@ -80,6 +116,7 @@ def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: 
             opset_version=OPSET,
             dynamo=True,
             verbose=False,
+            custom_translation_table={torch.ops.snowlo.attention.default: _attention_as_multihead} if fused else None,
         )
     model = program.model_proto
     _drop_trace_metadata(model)
@@ -97,9 +134,12 @@ def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: 
         raise ExportError(f"{path}: exported names {names_in} -> {names_out} differ from the spec of {spec.name!r}")
 
 
-def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike, *, overwrite: bool = False, seed: int = 0) -> Path:
-    """Export a checkpoint to a model directory (DESIGN section 5). Returns the directory."""
+def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike, *, overwrite: bool = False, seed: int = 0, attention: str = "fused") -> Path:
+    """Export a checkpoint to a model directory (DESIGN section 5). Returns the directory.
+    ``attention``: one of ATTENTION_KERNELS (how the softmax attentions are written)."""
     checkpoint_path, out_dir = Path(checkpoint_path), Path(out_dir)
+    if attention not in ATTENTION_KERNELS:
+        raise ExportError(f"attention kernel {attention!r}: choose one of {', '.join(ATTENTION_KERNELS)}")
     if out_dir.exists() and (not out_dir.is_dir() or any(out_dir.iterdir())) and not overwrite:  # before the slow part
         raise ExportError(f"{out_dir}: already exists and is not empty; choose a new folder or pass --force to replace it")
     model = load_checkpoint(checkpoint_path)
@@ -111,7 +151,7 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
         graphs = {}
         for spec in graph_specs(cfg):
             path = staging / spec.file
-            export_graph(graph_module(model, spec), examples[spec.name], spec, path, config_hash)
+            export_graph(graph_module(model, spec), examples[spec.name], spec, path, config_hash, attention)
             _self_check(path, spec, graph_module(model, spec), examples[spec.name])
             graphs[spec.name] = {
                 "file": spec.file,
@@ -131,6 +171,7 @@ def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike,
             "config_hash": config_hash,
             "graphs": graphs,
             "parity_tolerances": dict(DEFAULT_TOLERANCES),
+            "attention_kernel": attention,
             "flushed_weights": {"below": FLUSH_BELOW, "count": sum(flushed.values()), "tensors": flushed},
         }
         (staging / MANIFEST_NAME).write_text(json.dumps(manifest, indent=2) + "\n")

@@ -6,6 +6,7 @@ Every op here exports to plain ONNX (Gather, MatMul, Softmax, ScatterElements).
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import torch
@@ -40,14 +41,52 @@ def scatter_max(values: torch.Tensor, index: torch.Tensor, size: int | torch.Sym
     return out.scatter_reduce(1, index.reshape(batch, -1), values.reshape(batch, -1), reduce="amax", include_self=True)
 
 
-def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, fuse_on_export: bool = False) -> torch.Tensor:
     """softmax(Q K^T / sqrt(d_k)) V over the second-to-last axis (paper eqs. A_2, A).
 
     Written out rather than F.scaled_dot_product_attention: on CPU that falls back to a math path
     with extra masking passes over the score matrix (a third of the l0 non-local block's time).
+    ``fuse_on_export``: inside ``fused_attention_export()`` the same map is traced as one
+    ``snowlo::attention`` node, which the exporter writes as onnxruntime's fused (flash)
+    MultiHeadAttention (export/exporter.py). Worth it for the l0 non-local block (its N0 x N0 scores
+    never materialise: 52 -> 40 ms, 2 x 268 MB less); the 128 x 128 patch attentions run ~25 %
+    faster as plain MatMul + Softmax, so they stay plain.
     """
-    scores = torch.matmul(q, k.transpose(-1, -2)) * (q.shape[-1] ** -0.5)
-    return torch.matmul(torch.softmax(scores, dim=-1), v)
+    scale = q.shape[-1] ** -0.5
+    if fuse_on_export and _FUSED_EXPORT:
+        lead = q.shape[:-2]  # attention is independent per leading index: run it as one batch axis
+        fused = torch.ops.snowlo.attention(q.reshape(-1, *q.shape[-2:]), k.reshape(-1, *k.shape[-2:]), v.reshape(-1, *v.shape[-2:]), scale)
+        return fused.reshape(*lead, q.shape[-2], v.shape[-1])
+    return _attention_math(q, k, v, scale)
+
+
+def _attention_math(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
+    return torch.matmul(torch.softmax(torch.matmul(q, k.transpose(-1, -2)) * scale, dim=-1), v)
+
+
+@torch.library.custom_op("snowlo::attention", mutates_args=())
+def _fused_attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
+    """(B, L, d) x (B, S, d) x (B, S, d_v) -> (B, L, d_v): ``attention`` as one opaque op, for export only."""
+    return _attention_math(q, k, v, scale)
+
+
+@_fused_attention.register_fake
+def _(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, scale: float) -> torch.Tensor:
+    return q.new_empty((q.shape[0], q.shape[1], v.shape[2]))
+
+
+_FUSED_EXPORT = False
+
+
+@contextlib.contextmanager
+def fused_attention_export():
+    """Trace each ``attention(..., fuse_on_export=True)`` as one ``snowlo::attention`` node (the exporter's ``attention="fused"``)."""
+    global _FUSED_EXPORT
+    before, _FUSED_EXPORT = _FUSED_EXPORT, True
+    try:
+        yield
+    finally:
+        _FUSED_EXPORT = before
 
 
 class MLP(nn.Sequential):

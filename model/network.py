@@ -55,7 +55,7 @@ class NonLocalBlock(nn.Module):
             return x
         h = self.norm(x)
         context = gather(h, superpoint_idx) if self.variant == "superpoint" else h
-        return x + self.out(attention(self.query(h), self.key(context), self.value(context)))
+        return x + self.out(attention(self.query(h), self.key(context), self.value(context), fuse_on_export=True))
 
 
 class FeaturePyramid(nn.Module):

@@ -22,6 +22,8 @@ from snowlo.runtime.manifest import MANIFEST_FORMAT, ModelDirError, open_model_d
 from snowlo.runtime.odometry import InputError, Odometry
 from snowlo.sim.synthetic import scene_points, se3, synthetic_frames
 
+from .conftest import pair_frames
+
 
 @pytest.fixture
 def small(exported_small):
@@ -76,6 +78,35 @@ def test_graphs_gather_rows_and_tiny_weights_export_as_zero(small):
         for init in graph.graph.initializer:
             values = np.abs(onnx.numpy_helper.to_array(init))
             assert not ((values > 0) & (values < 1e-30)).any(), (name, init.name)
+
+
+def test_the_l0_attention_exports_as_one_fused_node_and_portable_graphs_compute_the_same(small, tmp_path):
+    # default: the non-local block's N0 x N0 attention is one onnxruntime MultiHeadAttention (flash
+    # on CPU), the patch attentions stay plain; "portable" writes default-domain ops only. The plain
+    # graph is the reference: both must give the same encoder outputs on the same inputs.
+    import onnxruntime as ort
+
+    from snowlo.runtime.odometry import session_options
+
+    ckpt, fused_dir = small
+    portable_dir = export_model(ckpt, tmp_path / "portable", attention="portable")
+    graphs = {kind: onnx.load(d / "encoder.onnx") for kind, d in (("fused", fused_dir), ("portable", portable_dir))}
+    fused_nodes = [(n.op_type, n.domain) for n in graphs["fused"].graph.node if n.domain not in ("", "ai.onnx")]
+    assert fused_nodes == [("MultiHeadAttention", "com.microsoft")]
+    assert all(n.domain in ("", "ai.onnx") for n in graphs["portable"].graph.node)
+    assert {"Softmax", "MatMul"} <= {n.op_type for n in graphs["portable"].graph.node}
+    assert json.loads((fused_dir / "manifest.json").read_text())["attention_kernel"] == "fused"
+    assert json.loads((portable_dir / "manifest.json").read_text())["attention_kernel"] == "portable"
+    frame = pair_frames(ModelConfig.small(), se3(0.0, 0.0, 0.05, (0.3, 0.1, 0.0)))[0]
+    arrays = frame.arrays()
+    outputs = {}
+    for kind, d in (("fused", fused_dir), ("portable", portable_dir)):
+        session = ort.InferenceSession(str(d / "encoder.onnx"), session_options(None), providers=["CPUExecutionProvider"])
+        outputs[kind] = session.run(None, {i.name: arrays[i.name][None] for i in session.get_inputs()})
+    for got, want in zip(outputs["fused"], outputs["portable"]):
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ExportError, match="attention kernel 'flash'"):
+        export_model(ckpt, tmp_path / "bad", attention="flash")
 
 
 def test_export_refuses_to_overwrite_and_names_the_folder(small, tmp_path):
