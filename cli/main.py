@@ -187,7 +187,7 @@ def export(
     out_dir: Path = typer.Argument(..., help="New model directory to write (graphs + manifest.json)."),
     force: bool = typer.Option(False, "--force", help="Replace OUT_DIR if it exists (swapped in only when complete)."),
     attention: str = typer.Option(
-        "fused", "--attention", help="fused: the l0 attention as onnxruntime's flash MultiHeadAttention; portable: default-domain ONNX ops only (other runtimes)."
+        "fused", "--attention", help="fused: the l0 attention as onnxruntime's flash MultiHeadAttention; portable: default ONNX ops only (other runtimes)."
     ),
 ) -> None:
     """Export CHECKPOINT to ONNX graphs in OUT_DIR and validate them against torch."""
