@@ -136,11 +136,52 @@ def pca_normals(cloud: np.ndarray, idx: np.ndarray, count: np.ndarray) -> np.nda
         c[1, 0] = c[0, 1]
         c[2, 0] = c[0, 2]
         c[2, 1] = c[1, 2]
-        _, v = np.linalg.eigh(c)
-        out[i, 0] = v[0, 0]
-        out[i, 1] = v[1, 0]
-        out[i, 2] = v[2, 0]
+        smallest_eigenvector(c, out[i])
     return out
+
+
+@njit(cache=True, nogil=True)
+def smallest_eigenvector(a: np.ndarray, out: np.ndarray) -> None:
+    """Unit eigenvector of the smallest eigenvalue of the symmetric 3x3 ``a`` (overwritten), into ``out``.
+
+    Cyclic Jacobi rotations (Golub & Van Loan, alg. 8.5.3): each zeroes one off-diagonal entry; a 3x3
+    converges to machine precision in a few sweeps. Written out rather than np.linalg.eigh: the
+    LAPACK call per point costs more than the arithmetic here, and compiling its binding was half of
+    the kernels' first-run JIT time (the cold start of ``snowlo run``).
+    """
+    v = np.eye(3)
+    for _ in range(32):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        scale = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+        if off <= 1e-32 * scale or off == 0.0:
+            break
+        for p, r in ((0, 1), (0, 2), (1, 2)):
+            apr = a[p, r]
+            if apr == 0.0:
+                continue
+            theta = (a[r, r] - a[p, p]) / (2.0 * apr)
+            t = (1.0 if theta >= 0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))  # the smaller rotation
+            cs = 1.0 / np.sqrt(t * t + 1.0)
+            sn = t * cs
+            for k in range(3):  # a <- a J
+                akp, akr = a[k, p], a[k, r]
+                a[k, p] = cs * akp - sn * akr
+                a[k, r] = sn * akp + cs * akr
+            for k in range(3):  # a <- J^T a
+                apk, ark = a[p, k], a[r, k]
+                a[p, k] = cs * apk - sn * ark
+                a[r, k] = sn * apk + cs * ark
+            for k in range(3):  # v <- v J: the columns converge to the eigenvectors
+                vkp, vkr = v[k, p], v[k, r]
+                v[k, p] = cs * vkp - sn * vkr
+                v[k, r] = sn * vkp + cs * vkr
+    m = 0
+    if a[1, 1] < a[m, m]:
+        m = 1
+    if a[2, 2] < a[m, m]:
+        m = 2
+    for k in range(3):
+        out[k] = v[k, m]
 
 
 @njit(cache=True, nogil=True)

@@ -28,6 +28,7 @@ from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
 from .preprocess import PreprocessConfig, frame_from_scan, preprocess
 from .solver import solve_point_to_plane, transform_points
+from .threads import SINGLE_THREADED_BLAS
 
 _NP_DTYPES = {"float32": np.float32, "int64": np.int64}
 
@@ -244,10 +245,11 @@ class Odometry:
     def prepare_timed(self, scan: Scan) -> tuple[Frame, dict[str, float]]:
         """``prepare`` that touches no state of the odometry: it may run in another thread while the
         graphs of the previous scan run (``snowlo run`` overlaps the two)."""
-        t0 = time.perf_counter()
-        pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
-        t1 = time.perf_counter()
-        frame = frame_from_scan(scan, self.config, preprocessed=pre)
+        with SINGLE_THREADED_BLAS:  # threads.py
+            t0 = time.perf_counter()
+            pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
+            t1 = time.perf_counter()
+            frame = frame_from_scan(scan, self.config, preprocessed=pre)
         return frame, {"preprocess": (t1 - t0) * 1e3, "pyramid": (time.perf_counter() - t1) * 1e3}
 
     def encode(self, frame: Frame) -> EncodedFrame:
@@ -267,6 +269,10 @@ class Odometry:
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by
         it before the coarsest level, and each level's solve refines it (paper III-C)."""
+        with SINGLE_THREADED_BLAS:  # threads.py
+            return self._estimate_encoded(source, target, initial)
+
+    def _estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None) -> PairResult:
         pose = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64).copy()
         level_poses: list[np.ndarray] = [np.eye(4)] * 4
         outputs: dict[str, np.ndarray] = {}

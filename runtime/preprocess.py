@@ -78,20 +78,24 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         t0 = now
 
     xyz = scan.xyz
-    finite = np.isfinite(xyz).all(axis=1)
+    # a row sum is finite iff its three coordinates are (NaN and inf propagate), and a product with
+    # ones runs as one BLAS pass where isfinite(...).all(axis=1) is a slow short-axis reduction
+    finite = np.isfinite(xyz @ np.ones(3, xyz.dtype))
     if scan.intensity is not None:
         finite &= np.isfinite(scan.intensity)
     if not finite.any():
         raise PreprocessError(f"{scan.name}: the scan has no finite points (empty or all NaN)")
-    raw = xyz[finite]
-    intensity = scan.intensity[finite] if scan.intensity is not None else None
+    every = finite.all()  # the common case: no copy
+    raw = xyz if every else xyz[finite]
+    intensity = (scan.intensity if every else scan.intensity[finite]) if scan.intensity is not None else None
     if intensity is not None and intensity.min() < 0:  # the mask's ratio rule and MPWP's I / max(I) need I >= 0
         raise PreprocessError(
             f"{scan.name}: intensity has negative values (min {intensity.min():g}); snowlo expects returns >= 0 "
             "(KITTI 0..1, Velodyne 0..255): rescale the field, or drop it to run without the mask"
         )
     # crop at max_range
-    keep = np.einsum("ij,ij->i", raw, raw) <= cfg.max_range**2
+    range2 = np.einsum("ij,ij->i", raw, raw)
+    keep = range2 <= cfg.max_range**2
     lap("crop")
     # ground removal
     plane = fit_ground(raw[keep], cfg.ground_fit)
@@ -129,7 +133,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         pts_i = np.concatenate([vox_i, intensity[keep][extra]]) if vox_i is not None else None
     lap("sample")
     # normals of the raw cloud at the kept points, oriented to the sensor (origin)
-    near = np.einsum("ij,ij->i", raw, raw) <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
+    near = range2 <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
     normals = estimate_normals_at(raw[near], pts, cfg.normal_radius, cfg.normal_max_nn)
     lap("normals")
     return Preprocessed(

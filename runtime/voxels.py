@@ -10,20 +10,34 @@ from __future__ import annotations
 
 import numpy as np
 
+# a grid with at most this many cells per point is counted densely (bincount) instead of sorted
+_DENSE_CELLS_PER_POINT = 4
+
 
 def voxel_downsample(points: np.ndarray, voxel: float, values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """(V, 3) float64 voxel means of ``points`` (N, 3), and of ``values`` (N,) when given."""
-    points = np.asarray(points, dtype=np.float64)
     if len(points) == 0:
         return np.empty((0, 3)), (np.empty(0) if values is not None else None)
-    origin = points.min(axis=0) - 0.5 * voxel
-    cell = np.floor((points - origin) / voxel).astype(np.int64)
-    extent = cell.max(axis=0) + 1
-    key = cell[:, 0] + extent[0] * (cell[:, 1] + extent[1] * cell[:, 2])  # < 2^63 for any scan extent
-    if np.prod(extent) < 2**31:
-        key = key.astype(np.int32)  # sorts in ~2/3 of the time
-    _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)  # voxels in key order
-    means = np.stack([np.bincount(inverse, weights=points[:, axis], minlength=len(counts)) for axis in range(3)], axis=1) / counts[:, None]
-    if values is None:
-        return means, None
-    return means, np.bincount(inverse, weights=np.asarray(values, dtype=np.float64), minlength=len(counts)) / counts
+    # one contiguous row per axis: numpy's reductions along the short axis of an (N, 3) array are
+    # several times slower than along rows
+    axes = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
+    origin = axes.min(axis=1) - 0.5 * voxel
+    cell = np.floor((axes - origin[:, None]) / voxel).astype(np.int64)
+    extent = cell.max(axis=1) + 1
+    key = cell[0] + extent[0] * (cell[1] + extent[1] * cell[2])  # < 2^63 for any scan extent
+    cells = int(np.prod(extent))
+    values = np.asarray(values, dtype=np.float64) if values is not None else None
+    if cells <= _DENSE_CELLS_PER_POINT * len(key):
+        # few cells (a coarse grid): count into every cell and keep the occupied ones, no sort; the same
+        # voxels in the same (key) order as below, each mean summed in the same point order
+        counts = np.bincount(key, minlength=cells)
+        occupied = np.flatnonzero(counts)
+        counts = counts[occupied]
+        mean = lambda w: np.bincount(key, weights=w, minlength=cells)[occupied] / counts  # noqa: E731
+    else:
+        if cells < 2**31:
+            key = key.astype(np.int32)  # sorts in ~2/3 of the time
+        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)  # voxels in key order
+        mean = lambda w: np.bincount(inverse, weights=w, minlength=len(counts)) / counts  # noqa: E731
+    means = np.stack([mean(axes[a]) for a in range(3)], axis=1)
+    return means, (mean(values) if values is not None else None)

@@ -81,21 +81,42 @@ def test_point_file_headers_are_checked_against_the_file_size(tmp_path):
             read_scan(tmp_path / name)
 
 
-def test_voxel_means_equal_open3d(rng):
+@pytest.mark.parametrize("voxel", [0.2, 1.0])
+@pytest.mark.parametrize("dense", [False, True])
+def test_voxel_means_equal_open3d(rng, monkeypatch, voxel, dense):
     # the numpy voxel grid against Open3D's voxel_down_sample (an independent implementation): the
-    # same voxels, positions and averaged values; only the order differs (ours: sorted by voxel)
-    from snowlo.runtime.voxels import voxel_downsample
+    # same voxels, positions and averaged values; only the order differs (ours: sorted by voxel).
+    # Both ways of finding the occupied voxels (dense counting for coarse grids, sorting otherwise)
+    from snowlo.runtime import voxels
 
+    monkeypatch.setattr(voxels, "_DENSE_CELLS_PER_POINT", 10**9 if dense else 0)
     xyz, i = _cloud(rng, 20000)
-    ours, ours_i = voxel_downsample(xyz, 0.2, i)
+    ours, ours_i = voxels.voxel_downsample(xyz, voxel, i)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
     cloud.colors = o3d.utility.Vector3dVector(np.repeat(i[:, None].astype(np.float64) / 255, 3, axis=1))
-    ref = cloud.voxel_down_sample(0.2)
+    ref = cloud.voxel_down_sample(voxel)
     ref_xyz, ref_i = np.asarray(ref.points), np.asarray(ref.colors)[:, 0] * 255
+    assert len(ours) == len(ref_xyz)
     a, b = np.lexsort(ours.T[::-1]), np.lexsort(ref_xyz.T[::-1])
     np.testing.assert_allclose(ours[a], ref_xyz[b], atol=1e-9)
     np.testing.assert_allclose(ours_i[a], ref_i[b], atol=1e-6)
-    assert np.array_equal(voxel_downsample(xyz, 0.2, i)[0], ours)  # deterministic
+    assert np.array_equal(voxels.voxel_downsample(xyz, voxel, i)[0], ours)  # deterministic
+    monkeypatch.setattr(voxels, "_DENSE_CELLS_PER_POINT", 0 if dense else 10**9)
+    other, other_i = voxels.voxel_downsample(xyz, voxel, i)  # the other way: the very same numbers, same order
+    assert np.array_equal(other, ours) and np.array_equal(other_i, ours_i)
+
+
+def test_preprocess_drops_nan_and_inf_points_and_keeps_the_rest(rng):
+    xyz, i = _cloud(rng)
+    bad = xyz.copy()
+    bad[[3, 50, 700]] = [[np.nan, 0, 0], [0, np.inf, 0], [0, 0, -np.inf]]
+    intensity = i.copy()
+    intensity[900] = np.nan
+    clean = np.ones(len(xyz), bool)
+    clean[[3, 50, 700, 900]] = False
+    got, want = preprocess(Scan(bad, intensity), 4096), preprocess(Scan(xyz[clean], i[clean]), 4096)
+    np.testing.assert_array_equal(got.xyz, want.xyz)
+    np.testing.assert_array_equal(got.normals, want.normals)
 
 
 def test_folder_natural_order_and_empty_folder(tmp_path):
@@ -218,3 +239,36 @@ def test_flakes_bright_enough_to_pass_the_mask_are_dropped_as_isolated_voxels(rn
     assert flake_points(unfiltered) > 50 and flake_points(filtered) <= 3  # (N0 is a random subset of the voxels)
     scene = cKDTree(xyz)
     assert (scene.query(filtered.xyz)[0] < 0.3).mean() > 0.99  # what is left is the scene
+
+
+def test_normals_at_kept_points_equal_open3d_hybrid_normals(rng):
+    # our normals (pykdtree neighbourhoods + Jacobi eigenvectors, only at the query points) against
+    # Open3D's estimate_normals with the same hybrid search over the whole cloud, at points of it
+    from snowlo.runtime.preprocess import estimate_normals_at
+
+    xyz, _ = _cloud(rng, 20000)
+    xyz += rng.normal(0, 0.01, xyz.shape).astype(np.float32)  # no exactly planar neighbourhoods (ties in the eigenvalues)
+    at = rng.choice(len(xyz), 2000, replace=False)
+    ours = estimate_normals_at(xyz, xyz[at], 4.0, 50)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=4.0, max_nn=50))
+    ref = np.asarray(cloud.normals)[at]
+    agreement = np.abs(np.einsum("ij,ij->i", ours, ref))  # Open3D leaves the sign open; ours faces the sensor
+    assert np.median(agreement) > 1 - 1e-6 and np.mean(agreement > 1 - 1e-3) > 0.99
+    assert (np.einsum("ij,ij->i", ours, -xyz[at]) >= 0).all()
+
+
+def test_smallest_eigenvector_against_lapack(rng):
+    from snowlo.runtime._kernels import smallest_eigenvector
+
+    for spread in ([5, 3, 0.01], [10, 0.1, 0.1], [1e3, 1e3, 1], [1, 2, 3]):
+        for _ in range(200):
+            x = rng.normal(size=(30, 3)) * spread @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T + rng.normal(size=3) * 100
+            cov = np.cov(x.T)
+            values, vectors = np.linalg.eigh(cov)
+            got = np.zeros(3)
+            smallest_eigenvector(cov.copy(), got)
+            assert abs(np.linalg.norm(got) - 1) < 1e-12
+            assert got @ cov @ got == pytest.approx(values[0], abs=1e-9 * values[2])  # the smallest eigenvalue's
+            if values[1] - values[0] > 0.1 * values[1]:  # a well-defined direction: the same one
+                assert abs(got @ vectors[:, 0]) > 1 - 1e-9
