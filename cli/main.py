@@ -83,6 +83,7 @@ def bench(
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
     sources: bool = typer.Option(False, "--sources", help="Instead: read throughput of the scans as a KITTI folder, ROS 1 / ROS 2 bag and MCAP file."),
     points: str = typer.Option(None, "--points", help="Instead: the deployed frame at these N0 (e.g. 4096,8192,16384): ms per frame and peak RSS each."),
+    profile: bool = typer.Option(False, "--profile", help="Also: each graph's top ops (onnxruntime profiler) and its MACs against this machine's GEMM peak."),
 ) -> None:
     """Median time of every stage of a deployed frame, beside Open3D ICP-po2pl and torch on the same scans."""
     import json
@@ -107,7 +108,7 @@ def bench(
         source = f"{len(chosen)} scans of {data}" if data else f"{len(chosen)} simulated hdl64 scans"
         if model_dir is None and checkpoint is not None and has_torch:
             model_dir = export_in_child(checkpoint, Path(tmp) / "model")
-        report = run_bench(model_dir, chosen, source, repeat, threads, checkpoint if torch_model and has_torch else None, icp=has_open3d)
+        report = run_bench(model_dir, chosen, source, repeat, threads, checkpoint if torch_model and has_torch else None, icp=has_open3d, profile=profile)
     if as_json:
         print(json.dumps(report.to_dict(), indent=2))
         return
@@ -115,6 +116,24 @@ def bench(
     rows.append(("peak RSS of this process (MB)", f"{report.peak_rss_mb:.0f}"))
     title = f"snowlo bench: {source} ({report.points // 1000}k points), median of {repeat}, {os.cpu_count()} cores"
     console.print(_table(title, ("item", "ms"), rows, right=(1,)))
+    if report.graphs:
+        console.print(_graph_cost_table(report))
+
+
+def _graph_cost_table(report):
+    """Per graph: ms, GMACs, the rate reached and its fraction of the GEMM peak, and where the time goes."""
+    peak = report.gemm_peak_gflops
+    rows = []
+    for g in report.graphs:
+        rate = 2 * g["macs"] / (g["ms"] * 1e-3) / 1e9 if g["ms"] else 0.0
+        ops = ", ".join(f"{o['op']} {100 * o['share']:.0f}%" for o in g["top_ops"][:4])
+        rows.append((g["graph"], f"{g['ms']:.1f}", f"{g['macs'] / 1e9:.3f}", f"{rate:.0f}", f"{100 * rate / peak:.0f}%", ops))
+    total_ms = sum(g["ms"] for g in report.graphs)
+    total_macs = sum(g["macs"] for g in report.graphs)
+    rate = 2 * total_macs / (total_ms * 1e-3) / 1e9
+    rows.append(("[bold]per frame[/bold]", f"{total_ms:.1f}", f"{total_macs / 1e9:.3f}", f"{rate:.0f}", f"{100 * rate / peak:.0f}%", ""))
+    title = f"graph cost (onnxruntime profiler, one run each) against a measured SGEMM peak of {peak:.0f} GFLOP/s"
+    return _table(title, ("graph", "ms", "GMACs", "GFLOP/s", "of peak", "top op types (share of kernel time)"), rows, right=(1, 2, 3, 4))
 
 
 def _bench_points(points: str, model_dir: Path | None, data: Path | None, scans: int, repeat: int, threads: int | None, as_json: bool) -> None:

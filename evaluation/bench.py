@@ -19,6 +19,7 @@ from ..runtime.errors import UsageError
 from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
 from ..runtime.io import Scan
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
+from ..runtime.threads import SINGLE_THREADED_BLAS
 
 
 def median_ms(fn: Callable[[], object], repeat: int, warmup: int = 1) -> float:
@@ -43,6 +44,8 @@ class BenchReport:
     rows: list[tuple[str, float]] = field(default_factory=list)  # (stage, median ms)
     ratios: list[tuple[str, float]] = field(default_factory=list)
     peak_rss_mb: float = 0.0
+    graphs: list[dict] = field(default_factory=list)  # with profile: per graph ms, MACs, top ops
+    gemm_peak_gflops: float | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -51,6 +54,7 @@ class BenchReport:
             "median_ms": dict(self.rows),
             "ratios": dict(self.ratios),
             "peak_rss_mb": self.peak_rss_mb,
+            **({"graphs": self.graphs, "gemm_peak_gflops": self.gemm_peak_gflops} if self.graphs else {}),
         }
 
 
@@ -72,27 +76,32 @@ def folder_scans(data: Path, count: int) -> list[Scan]:
 
 
 def host_rows(scans: list[Scan], cfg: ModelConfig, repeat: int) -> list[tuple[str, float]]:
-    """What the vehicle runs per frame before the graphs, with the deployment's preprocessing config."""
+    """What the vehicle runs per frame before the graphs, with the deployment's preprocessing config
+    and threading (numpy's BLAS at one thread, as Odometry runs it: runtime/threads.py)."""
     from scipy.spatial import cKDTree
 
     pre_cfg = PreprocessConfig.for_model(cfg)
     n0, n1 = cfg.points_per_level[:2]
-    pre = preprocess(scans[0], n0, pre_cfg)
-    xyz, k = pre.xyz, cfg.cost_volume_k
-    pyramid = build_pyramid(xyz, cfg)
-    index = KnnIndex(xyz)
-    return [
-        (f"preprocess (crop, ground, voxels, normals; {len(scans[0].xyz) // 1000}k points)", median_ms(lambda: preprocess(scans[0], n0, pre_cfg), repeat)),
-        (f"exact FPS {n0} -> {n1}", median_ms(lambda: farthest_point_sample(xyz, n1), repeat)),
-        (f"kNN k={k}, {n0} in {n0}: pykdtree, tree reused (deployed)", median_ms(lambda: index.query(xyz, k), repeat)),
-        (f"kNN k={k}, {n0} in {n0}: scipy cKDTree build + query", median_ms(lambda: cKDTree(xyz).query(xyz, k), repeat)),
-        (f"Moran's I, {cfg.points_per_level[3]} patches x {cfg.patch_size}", median_ms(lambda: spherical_morans_i(xyz, pyramid.patch_idx), repeat)),
-        ("pyramid + mask + Moran's I (frame_from_scan after preprocess)", median_ms(lambda: frame_from_scan(scans[0], cfg, pre_cfg, preprocessed=pre), repeat)),
-    ]
+    with SINGLE_THREADED_BLAS:
+        pre = preprocess(scans[0], n0, pre_cfg)
+        xyz, k = pre.xyz, cfg.cost_volume_k
+        pyramid = build_pyramid(xyz, cfg)
+        index = KnnIndex(xyz)
+        return [
+            (f"preprocess (crop, ground, voxels, normals; {len(scans[0].xyz) // 1000}k points)", median_ms(lambda: preprocess(scans[0], n0, pre_cfg), repeat)),
+            (f"exact FPS {n0} -> {n1}", median_ms(lambda: farthest_point_sample(xyz, n1), repeat)),
+            (f"kNN k={k}, {n0} in {n0}: pykdtree, tree reused (deployed)", median_ms(lambda: index.query(xyz, k), repeat)),
+            (f"kNN k={k}, {n0} in {n0}: scipy cKDTree build + query", median_ms(lambda: cKDTree(xyz).query(xyz, k), repeat)),
+            (f"Moran's I, {cfg.points_per_level[3]} patches x {cfg.patch_size}", median_ms(lambda: spherical_morans_i(xyz, pyramid.patch_idx), repeat)),
+            ("pyramid + mask + Moran's I (frame_from_scan after preprocess)", median_ms(lambda: frame_from_scan(scans[0], cfg, preprocessed=pre), repeat)),
+        ]
 
 
-def runtime_rows(model_dir: str | Path, scans: list[Scan], repeat: int, threads: int | None) -> tuple[list[tuple[str, float]], dict[str, float]]:
-    """Each onnxruntime graph, the pose estimator, and register() streaming over the scans."""
+def runtime_rows(
+    model_dir: str | Path, scans: list[Scan], repeat: int, threads: int | None, profile: bool = False
+) -> tuple[list[tuple[str, float]], dict[str, float], list[dict]]:
+    """Each onnxruntime graph, the pose estimator, and register() streaming over the scans; with
+    ``profile``, each graph's top ops and MACs per run (graph_cost.py)."""
     from ..runtime.odometry import Odometry
 
     odo = Odometry(model_dir, threads=threads)
@@ -106,6 +115,7 @@ def runtime_rows(model_dir: str | Path, scans: list[Scan], repeat: int, threads:
     odo.estimate_encoded(encoded[1], encoded[0])
     for session in heads.values():
         session.on_run = None
+    graphs = graph_profiles(odo, {"encoder": {k: v[None] for k, v in frames[0].arrays().items()}, **captured}, threads) if profile else []
     for l in (3, 2, 1, 0):
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
@@ -115,7 +125,27 @@ def runtime_rows(model_dir: str | Path, scans: list[Scan], repeat: int, threads:
     rows.append((f"register(): streaming over {len(scans)} scans, per frame", register))
     overlapped = overlapped_ms(odo, scans, repeat)
     rows.append(("snowlo run's loop: next scan prepared while the graphs run, per frame", overlapped))
-    return rows, {"pair": pair, "register": register, "overlapped": overlapped}
+    return rows, {"pair": pair, "register": register, "overlapped": overlapped}, graphs
+
+
+def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | None) -> list[dict]:
+    """Per graph (encoder once, each flow head once per frame): ms per run, MACs, top op types and nodes."""
+    from ..runtime.odometry import session_options
+    from .graph_cost import profile_graph
+
+    out = []
+    for name in ("encoder", "flow_head3", "flow_head2", "flow_head1", "flow_head0"):
+        p = profile_graph(name, odo.model_dir.graph_bytes[name], feeds[name], session_options(threads))
+        out.append(
+            {
+                "graph": name,
+                "ms": p.ms_per_run,
+                "macs": p.macs,
+                "top_ops": [{"op": op, "ms": ms, "share": share} for op, ms, share in p.top_ops()],
+                "top_nodes": [{"op": op, "node": node, "output": shape, "ms": ms} for (op, node, shape), ms in p.node_ms.most_common(3)],
+            }
+        )
+    return out
 
 
 def overlapped_ms(odo, scans: list[Scan], repeat: int) -> float:
@@ -175,9 +205,17 @@ def export_in_child(checkpoint: Path, out_dir: Path) -> Path:
 
 
 def run_bench(
-    model_dir: Path | None, scans: list[Scan], source: str, repeat: int, threads: int | None, checkpoint: Path | None, icp: bool = True
+    model_dir: Path | None,
+    scans: list[Scan],
+    source: str,
+    repeat: int,
+    threads: int | None,
+    checkpoint: Path | None,
+    icp: bool = True,
+    profile: bool = False,
 ) -> BenchReport:
-    """``icp=False`` leaves out the ICP-po2pl row (Open3D not installed)."""
+    """``icp=False`` leaves out the ICP-po2pl row (Open3D not installed); ``profile`` adds each graph's
+    top ops and MACs, against this machine's GEMM peak."""
     cfg = ModelConfig()
     report = BenchReport(source, int(np.median([len(s.xyz) for s in scans])))
     report.rows += host_rows(scans, cfg, repeat)
@@ -189,8 +227,12 @@ def run_bench(
         icp_ms = streaming_ms(baseline.register, baseline.reset, scans, repeat)
         report.rows.append(("ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame", icp_ms))
     if model_dir is not None:
-        rows, figures = runtime_rows(model_dir, scans, repeat, threads)
+        rows, figures, report.graphs = runtime_rows(model_dir, scans, repeat, threads, profile)
         report.rows += rows
+        if profile:
+            from .graph_cost import gemm_peak_gflops
+
+            report.gemm_peak_gflops = gemm_peak_gflops()
         if icp_ms is not None:
             report.ratios.append(("register() / ICP-po2pl", figures["register"] / icp_ms))
             report.ratios.append(("snowlo run's overlapped loop / ICP-po2pl", figures["overlapped"] / icp_ms))

@@ -10,6 +10,7 @@ import signal
 import numpy as np
 import pytest
 
+from snowlo.runtime.config import ModelConfig
 from snowlo.runtime.poses import format_kitti, read_poses
 from snowlo.sim.simulator import SimConfig, write_sequence
 
@@ -196,3 +197,39 @@ def test_bench_times_the_same_graphs_at_other_point_counts_and_the_scan_sources(
     assert read.returncode == 0, read.stderr
     rates = json.loads(read.stdout)
     assert set(rates) == {"KITTI folder (.bin)", "ROS 1 bag", "ROS 2 bag (sqlite3)", "MCAP file"} and all(r["scans_per_s"] > 0 for r in rates.values())
+
+
+def test_bench_profile_counts_the_graphs_macs_and_names_their_top_ops(sequence, exported_small):
+    _, model_dir = exported_small
+    cfg = ModelConfig.small()
+    out = run("bench", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--no-torch", "--profile", "--json")
+    assert out.returncode == 0, out.stderr
+    report = json.loads(out.stdout)
+    graphs = {g["graph"]: g for g in report["graphs"]}
+    assert set(graphs) == {"encoder", "flow_head0", "flow_head1", "flow_head2", "flow_head3"}
+    assert report["gemm_peak_gflops"] > 1
+    n0, width = cfg.points_per_level[0], cfg.nonlocal_width
+    assert graphs["encoder"]["macs"] > n0 * n0 * 2 * width  # at least the l0 attention's Q K^T and A V
+    assert all(g["ms"] > 0 and g["macs"] > 0 and g["top_ops"] for g in graphs.values())
+    assert "MultiHeadAttention" in {o["op"] for o in graphs["encoder"]["top_ops"]}
+
+
+def test_graph_profile_counts_the_macs_of_a_known_product():
+    # an independent reference: one MatMul and one Gemm of shapes chosen here
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    from snowlo.evaluation.graph_cost import profile_graph
+
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [3, 40, 16])
+    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [3, 16, 24])
+    c = helper.make_tensor_value_info("c", TensorProto.FLOAT, [50, 24])
+    w = helper.make_tensor("w", TensorProto.FLOAT, [24, 8], np.ones(24 * 8, np.float32))
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, None)
+    z = helper.make_tensor_value_info("z", TensorProto.FLOAT, None)
+    nodes = [helper.make_node("MatMul", ["a", "b"], ["y"]), helper.make_node("Gemm", ["c", "w"], ["z"])]
+    model = helper.make_model(helper.make_graph(nodes, "g", [a, b, c], [y, z], [w]), opset_imports=[helper.make_opsetid("", 18)])
+    feeds = {"a": np.ones((3, 40, 16), np.float32), "b": np.ones((3, 16, 24), np.float32), "c": np.ones((50, 24), np.float32)}
+    profile = profile_graph("known", model.SerializeToString(), feeds, ort.SessionOptions(), runs=2)
+    assert profile.macs == 3 * 40 * 16 * 24 + 50 * 24 * 8
+    assert {op for op, _, _ in profile.top_ops()} <= {"MatMul", "Gemm"} and profile.ms_per_run > 0
