@@ -72,6 +72,17 @@ def info() -> None:
     console.print(_table("default ModelConfig", ("field", "default"), ((name, str(value)) for name, value in config_field_table())))
 
 
+@app.command("compile")
+def compile_kernels() -> None:
+    """Compile the host's numba kernels into their on-disk cache now, so that the first run does not wait
+    (scripts/setup.sh does this; run it once when building a vehicle image from pip)."""
+    from snowlo.runtime.geometry import compile_kernels as compile_all
+
+    t0 = time.perf_counter()
+    names = compile_all()
+    console.print(f"compiled {', '.join(names)} in {time.perf_counter() - t0:.1f} s (cached: later runs load them)")
+
+
 @app.command()
 def bench(
     repeat: int = typer.Option(10, "--repeat", min=1, help="Timed repeats per item (the median is printed)."),

@@ -194,6 +194,22 @@ def prepare_frame(xyz: np.ndarray, normals: np.ndarray, intensity: np.ndarray | 
     )
 
 
+def compile_kernels() -> list[str]:
+    """Run every numba kernel of the host once on a tiny input, with the argument types a frame uses,
+    so that each is compiled into numba's on-disk cache (beside the package, or the user's cache
+    folder where that is read-only) now rather than in the first run: ``snowlo compile``, which
+    scripts/setup.sh runs after installing. Returns the kernels' names."""
+    from ._kernels import _fps_kernel, morans_i_kernel, pca_normals, smallest_eigenvector
+    from .preprocess import estimate_normals_at
+
+    rng = np.random.default_rng(0)
+    xyz = rng.normal(size=(64, 3)).astype(np.float32)
+    farthest_point_sample(xyz, 8)
+    spherical_morans_i(xyz, knn(xyz, xyz[:4], 8))
+    estimate_normals_at(xyz, xyz[:8], 4.0, 16)
+    return [kernel.__name__ for kernel in (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel)]
+
+
 def _points(a: np.ndarray, name: str) -> np.ndarray:
     a = np.asarray(a)
     if a.ndim != 2 or a.shape[1] != 3:
@@ -209,6 +225,7 @@ __all__ = [
     "Frame",
     "Pyramid",
     "build_pyramid",
+    "compile_kernels",
     "farthest_point_sample",
     "intensity_mask",
     "knn",

@@ -38,4 +38,6 @@ echo "==> installing snowlo[$extras] into .venv"
 .venv/bin/python -m pip install -q "${pin[@]}" -e ".[$extras]"
 .venv/bin/python -c "import snowlo.runtime.geometry, open3d, onnxruntime" \
   || { echo "error: the installed environment does not import (see above)" >&2; exit 1; }
+# the host kernels (numba) compile once into their cache here, not in the first snowlo run
+.venv/bin/snowlo compile
 echo "==> ready: .venv/bin/snowlo --help"

@@ -153,3 +153,39 @@ def test_pyramid_indices_are_consistent(rng, small_cfg):
 def test_pyramid_rejects_wrong_point_count(rng):
     with pytest.raises(ValueError, match="expects 8192"):
         build_pyramid(rng.normal(size=(100, 3)), ModelConfig())
+
+
+def test_snowlo_compile_fills_the_kernel_cache_that_a_later_process_loads(tmp_path):
+    # cold start: the kernels compile once (snowlo compile, run by scripts/setup.sh) into numba's
+    # on-disk cache; a new process preparing a frame then compiles nothing
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    done = subprocess.run([sys.executable, "-m", "snowlo", "compile"], env=env, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    kernels = {"_fps_kernel", "pca_normals", "smallest_eigenvector", "morans_i_kernel"}
+    assert "compiled _fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel" in done.stdout
+    assert {f.name.split(".")[1].split("-")[0] for f in (tmp_path / "cache").rglob("*.nbi")} == kernels
+    probe = textwrap.dedent(
+        """
+        import numpy as np
+        from snowlo.runtime import _kernels as k
+        from snowlo.runtime.config import ModelConfig
+        from snowlo.runtime.io import Scan
+        from snowlo.runtime.preprocess import frame_from_scan
+        from snowlo.sim.synthetic import scene_points
+        xyz, _ = scene_points(20000, np.random.default_rng(0))
+        frame_from_scan(Scan(xyz.astype(np.float32), np.ones(len(xyz), np.float32)), ModelConfig.small())
+        for f in (k._fps_kernel, k.pca_normals, k.smallest_eigenvector, k.morans_i_kernel):
+            print(f.__name__, sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))
+        """
+    )
+    loaded = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True)
+    assert loaded.returncode == 0, loaded.stderr
+    for line in loaded.stdout.splitlines():
+        name, hits, misses = line.split()
+        assert int(misses) == 0, line  # nothing compiled: loaded from the cache
+        assert int(hits) >= 1 or name == "smallest_eigenvector", line  # (that one is called from pca_normals' compiled code only)
