@@ -381,22 +381,39 @@ def simulate(
     frames: int = typer.Option(100, "--frames", min=1, help="Scans to simulate (10 Hz)."),
     snow: str = typer.Option("heavy", "--snow", help="none | light | heavy"),
     seed: int = typer.Option(0, "--seed", help="Scene, trajectory and noise seed; same seed -> identical bytes."),
-    sensor: str = typer.Option("hdl64", "--sensor", help="hdl64 | vlp32 | os1-128"),
+    sensor: str = typer.Option("hdl64", "--sensor", help="hdl64 | vlp32 | vlp16 | os1-128"),
+    scene: str = typer.Option("city", "--scene", help="city (street grid) | rural (winding road, rolling terrain, fields, trees) | parking (a lot)"),
+    speed: str = typer.Option(None, "--speed", help="MIN,MAX m/s of the drive (default: the scene's: city 4,11; rural 12,25; parking 2,5)."),
+    frame_step: int = typer.Option(1, "--frame-step", min=1, help="Keep every k-th scan of the 10 Hz drive (k x the motion, at 10 / k Hz)."),
+    height: float = typer.Option(None, "--height", help="Sensor height above the ground, m (default: the sensor's usual mounting)."),
+    tilt: float = typer.Option(0.0, "--tilt", help="Mounting pitch, degrees, positive nose down."),
+    intensity_scale: float = typer.Option(255.0, "--intensity-scale", help="Full scale of the intensity field: 255 (Velodyne) or 1 (KITTI .bin)."),
     force: bool = typer.Option(False, "--force", help="Replace OUT if it exists."),
 ) -> None:
-    """Simulate a LiDAR sequence in a procedural city, with snow, exact poses and per-point labels."""
+    """Simulate a LiDAR sequence (a city, a rural road or a parking lot) with snow, exact poses and per-point labels."""
     _need("simulate", "sim", "open3d")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from snowlo.sim.simulator import SimConfig, write_sequence
 
-    cfg = SimConfig(frames=frames, snow=snow, seed=seed, sensor=sensor)
+    speeds = None
+    if speed is not None:
+        try:
+            speeds = tuple(float(v) for v in speed.split(","))
+        except ValueError:
+            speeds = ()
+        if len(speeds) != 2 or not 0 <= speeds[0] <= speeds[1]:
+            raise fail(f"--speed {speed!r}: expected MIN,MAX in m/s with 0 <= MIN <= MAX, e.g. 15,30")
+    cfg = SimConfig(
+        frames=frames, snow=snow, seed=seed, sensor=sensor, scene=scene, speed_range=speeds, frame_step=frame_step,
+        sensor_height=height, sensor_tilt_deg=tilt, intensity_scale=intensity_scale,
+    )  # fmt: skip
     t0 = time.perf_counter()
     with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), console=err_console, transient=True) as progress:
         task = progress.add_task("sim", total=frames)
         write_sequence(out, cfg, overwrite=force, on_frame=lambda done, total: progress.update(task, completed=done))
     wall = time.perf_counter() - t0
-    console.print(f"{out}: {frames} scans ({sensor}, snow {snow}, seed {seed}) in {wall:.1f} s = {frames / wall:.1f} frames/s")
+    console.print(f"{out}: {frames} scans ({scene}, {sensor}, snow {snow}, seed {seed}) in {wall:.1f} s = {frames / wall:.1f} frames/s")
 
 
 @app.command()

@@ -3,7 +3,6 @@ model on the same scans, in one process; ratios are of figures measured in that 
 
 from __future__ import annotations
 
-import resource
 import statistics
 import subprocess
 import sys
@@ -18,6 +17,7 @@ from ..runtime.config import ModelConfig
 from ..runtime.errors import UsageError
 from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
 from ..runtime.io import Scan
+from ..runtime.pipeline import peak_rss_mb
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
 from ..runtime.threads import SINGLE_THREADED_BLAS
 
@@ -31,10 +31,6 @@ def median_ms(fn: Callable[[], object], repeat: int, warmup: int = 1) -> float:
         fn()
         times.append((time.perf_counter() - t0) * 1e3)
     return statistics.median(times)
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: kB
 
 
 @dataclass
@@ -273,9 +269,10 @@ def source_read_rates(scans: list[Scan], workdir: Path, repeat: int) -> list[tup
 
 
 _SCALING_CHILD = """
-import json, resource, sys
+import json, sys
 from pathlib import Path
 from snowlo.evaluation.bench import overlapped_ms, streaming_ms
+from snowlo.runtime.pipeline import peak_rss_mb
 from snowlo.runtime.odometry import Odometry
 from snowlo.runtime.sources import open_sequence
 model_dir, data, points, repeat, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
@@ -284,7 +281,7 @@ scans = [sequence.read(i) for i in range(len(sequence))]
 odo = Odometry(model_dir, threads=int(threads) if threads != "-" else None, points_l0=points)
 register = streaming_ms(odo.register, odo.reset, scans, repeat)
 overlapped = overlapped_ms(odo, scans, repeat)
-print(json.dumps({"register_ms": register, "overlapped_ms": overlapped, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+print(json.dumps({"register_ms": register, "overlapped_ms": overlapped, "peak_rss_mb": peak_rss_mb()}))
 """
 
 

@@ -11,7 +11,9 @@ import dataclasses
 import datetime
 import json
 import os
+import resource
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -63,10 +65,26 @@ class RunResult:
             "stopped_by": self.stopped_by,
             "frames_per_second": self.frames_per_second,
             "median_ms": {c: float(np.median([row[c] for row in self.timings_ms])) for c in (*TIMING_COLUMNS, "total")},
+            "peak_rss_mb": peak_rss_mb(),
             "ground_aligned_steps": self.ground_aligned_steps,
             "replaced_steps": {str(k): v for k, v in self.replaced_steps.items()},
             "metrics": self.metrics,
         }
+
+
+def resident_mb() -> float | None:
+    """The process's resident memory now (MB), from /proc (Linux); None where there is none."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def peak_rss_mb() -> float:
+    """The process's peak resident memory so far (MB)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, kB on Linux
 
 
 def new_run_dir(out_root: Path, name: str) -> Path:
@@ -155,6 +173,7 @@ def _register(odometry: Odometry, frame, index: int, replaced: dict, timings: li
         replaced[int(index)] = odometry.last.replaced
     row = {"frame": int(index), **prepared_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose")}}
     row["total"] = (time.perf_counter() - t0) * 1e3  # wall time per frame (with overlap, less than the stages' sum)
+    row["rss_mb"] = resident_mb()
     timings.append(row)
     return pose
 
@@ -219,10 +238,11 @@ def _write_run(out_root: Path, r: RunResult, model_dir, threads, odometry: Odome
         (staging / "poses_kitti.txt").write_text(format_kitti(r.poses))
         (staging / "poses_tum.txt").write_text(format_tum(r.poses, stamps))
         buf = StringIO()
-        writer = csv.DictWriter(buf, fieldnames=["frame", *(f"{c}_ms" for c in TIMING_COLUMNS), "total_ms"])
+        writer = csv.DictWriter(buf, fieldnames=["frame", *(f"{c}_ms" for c in TIMING_COLUMNS), "total_ms", "rss_mb"])
         writer.writeheader()
         for row in r.timings_ms:
-            writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}})
+            rss = f"{row['rss_mb']:.1f}" if row.get("rss_mb") is not None else ""
+            writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}, "rss_mb": rss})
         (staging / "timings.csv").write_text(buf.getvalue())
         (staging / "metadata.json").write_text(json.dumps(_metadata(r, model_dir, threads, odometry), indent=2) + "\n")
     latest = out_root / "latest"
@@ -253,6 +273,7 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "pose_frame": "camera-0 (KITTI calib.txt Tr)" if r.sequence.calib_tr is not None else "LiDAR (first scan's sensor frame)",
         "ground_truth": str(r.sequence.gt_file) if r.sequence.gt_file else None,
         "frames_per_second": r.frames_per_second,
+        "peak_rss_mb": peak_rss_mb(),
         "interrupted": r.interrupted,
         "stopped_by": r.stopped_by,
         "motion_prior": "constant velocity" if odometry.constant_velocity_prior else "identity",

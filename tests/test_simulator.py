@@ -93,7 +93,7 @@ def test_same_seed_gives_identical_bytes(tmp_path):
         write_sequence(a, cfg)
 
 
-@pytest.mark.parametrize("sensor,beams", [("vlp32", 32), ("os1-128", 128)])
+@pytest.mark.parametrize("sensor,beams", [("vlp32", 32), ("vlp16", 16), ("os1-128", 128)])
 def test_other_sensors(sensor, beams):
     sim = Simulator(SimConfig(frames=1, snow="none", seed=0, sensor=sensor))
     points, _ = sim.scan(0)
@@ -114,3 +114,73 @@ def test_every_nth_scan_keeps_the_scans_labels_poses_and_times_of_those_frames(t
         np.testing.assert_array_equal(thinned.read(i).xyz, source.read(j).xyz)
         np.testing.assert_array_equal(thinned.gt_poses[i], source.gt_poses[j])
         assert (tmp_path / "thin" / "labels" / f"{i:06d}.label").read_bytes() == (full / "labels" / f"{j:06d}.label").read_bytes()
+
+
+def _surface_residual(seq, i: int, perturb: np.ndarray | None = None) -> float:
+    """Median point-to-plane distance of scan i+1, moved into scan i by the ground-truth motion (times
+    ``perturb``), to scan i's surfaces: the scans and the poses agree when it is at the range noise."""
+    from scipy.spatial import cKDTree
+
+    src, tgt = (seq.read(k).xyz.astype(np.float64) for k in (i + 1, i))
+    src, tgt = src[np.linalg.norm(src, axis=1) < 40], tgt[np.linalg.norm(tgt, axis=1) < 45]
+    motion = np.linalg.inv(seq.gt_poses[i]) @ seq.gt_poses[i + 1]
+    motion = motion @ perturb if perturb is not None else motion
+    moved = src @ motion[:3, :3].T + motion[:3, 3]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(tgt))
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.0, max_nn=30))
+    dist, j = cKDTree(tgt).query(moved)
+    near = dist < 1.0
+    return float(np.median(np.abs(np.einsum("ij,ij->i", np.asarray(cloud.normals)[j[near]], moved[near] - tgt[j[near]]))))
+
+
+@pytest.mark.parametrize(
+    "scene,extra",
+    [("city", {}), ("rural", {}), ("parking", {}), ("rural", {"sensor_tilt_deg": 4.0, "sensor_height": 2.5}), ("city", {"frame_step": 3})],
+)
+def test_every_scene_family_has_scans_that_agree_with_its_poses(tmp_path, scene, extra):
+    from snowlo.sim.synthetic import se3
+
+    seq = open_sequence(write_sequence(tmp_path / scene, SimConfig(frames=6, snow="none", seed=2, scene=scene, **extra)))
+    for i in (0, 4):
+        at_truth = _surface_residual(seq, i)
+        assert at_truth < 0.015, (scene, i, at_truth)  # the range noise is 2 cm (1 sigma)
+        off = _surface_residual(seq, i, se3(0.0, 0.0, 0.01, (0.0, 0.3, 0.05)))  # 0.3 m and 0.6 deg off
+        assert off > 3 * at_truth, (scene, i, at_truth, off)
+
+
+def test_scene_families_have_their_own_ground_and_motion():
+    from snowlo.sim.simulator import LABELS
+
+    rural = Simulator(SimConfig(frames=200, snow="heavy", seed=5, scene="rural"))
+    _, labels = rural.scan(100)
+    assert {LABELS["terrain"], LABELS["road"], ACCUMULATED_SNOW} <= set(np.unique(labels).tolist())
+    heights = rural.poses[:, 2, 3]
+    assert np.ptp(heights) > 0.5  # slopes and rolling ground: the vehicle climbs and descends
+    pitch = np.degrees(np.arcsin(-rural.poses[:, 2, 0]))
+    assert np.abs(pitch).max() > 0.5  # and pitches with the road
+    speed = np.linalg.norm(np.diff(rural.poses[:, :3, 3], axis=0), axis=1) / 0.1
+    assert 11.0 < speed.mean() < 26.0  # country-road speeds
+    lot = Simulator(SimConfig(frames=20, snow="none", seed=5, scene="parking"))
+    _, labels = lot.scan(10)
+    assert {LABELS["parking"], LABELS["car"]} <= set(np.unique(labels).tolist())
+    assert np.ptp(lot.poses[:, 2, 3]) < 0.01  # a flat lot
+
+
+def test_frame_step_keeps_every_kth_pose_of_the_drive_and_its_times(tmp_path):
+    every = Simulator(SimConfig(frames=30, snow="none", seed=6))
+    third = SimConfig(frames=10, snow="none", seed=6, frame_step=3)
+    np.testing.assert_allclose(Simulator(third).poses, every.poses[::3], atol=1e-12)
+    seq = write_sequence(tmp_path / "third", third)
+    np.testing.assert_allclose(np.loadtxt(seq / "times.txt"), 0.3 * np.arange(10), atol=1e-9)
+
+
+def test_intensity_scale_and_sensor_height():
+    from snowlo.runtime.ground import fit_ground
+
+    velodyne, _ = Simulator(SimConfig(frames=2, snow="light", seed=7)).scan(1)
+    kitti, _ = Simulator(SimConfig(frames=2, snow="light", seed=7, intensity_scale=1.0)).scan(1)
+    np.testing.assert_array_equal(kitti[:, :3], velodyne[:, :3])
+    np.testing.assert_allclose(kitti[:, 3], velodyne[:, 3] / 255.0, rtol=1e-6)
+    assert kitti[:, 3].max() <= 1.0
+    high, _ = Simulator(SimConfig(frames=2, snow="none", seed=7, sensor_height=2.6)).scan(1)
+    assert fit_ground(high[:, :3])[3] == pytest.approx(2.6, abs=0.05)  # the road 2.6 m below the sensor
