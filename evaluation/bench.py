@@ -111,7 +111,6 @@ def runtime_rows(
     odo.estimate_encoded(encoded[1], encoded[0])
     for session in heads.values():
         session.on_run = None
-    graphs = graph_profiles(odo, {"encoder": {k: v[None] for k, v in frames[0].arrays().items()}, **captured}, threads) if profile else []
     for l in (3, 2, 1, 0):
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
@@ -121,6 +120,8 @@ def runtime_rows(
     rows.append((f"register(): streaming over {len(scans)} scans, per frame", register))
     overlapped = overlapped_ms(odo, scans, repeat)
     rows.append(("snowlo run's loop: next scan prepared while the graphs run, per frame", overlapped))
+    # profiled last: its sessions (and their thread pools) exist only after every timing above
+    graphs = graph_profiles(odo, {"encoder": {k: v[None] for k, v in frames[0].arrays().items()}, **captured}, threads) if profile else []
     return rows, {"pair": pair, "register": register, "overlapped": overlapped}, graphs
 
 
@@ -145,19 +146,21 @@ def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | 
 
 
 def overlapped_ms(odo, scans: list[Scan], repeat: int) -> float:
-    """Median wall time per frame of the run pipeline's overlapped loop (``runtime.pipeline.prepared_frames``)."""
+    """Median wall time per frame of the run pipeline's overlapped loop (``runtime.pipeline.prepared_frames``),
+    with the BLAS limit held around the loop as ``run_sequence`` holds it (runtime/threads.py)."""
     from ..runtime.pipeline import prepared_frames
 
     times = []
     while len(times) < max(repeat, len(scans) - 1):
         odo.reset()
-        t0 = time.perf_counter()
-        for i, (_, frame, _) in enumerate(prepared_frames(odo, scans, lambda scan: scan)):
-            odo.register_frame(frame)
-            now = time.perf_counter()
-            if i:  # the first frame has no pair and nothing to overlap with
-                times.append((now - t0) * 1e3)
-            t0 = now
+        with SINGLE_THREADED_BLAS:
+            t0 = time.perf_counter()
+            for i, (_, frame, _) in enumerate(prepared_frames(odo, scans, lambda scan: scan)):
+                odo.register_frame(frame)
+                now = time.perf_counter()
+                if i:  # the first frame has no pair and nothing to overlap with
+                    times.append((now - t0) * 1e3)
+                t0 = now
     return statistics.median(times)
 
 

@@ -44,6 +44,7 @@ class EvaluationSet:
     frames: int = 300
     step: int = 1
     held_out: bool = False
+    scene: str = "city"  # the simulator's scene family (sim.simulator.SCENES)
 
 
 EVALUATION_SETS = (
@@ -52,6 +53,9 @@ EVALUATION_SETS = (
     EvaluationSet("vlp32-none", "clear, vlp32 (held-out sensor)", "none", "vlp32", 150, held_out=True),
     EvaluationSet("vlp32-heavy", "heavy snow, vlp32 (held-out sensor)", "heavy", "vlp32", 150, held_out=True),
     EvaluationSet("heavy-step3", "heavy snow, every 3rd scan (3.3 Hz, 3x the motion; held out)", "heavy", frames=450, step=3, held_out=True),
+    EvaluationSet("rural-none", "clear, rural road at 12-25 m/s (held-out scene family)", "none", scene="rural", frames=150, held_out=True),
+    EvaluationSet("rural-heavy", "heavy snow, rural road at 12-25 m/s (held-out scene family)", "heavy", scene="rural", frames=150, held_out=True),
+    EvaluationSet("parking-heavy", "heavy snow, parking lot (held-out scene family)", "heavy", scene="parking", frames=150, held_out=True),
 )
 
 
@@ -212,10 +216,10 @@ def evaluation_sequence(data_root: Path, chosen: EvaluationSet, seed: int, frame
     seq_dir = data_root / f"eval-seed{seed}-{chosen.key}-{count}"
     if (seq_dir / "poses.txt").is_file():
         return seq_dir
+    cfg = SimConfig(frames=count, snow=chosen.snow, seed=seed, sensor=chosen.sensor, scene=chosen.scene)
     if chosen.step == 1:
-        return write_sequence(seq_dir, SimConfig(frames=count, snow=chosen.snow, seed=seed, sensor=chosen.sensor))
-    full = write_sequence(data_root / f"eval-seed{seed}-{chosen.key}-all-{count}", SimConfig(frames=count, snow=chosen.snow, seed=seed, sensor=chosen.sensor))
-    return every_nth(full, seq_dir, chosen.step)
+        return write_sequence(seq_dir, cfg)
+    return every_nth(write_sequence(data_root / f"eval-seed{seed}-{chosen.key}-all-{count}", cfg), seq_dir, chosen.step)
 
 
 def every_nth(source: Path, out: Path, step: int) -> Path:
@@ -245,7 +249,8 @@ def run_accuracy_report(
 ) -> dict[str, dict[str, MethodResult]]:
     """The ``EVALUATION_SETS`` of one unseen seed: clear and heavy snow on the training sensor (the same
     city and drive, so the snow is the only difference), and held-out kinds: a sensor the shipped
-    model never saw (vlp32), and 3x the inter-frame motion; the results block of ``report`` rewritten."""
+    model never saw (vlp32), 3x the inter-frame motion, and scene families it never saw (a rural road,
+    a parking lot); the results block of ``report`` rewritten."""
     import datetime
     import tempfile
 

@@ -34,6 +34,7 @@ from .metrics import evaluate_trajectory
 from .odometry import GroundAlignment, MotionLimits, Odometry
 from .poses import format_kitti, format_tum
 from .sources import ScanSequence, open_sequence
+from .threads import SINGLE_THREADED_BLAS
 
 TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose")
 
@@ -139,7 +140,7 @@ def run_sequence(
     t0 = time.perf_counter()
     scans = prepared_frames(odometry, frames, sequence.read, overlap)
     stopped_by = None
-    with stop_requests() as signals, closing(scans):
+    with stop_requests() as signals, closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
         try:
             for i, (index, frame, prepared_ms) in enumerate(scans):
                 lidar_poses.append(_register(odometry, frame, index, replaced, timings, prepared_ms, t0))

@@ -5,8 +5,14 @@ The host's BLAS calls are skinny products ((N, 3) @ (3,), (N, 3) @ (3, 100)) tha
 second thread, but OpenBLAS's threads busy-wait after each call and take a core from the kd-tree
 queries and the graphs that follow: ``prepare`` of a 112k-point scan took 120-130 ms with the default
 two BLAS threads and 61 ms with one (``snowlo bench``, this 2-core machine). The limit holds only
-while snowlo's own code runs (threadpoolctl; the caller's numpy is left as it was), reference
-counted, because ``snowlo run`` prepares the next scan in a worker thread while the graphs run.
+while snowlo's own code runs (threadpoolctl; the caller's numpy is left as it was).
+
+OpenBLAS's thread count is one global setting, but setting it from a thread other than the main
+one is unreliable (after the main thread has set it, a worker's change can be ignored, and the
+limit then never came back up). So only the main thread changes it, counted so that nested uses
+(``snowlo run``'s loop around ``Odometry``'s steps) restore it once; in other threads the block is a
+no-op, and runs under whatever the main thread holds: ``snowlo run`` holds the limit for the whole
+loop, so the scan prepared in its worker thread gets it too.
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from threadpoolctl import ThreadpoolController
 
 
 class SingleThreadedBlas:
-    """``with SINGLE_THREADED_BLAS:`` numpy's BLAS runs on one thread while any caller is inside."""
+    """``with SINGLE_THREADED_BLAS:`` numpy's BLAS runs on one thread while the main thread is inside."""
 
     def __init__(self):
         self._lock = threading.Lock()
@@ -26,6 +32,8 @@ class SingleThreadedBlas:
         self._controller: ThreadpoolController | None = None
 
     def __enter__(self) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
         with self._lock:
             if self._inside == 0:
                 if self._controller is None:  # finds the loaded BLAS libraries once (~10 ms)
@@ -34,6 +42,8 @@ class SingleThreadedBlas:
             self._inside += 1
 
     def __exit__(self, *exc) -> None:
+        if threading.current_thread() is not threading.main_thread():
+            return
         with self._lock:
             self._inside -= 1
             if self._inside == 0:

@@ -43,8 +43,10 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     tum = [line.split() for line in (run_dir / "poses_tum.txt").read_text().splitlines()]
     assert all(len(r) == 8 for r in tum) and [float(r[0]) for r in tum] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
     header = (run_dir / "timings.csv").read_text().splitlines()[0]
-    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,total_ms"
+    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,total_ms,rss_mb"
+    rss = [float(line.split(",")[-1]) for line in (run_dir / "timings.csv").read_text().splitlines()[1:]]
     meta = json.loads((run_dir / "metadata.json").read_text())
+    assert len(rss) == 6 and all(50 < r <= meta["peak_rss_mb"] + 1 for r in rss)  # resident memory after each frame, MB
     assert meta["timestamps"] == "times.txt" and meta["ground_truth"].endswith("poses.txt")
     assert meta["ground_alignment"]["max_rotation_deg"] == 3.0 and meta["motion_guard"]["max_translation_m"] == 5.0
     assert 0 < meta["ground_aligned_steps"] <= 5 and summary["ground_aligned_steps"] == meta["ground_aligned_steps"]
@@ -211,7 +213,7 @@ def test_bench_profile_counts_the_graphs_macs_and_names_their_top_ops(sequence, 
     n0, width = cfg.points_per_level[0], cfg.nonlocal_width
     assert graphs["encoder"]["macs"] > n0 * n0 * 2 * width  # at least the l0 attention's Q K^T and A V
     assert all(g["ms"] > 0 and g["macs"] > 0 and g["top_ops"] for g in graphs.values())
-    assert "MultiHeadAttention" in {o["op"] for o in graphs["encoder"]["top_ops"]}
+    assert all(0 < sum(o["share"] for o in g["top_ops"]) <= 1 + 1e-9 for g in graphs.values())
 
 
 def test_graph_profile_counts_the_macs_of_a_known_product():

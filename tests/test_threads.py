@@ -15,26 +15,42 @@ def blas_threads() -> list[int]:
     return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
 
 
-def test_single_threaded_blas_is_scoped_and_counted_across_threads():
+def test_single_threaded_blas_is_scoped_counted_and_set_by_the_main_thread_only():
     np.ones((4, 4)) @ np.ones((4, 4))  # BLAS loaded
     before = blas_threads()  # the process's setting, which must come back
     if not before or max(before) < 2:
         pytest.skip("numpy's BLAS runs on one thread here already")
-    entered, release = threading.Event(), threading.Event()
+    seen = {}
 
-    def worker():  # snowlo run's preparing thread: enters first, leaves while the caller is inside
+    def worker(key):  # snowlo run's preparing thread: its own block changes nothing
         with SINGLE_THREADED_BLAS:
-            entered.set()
-            release.wait(10)
+            seen[key] = blas_threads()
 
-    thread = threading.Thread(target=worker)
-    thread.start()
-    entered.wait(10)
-    assert set(blas_threads()) == {1}
-    with SINGLE_THREADED_BLAS:
-        release.set()
+    def in_worker(key):
+        thread = threading.Thread(target=worker, args=(key,))
+        thread.start()
         thread.join(10)
-        assert set(blas_threads()) == {1}  # the worker's exit did not lift the limit under us
+
+    in_worker("alone")
+    assert seen["alone"] == before and blas_threads() == before
+    with SINGLE_THREADED_BLAS:
+        with SINGLE_THREADED_BLAS:  # nested, as run_sequence's loop around Odometry's steps
+            assert set(blas_threads()) == {1}
+        assert set(blas_threads()) == {1}  # the inner exit did not lift it
+        in_worker("under the main thread")
+        assert set(seen["under the main thread"]) == {1}  # the setting is the process's
+    assert blas_threads() == before
+
+
+def test_an_overlapped_run_gives_the_blas_threads_back(exported_small, tmp_path):
+    # the regression: with the worker thread changing OpenBLAS too, its thread count stayed at 1
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.sim.simulator import SimConfig, write_sequence
+
+    np.ones((4, 4)) @ np.ones((4, 4))
+    before = blas_threads()
+    sequence = write_sequence(tmp_path / "seq", SimConfig(frames=6, snow="heavy", seed=21))
+    run_sequence(exported_small[1], sequence, tmp_path / "runs", overlap=True)
     assert blas_threads() == before
 
 
