@@ -36,6 +36,7 @@ import open3d as o3d
 from ..runtime.errors import UsageError
 from ..runtime.files import atomic_directory
 from ..runtime.poses import format_kitti
+from ..runtime.solver import euler_zyx_to_matrix
 
 # SemanticKITTI label ids (lower 16 bits of a .label entry)
 LABELS = {
@@ -483,28 +484,16 @@ def follow_path(cfg: SimConfig, rng: np.random.Generator, pts: np.ndarray, terra
         grade = lambda d: (terrain.height(x + 1.0 * d[:, 0], y + 1.0 * d[:, 1]) - terrain.height(x - d[:, 0], y - d[:, 1])) / 2.0  # noqa: E731
         pitch, roll = pitch - np.arctan(grade(forward)), roll + np.arctan(grade(left))
         z = terrain.height(x, y)
-    tilt = _rotation(0.0, math.radians(cfg.sensor_tilt_deg), 0.0) if cfg.sensor_tilt_deg else None
+    tilt = euler_zyx_to_matrix(0.0, math.radians(cfg.sensor_tilt_deg), 0.0) if cfg.sensor_tilt_deg else None
     for i in range(steps):
         if terrain is None:
             poses[i, :3, :3] = o3d.geometry.get_rotation_matrix_from_xyz((roll[i], pitch[i], yaw[i]))
         else:
-            poses[i, :3, :3] = _rotation(roll[i], pitch[i], yaw[i])
+            poses[i, :3, :3] = euler_zyx_to_matrix(roll[i], pitch[i], yaw[i])  # Rz Ry Rx; positive pitch: nose down
         if tilt is not None:  # the mount pitched on the body
             poses[i, :3, :3] = poses[i, :3, :3] @ tilt
         poses[i, :3, 3] = (x[i], y[i], z[i] + cfg.height)
     return poses[:: cfg.frame_step]
-
-
-def _rotation(roll: float, pitch: float, yaw: float) -> np.ndarray:
-    """R = Rz(yaw) Ry(pitch) Rx(roll): body x forward, y left, z up; positive pitch is nose down."""
-    cr, sr, cp, sp, cy, sy = math.cos(roll), math.sin(roll), math.cos(pitch), math.sin(pitch), math.cos(yaw), math.sin(yaw)
-    return np.array(
-        [
-            [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-            [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-            [-sp, cp * sr, cp * cr],
-        ]
-    )
 
 
 def _fillet(pts: np.ndarray, radius: float, step: float = 0.25) -> np.ndarray:
