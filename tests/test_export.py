@@ -151,6 +151,19 @@ def test_parity_small_config_at_two_point_counts(small):
     assert any(d.shape == (1, 1024, 3) for d in report.outputs)
 
 
+def test_the_superpoint_variant_exports_its_fused_attention_with_parity(tmp_path):
+    # the cheaper non-local block (keys and values at the l3 superpoints) goes through the same
+    # fused attention node, with N0 queries and N3 keys
+    torch.manual_seed(3)
+    model = lively(SnowLO(ModelConfig.small(nonlocal_variant="superpoint")))
+    ckpt = save_checkpoint(model, tmp_path / "superpoint.pt")
+    model_dir = export_model(ckpt, tmp_path / "model")
+    nodes = [n.op_type for n in onnx.load(model_dir / "encoder.onnx").graph.node if n.domain == "com.microsoft"]
+    assert nodes == ["MultiHeadAttention"]
+    report = check_parity(ckpt, model_dir, frames=3)
+    assert report.ok, report.to_dict()
+
+
 def test_parity_against_another_checkpoint_fails(small, tmp_path):
     _, model_dir = small
     torch.manual_seed(99)
