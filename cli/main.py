@@ -63,7 +63,7 @@ def info() -> None:
 
     extras = {"torch": "export", "onnx": "export", "onnxscript": "export", "open3d": "sim", "matplotlib": "plot"}
     versions = []
-    for name in ("numpy", "scipy", "numba", "pykdtree", "onnxruntime", *extras):
+    for name in ("numpy", "scipy", "numba", "pykdtree", "threadpoolctl", "onnxruntime", *extras):
         try:
             versions.append((name, md.version(name)))
         except md.PackageNotFoundError:
