@@ -133,16 +133,15 @@ def bench(
 
 def _graph_cost_table(report):
     """Per graph: ms, GMACs, the rate reached and its fraction of the GEMM peak, and where the time goes."""
+    from snowlo.evaluation.graph_cost import gflops
+
     peak = report.gemm_peak_gflops
+    per_frame = {"graph": "[bold]per frame[/bold]", "ms": sum(g["ms"] for g in report.graphs), "macs": sum(g["macs"] for g in report.graphs), "top_ops": []}
     rows = []
-    for g in report.graphs:
-        rate = 2 * g["macs"] / (g["ms"] * 1e-3) / 1e9 if g["ms"] else 0.0
+    for g in (*report.graphs, per_frame):
+        rate = gflops(g["macs"], g["ms"])
         ops = ", ".join(f"{o['op']} {100 * o['share']:.0f}%" for o in g["top_ops"][:4])
         rows.append((g["graph"], f"{g['ms']:.1f}", f"{g['macs'] / 1e9:.3f}", f"{rate:.0f}", f"{100 * rate / peak:.0f}%", ops))
-    total_ms = sum(g["ms"] for g in report.graphs)
-    total_macs = sum(g["macs"] for g in report.graphs)
-    rate = 2 * total_macs / (total_ms * 1e-3) / 1e9
-    rows.append(("[bold]per frame[/bold]", f"{total_ms:.1f}", f"{total_macs / 1e9:.3f}", f"{rate:.0f}", f"{100 * rate / peak:.0f}%", ""))
     title = f"graph cost (onnxruntime profiler, one run each) against a measured SGEMM peak of {peak:.0f} GFLOP/s"
     return _table(title, ("graph", "ms", "GMACs", "GFLOP/s", "of peak", "top op types (share of kernel time)"), rows, right=(1, 2, 3, 4))
 

@@ -39,8 +39,9 @@ def product_macs(op: str, inputs: list[list[int]], output: list[int]) -> int:
     """MACs of one matrix-product node from its input and output shapes (0 for other ops).
 
     MatMul / FusedMatMul / Gemm / FusedGemm: every output element is a dot product over the shared
-    (inner) axis, the last of A (snowlo's graphs never transpose A); Conv / FusedConv: over C_in / groups x kernel; MultiHeadAttention (one head):
-    Q K^T and (softmax) V, i.e. L x S x (d + d_v) per batch entry.
+    (inner) axis, the last of A (snowlo's graphs never transpose A); Conv / FusedConv: over
+    C_in / groups x kernel; MultiHeadAttention (one head): Q K^T and (softmax) V, i.e.
+    L x S x (d + d_v) per batch entry.
     """
     if not output:
         return 0
@@ -71,22 +72,25 @@ def profile_graph(name: str, model: bytes, feeds: dict[str, np.ndarray], options
     profile = GraphProfile(name, float(np.median(model_runs)) / 1e3 if model_runs else 0.0)
     kernels = [e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")]
     per_run = len(kernels) // (runs + 1)
-    for event in kernels[per_run:]:  # skip the warm-up run's nodes
+    for i, event in enumerate(kernels):
         args = event["args"]
-        op = args.get("op_name", "?")
-        shape = _shapes(args.get("output_type_shape"))
+        op, outputs = args.get("op_name", "?"), _shapes(args.get("output_type_shape"))
+        if i < per_run:  # the warm-up run: its shapes give the MACs (the same every run), not its times
+            profile.macs += product_macs(op, _shapes(args.get("input_type_shape")), outputs[0] if outputs else [])
+            continue
         profile.op_ms[op] += event["dur"] / 1e3 / runs
-        profile.node_ms[(op, event["name"].removesuffix("_kernel_time"), str(shape[0] if shape else ""))] += event["dur"] / 1e3 / runs
-    for event in kernels[:per_run]:
-        args = event["args"]
-        outputs = _shapes(args.get("output_type_shape"))
-        profile.macs += product_macs(args.get("op_name", "?"), _shapes(args.get("input_type_shape")), outputs[0] if outputs else [])
+        profile.node_ms[(op, event["name"].removesuffix("_kernel_time"), str(outputs[0] if outputs else ""))] += event["dur"] / 1e3 / runs
     return profile
 
 
 def _shapes(recorded) -> list[list[int]]:
     """onnxruntime records shapes as [{"float": [1, 8192, 16]}, ...]."""
     return [next(iter(entry.values())) for entry in (recorded or []) if entry]
+
+
+def gflops(macs: int, ms: float) -> float:
+    """The rate of ``macs`` multiply-accumulates (2 flops each) done in ``ms``, GFLOP/s."""
+    return 2 * macs / (ms * 1e-3) / 1e9 if ms else 0.0
 
 
 def gemm_peak_gflops(size: int = 2048, repeat: int = 5) -> float:
@@ -102,4 +106,4 @@ def gemm_peak_gflops(size: int = 2048, repeat: int = 5) -> float:
     return 2 * size**3 / best / 1e9
 
 
-__all__ = ["GraphProfile", "gemm_peak_gflops", "product_macs", "profile_graph"]
+__all__ = ["GraphProfile", "gemm_peak_gflops", "gflops", "product_macs", "profile_graph"]

@@ -26,29 +26,26 @@ class SingleThreadedBlas:
     """``with SINGLE_THREADED_BLAS:`` numpy's BLAS runs on one thread while the main thread is inside."""
 
     def __init__(self):
-        self._lock = threading.Lock()
-        self._inside = 0
+        self._inside = 0  # nesting depth in the main thread (the only thread that changes it)
         self._limiter = None
         self._controller: ThreadpoolController | None = None
 
     def __enter__(self) -> None:
         if threading.current_thread() is not threading.main_thread():
             return
-        with self._lock:
-            if self._inside == 0:
-                if self._controller is None:  # finds the loaded BLAS libraries once (~10 ms)
-                    self._controller = ThreadpoolController()
-                self._limiter = self._controller.limit(limits=1, user_api="blas")
-            self._inside += 1
+        if self._inside == 0:
+            if self._controller is None:  # finds the loaded BLAS libraries once (~10 ms)
+                self._controller = ThreadpoolController()
+            self._limiter = self._controller.limit(limits=1, user_api="blas")
+        self._inside += 1
 
     def __exit__(self, *exc) -> None:
         if threading.current_thread() is not threading.main_thread():
             return
-        with self._lock:
-            self._inside -= 1
-            if self._inside == 0:
-                self._limiter.restore_original_limits()
-                self._limiter = None
+        self._inside -= 1
+        if self._inside == 0:
+            self._limiter.restore_original_limits()
+            self._limiter = None
 
 
 SINGLE_THREADED_BLAS = SingleThreadedBlas()
