@@ -296,6 +296,9 @@ def run(
     ),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while the graphs of this one run (same poses)."),
     prior: bool = typer.Option(True, "--prior/--no-prior", help="Start each step's estimate from the previous step (constant velocity), not the identity."),
+    refine: bool = typer.Option(
+        True, "--refine/--no-refine", help="Refine the network's step by point-to-plane iterations on its level-0 points and weights (runtime/refine.py)."
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
@@ -314,7 +317,7 @@ def run(
             progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
         options = dict(threads=threads, start=start, max_frames=max_frames, guard=guard, ground_alignment=ground_alignment, overlap=overlap)
-        options.update(topic=topic, prior=prior)
+        options.update(topic=topic, prior=prior, refine=refine)
         result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
     if result.sequence.times is None:
@@ -536,7 +539,7 @@ def accuracy(
     report: Path = typer.Option(Path("docs/accuracy.md"), "--report", help="Markdown file whose results block is rewritten."),
     data_root: Path = typer.Option(Path("accuracy-data"), "--data", help="Where the evaluation sequences are simulated (reused)."),
     frames: int = typer.Option(300, "--frames", min=20, help="Scans per sequence."),
-    seed: int = typer.Option(900, "--seed", help="Simulation seed (never one used in training)."),
+    seed: int = typer.Option(901, "--seed", help="Simulation seed (never used in training or to choose a setting; 900 chose the refinement's)."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads."),
 ) -> None:
     """Regenerate the accuracy report: clear and heavy snow, snowlo (with/without mask) vs ICP and constant velocity."""

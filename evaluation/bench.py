@@ -114,6 +114,8 @@ def runtime_rows(
     for l in (3, 2, 1, 0):
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
+    network_step = odo.estimate_encoded(encoded[1], encoded[0]).pose
+    rows.append(("refinement: point-to-plane iterations on level 0 (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat)))
     pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
     register = streaming_ms(odo.register, odo.reset, scans, repeat)

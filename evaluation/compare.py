@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from rich.console import Console
@@ -12,24 +13,41 @@ from rich.table import Table
 
 from ..runtime.errors import UsageError
 from ..runtime.files import OutputExistsError
+from ..runtime.refine import Refinement
 
-# snowlo rows: (intensity mask, ground alignment (runtime/ground.py), motion guard (runtime/motion_guard.py),
-# constant-velocity prior (each step's estimate starts from the previous step used)). Without the prior
-# the deployment's steps after the network only post-process its step, so the rows that share the mask
-# setting replay one network run; with it the network's input depends on the previous step used, so
-# each such row is its own streaming run, exactly as ``snowlo run`` does it.
+
+class Variant(NamedTuple):
+    """One snowlo row: which of the deployment's steps it runs (each on, as ``snowlo run`` does, unless off)."""
+
+    mask: bool = True  # the intensity mask (paper eq. mask)
+    ground: bool = True  # z, roll, pitch from the ground planes (runtime/ground.py)
+    guard: bool = True  # the motion guard (runtime/motion_guard.py)
+    prior: bool = True  # each step's estimate starts from the previous step used
+    refine: Refinement | None = Refinement()  # point-to-plane iterations after the network (runtime/refine.py)
+
+    @property
+    def streamed(self) -> bool:
+        """With the prior the network's input depends on the previous step used, and the refinement needs
+        the frames: such a row is its own streaming run, exactly as ``snowlo run`` does it. Otherwise
+        the steps after the network only post-process its step, and rows that share the mask setting
+        replay one network run."""
+        return self.prior or self.refine is not None
+
+
 SNOWLO_VARIANTS = {
-    "snowlo (runtime)": (True, True, True, True),
-    "snowlo, mask off": (False, True, True, True),
-    "snowlo, no prior": (True, True, True, False),
-    "network + ground alignment": (True, True, False, False),
-    "network only": (True, False, False, False),
-    "network only, mask off": (False, False, False, False),
+    "snowlo (runtime)": Variant(),
+    "snowlo, no refinement": Variant(refine=None),
+    "snowlo, refinement without W": Variant(refine=Refinement(use_network_weights=False)),
+    "snowlo, mask off": Variant(mask=False),
+    "snowlo, no prior": Variant(prior=False),
+    "network + ground alignment": Variant(guard=False, prior=False, refine=None),
+    "network only": Variant(ground=False, guard=False, prior=False, refine=None),
+    "network only, mask off": Variant(mask=False, ground=False, guard=False, prior=False, refine=None),
 }
 BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")  # KISS-ICP where installed
-METHODS = ("snowlo (runtime)", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
+METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
 REPORT_METHODS = (*SNOWLO_VARIANTS, *BASELINES)
-HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, mask off", "snowlo, no prior", "network only", *BASELINES)
+HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement without W", "snowlo, mask off", "network only", *BASELINES)
 
 
 @dataclass(frozen=True)
@@ -122,22 +140,28 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             poses = np.stack([method.register(s) for s in scans])
             results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
         else:
-            mask, ground, guard, prior = SNOWLO_VARIANTS[name]
-            alignment, limits = GroundAlignment() if ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if guard else None
-            if prior:  # a streaming run of its own, as snowlo run does it
-                odometry = Odometry(model_dir, threads=threads, use_mask=mask, motion_limits=limits, ground_alignment=alignment)
+            v = SNOWLO_VARIANTS[name]
+            alignment, limits = GroundAlignment() if v.ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
+            if v.streamed:  # Variant.streamed
+                odometry = Odometry(
+                    model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,
+                    constant_velocity_prior=v.prior, refinement=v.refine,
+                )  # fmt: skip
                 steps, ms = _stream(odometry, scans)
             else:  # the network's steps from the identity, run once per mask setting; this row's post-processing replayed
-                if mask not in network:
-                    odometry = Odometry(model_dir, threads=threads, use_mask=mask, motion_limits=None, ground_alignment=None, constant_velocity_prior=False)
-                    network[mask] = _stream(odometry, scans)
-                records, ms = network[mask]
+                if v.mask not in network:
+                    odometry = Odometry(
+                        model_dir, threads=threads, use_mask=v.mask, motion_limits=None, ground_alignment=None,
+                        constant_velocity_prior=False, refinement=None,
+                    )  # fmt: skip
+                    network[v.mask] = _stream(odometry, scans)
+                records, ms = network[v.mask]
                 post = StepPostprocess(alignment, limits)
                 steps = [post(r.raw, *r.planes) for r in records]
             results[name] = MethodResult(
                 compose_steps([s.step for s in steps]), ms,
-                replaced=sum(s.replaced is not None for s in steps) if guard else None,
-                aligned=sum(s.ground_aligned for s in steps) if ground else None,
+                replaced=sum(s.replaced is not None for s in steps) if v.guard else None,
+                aligned=sum(s.ground_aligned for s in steps) if v.ground else None,
             )  # fmt: skip
     for r in results.values():
         m = evaluate_trajectory(gt, r.poses)
@@ -193,7 +217,7 @@ def run_demo(out: Path, frames: int, seed: int, snow: str, console: Console, thr
     model_dir = export_model(ckpt, out / "model")
     console.print(f"[bold]2/4[/bold] exported {ckpt.name} -> {model_dir} ({time.perf_counter() - t0:.1f} s)")
     gt, results, segments = compare_methods(model_dir, seq_dir, threads)
-    console.print(f"[bold]3/4[/bold] ran the runtime (with and without the intensity mask, and the network alone) and ICP on {frames} scans")
+    console.print(f"[bold]3/4[/bold] ran the runtime (as deployed, no refinement, no mask, the network alone) and ICP on {frames} scans")
     plot = plot_trajectories(
         out / "trajectory.png", gt, plotted(results),
         title=f"snowlo demo: {frames} scans, '{snow}' snow (top view)",

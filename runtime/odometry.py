@@ -5,7 +5,8 @@ Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line):
     warp P_l by the current pose -> kNN of warped P_l in Q_l (host) -> flow-head graph l
     -> D_l = P_l + SF_l -> weighted point-to-plane solve (float64) -> T = dT_l T
 Then (deployment, not the network: ``estimate_encoded`` alone is what parity compares):
-    z, roll, pitch from the two ground planes (ground.py) -> streaming: plausibility guard (motion_guard.py)
+    nearest-neighbour point-to-plane refinement on level 0 (refine.py) -> z, roll, pitch from the two
+    ground planes (ground.py) -> streaming: plausibility guard (motion_guard.py)
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from .io import Scan
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
 from .preprocess import PreprocessConfig, frame_from_scan, preprocess
+from .refine import Refinement, refine_step
 from .solver import solve_point_to_plane, transform_points
 from .threads import SINGLE_THREADED_BLAS
 
@@ -106,6 +108,8 @@ class StepRecord:
     planes: tuple = (None, None)  # (source, target) ground planes
     ground_aligned: bool = False
     replaced: str | None = None  # why the motion guard replaced the step, or None
+    refined: np.ndarray | None = None  # after refine.py (None: refinement off), before the ground alignment
+    refine_iterations: int = 0
 
 
 class StepPostprocess:
@@ -124,6 +128,10 @@ class StepPostprocess:
         if self.ground_alignment is None:
             return raw, False
         return align_to_ground(raw, source_plane, target_plane, self.ground_alignment)
+
+    def plausible(self, raw: np.ndarray, source_plane, target_plane) -> bool:
+        """Would the guard accept ``raw`` now (after the ground alignment)? Changes no state."""
+        return self.guard is None or self.guard.violation(self.align(raw, source_plane, target_plane)[0]) is None
 
     def __call__(self, raw: np.ndarray, source_plane, target_plane) -> StepRecord:
         step, aligned = self.align(raw, source_plane, target_plane)
@@ -179,6 +187,7 @@ class Odometry:
         ground_alignment: GroundAlignment | None = GroundAlignment(),
         constant_velocity_prior: bool = True,
         points_l0: int | None = None,
+        refinement: Refinement | None = Refinement(),
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
         ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); ``motion_limits=None``
@@ -187,7 +196,9 @@ class Odometry:
         previous step (as ICP-po2pl and KISS-ICP do), so the network estimates only the change of
         motion; False starts from the identity. ``estimate`` (one pair) always starts from the identity.
         ``points_l0``: run the same graphs at another N0 (point counts are dynamic dims), the levels
-        below scaled alike (N0 / 4, / 16, / 64): a speed / accuracy trade-off, timed by ``snowlo bench --points``."""
+        below scaled alike (N0 / 4, / 16, / 64): a speed / accuracy trade-off, timed by ``snowlo bench --points``.
+        ``refinement``: nearest-neighbour point-to-plane iterations after the network (refine.py), in
+        ``register`` and ``estimate``; None: the network's step as it is."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
@@ -203,6 +214,7 @@ class Odometry:
         self.timings_ms: dict[str, float] = {}
         self.postprocess = StepPostprocess(ground_alignment, motion_limits)
         self.constant_velocity_prior = constant_velocity_prior
+        self.refinement = refinement
         self.reset()
 
     # ----- streaming -----
@@ -223,10 +235,21 @@ class Odometry:
         self.last = StepRecord()
         if self._previous is not None:
             t0 = time.perf_counter()
+            planes = current.frame.ground_plane, self._previous.frame.ground_plane
             raw = self.estimate_encoded(current, self._previous, prior).pose
-            self.last = self.postprocess(raw, current.frame.ground_plane, self._previous.frame.ground_plane)
+            t1 = time.perf_counter()
+            refined = None
+            if self.refinement is not None:  # from the network's step, or from the prior where the guard rejects it
+                start = raw if self.postprocess.plausible(raw, *planes) else (np.eye(4) if prior is None else prior)
+                refined = self.refine(current, self._previous, start)
+            t2 = time.perf_counter()
+            self.last = self.postprocess(raw if refined is None else refined.pose, *planes)
+            self.last.raw = raw
+            if refined is not None:
+                self.last.refined, self.last.refine_iterations = refined.pose, refined.iterations
             self._world = self._world @ self.last.step
-            self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3
+            self.timings_ms["refine"] = (t2 - t1) * 1e3 if refined is not None else 0.0
+            self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3 - self.timings_ms["refine"]  # network + post-processing
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
 
@@ -234,7 +257,10 @@ class Odometry:
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
         """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
         src, tgt = self.encode(self.prepare(source)), self.encode(self.prepare(target))
-        return self.postprocess.align(self.estimate_encoded(src, tgt).pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
+        pose = self.estimate_encoded(src, tgt).pose
+        if self.refinement is not None:
+            pose = self.refine(src, tgt, pose).pose
+        return self.postprocess.align(pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
 
     # ----- steps -----
     def prepare(self, scan: Scan) -> Frame:
@@ -265,6 +291,16 @@ class Odometry:
             [frame.level_xyz(l) for l in range(4)],
             [frame.level_normals(l) for l in range(4)],
         )
+
+    def refine(self, source: EncodedFrame, target: EncodedFrame, start: np.ndarray):
+        """refine.py on level 0: the source's mask x the network's weights W, against the target's
+        points, normals and the kd-tree its cost volume already built."""
+        cfg = self.refinement or Refinement()
+        weights = source.frame.mask[source.frame.pyramid.level_points[0]].astype(np.float64)
+        if cfg.use_network_weights:
+            weights = weights * source.weights[0][0]
+        with SINGLE_THREADED_BLAS:  # threads.py
+            return refine_step(source.xyz[0], weights, target.xyz[0], target.normals[0], target.index(0).tree, start, cfg)
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by
@@ -320,6 +356,7 @@ __all__ = [
     "MotionLimits",
     "Odometry",
     "PairResult",
+    "Refinement",
     "StepPostprocess",
     "StepRecord",
     "session_options",

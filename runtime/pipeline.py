@@ -31,12 +31,12 @@ from .errors import UsageError
 from .files import atomic_directory
 from .io import Scan, ScanError
 from .metrics import evaluate_trajectory
-from .odometry import GroundAlignment, MotionLimits, Odometry
+from .odometry import GroundAlignment, MotionLimits, Odometry, Refinement
 from .poses import format_kitti, format_tum
 from .sources import ScanSequence, open_sequence
 from .threads import SINGLE_THREADED_BLAS
 
-TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose")
+TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose", "refine")
 
 
 @dataclass
@@ -112,6 +112,7 @@ def run_sequence(
     overlap: bool = True,
     topic: str | None = None,
     prior: bool = True,
+    refine: bool = True,
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
     queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
@@ -122,6 +123,8 @@ def run_sequence(
 
     A scan that cannot be read after the first (a damaged file, a recording cut short mid-message)
     ends the run the same way: the frames before it are written, ``stopped_by`` says why.
+
+    ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
 
     ``topic``: the PointCloud2 topic of a recording with several. The motion guard's limits are
     scaled to the frame rate of the sequence's timestamps (10 Hz when it has none)."""
@@ -134,7 +137,8 @@ def run_sequence(
     if odometry is None:
         limits = MotionLimits.for_frame_rate(sequence.frame_rate_hz) if guard else None
         alignment = GroundAlignment() if ground_alignment else None
-        odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior)
+        refinement = Refinement() if refine else None
+        odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement)
     lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     t0 = time.perf_counter()
@@ -172,7 +176,7 @@ def _register(odometry: Odometry, frame, index: int, replaced: dict, timings: li
     pose = odometry.register_frame(frame)
     if odometry.last.replaced:
         replaced[int(index)] = odometry.last.replaced
-    row = {"frame": int(index), **prepared_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose")}}
+    row = {"frame": int(index), **prepared_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose", "refine")}}
     row["total"] = (time.perf_counter() - t0) * 1e3  # wall time per frame (with overlap, less than the stages' sum)
     row["rss_mb"] = resident_mb()
     timings.append(row)
@@ -278,6 +282,7 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "interrupted": r.interrupted,
         "stopped_by": r.stopped_by,
         "motion_prior": "constant velocity" if odometry.constant_velocity_prior else "identity",
+        "refinement": dataclasses.asdict(odometry.refinement) if odometry.refinement else "off",
         "ground_alignment": dataclasses.asdict(post.ground_alignment) if post.ground_alignment else "off",
         "ground_aligned_steps": r.ground_aligned_steps,
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",

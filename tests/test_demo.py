@@ -32,7 +32,7 @@ def test_demo_prints_the_table_and_writes_the_plot(tmp_path):
     out = tmp_path / "demo"
     result = run("demo", "--out", str(out), "--frames", "6", "--threads", "2")
     assert result.returncode == 0, result.stdout + result.stderr
-    for method in ("snowlo (runtime)", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity"):
+    for method in ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity"):
         assert method in result.stdout
     assert (out / "trajectory.png").stat().st_size > 10000
     assert (out / "model" / "manifest.json").is_file() and (out / "sequence" / "poses.txt").is_file()

@@ -327,7 +327,8 @@ def test_the_constant_velocity_prior_starts_each_step_from_the_previous_one_as_t
         xyz, n = scene_points(cfg.points_per_level[0], rng)
         inv = np.linalg.inv(se3(rz=0.02 * i, t=(0.8 * i, 0, 0)))
         frames.append(prepare_frame(xyz @ inv[:3, :3].T + inv[:3, 3], n @ inv[:3, :3].T, rng.uniform(0.1, 1, len(xyz)), cfg))
-    odo = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None)  # the prior is on by default
+    # the prior is on by default; the refinement off, so that the streamed steps are the network's own
+    odo = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None, refinement=None)
     worlds = [odo.register_frame(f) for f in frames]
     first = np.linalg.inv(worlds[0]) @ worlds[1]
     second = np.linalg.inv(worlds[1]) @ worlds[2]

@@ -86,9 +86,10 @@ def test_replaying_the_network_steps_gives_the_streamed_poses(exported_small):
     sim = Simulator(SimConfig(frames=4, seed=8))
     scans = [Scan(points[:, :3], points[:, 3]) for points, _ in map(sim.scan, range(4))]
     tight = MotionLimits(max_translation_change_m=0.05)  # so that the guard has work to do
-    streamed = Odometry(model_dir, threads=1, motion_limits=tight)
+    # the refinement needs the frames, not only the network's step: compare_methods streams every row with it
+    streamed = Odometry(model_dir, threads=1, motion_limits=tight, refinement=None)
     poses = [streamed.register(s) for s in scans]
-    recorder = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None)
+    recorder = Odometry(model_dir, threads=1, motion_limits=None, ground_alignment=None, refinement=None)
     records = []
     for s in scans:
         recorder.register(s)

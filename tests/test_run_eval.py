@@ -36,19 +36,23 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     assert evaluated.returncode == 0, evaluated.stderr
     evaluated = json.loads(evaluated.stdout)  # from the poses as written (9 significant digits)
     assert evaluated.pop("frames") == 6 and evaluated.pop("segments") == summary["metrics"].pop("segments")
-    assert evaluated == pytest.approx(summary["metrics"], rel=1e-4)  # 9 digits per pose; r_rel of a 6-frame path amplifies them
+    # 10 digits per pose; r_rel uses the KITTI devkit's arccos, whose slope near a zero rotation error
+    # turns the rounding into ~1e-3 deg / 100 m on a path of a few metres
+    r_rel = evaluated.pop("r_rel_deg_per_100m"), summary["metrics"].pop("r_rel_deg_per_100m")
+    assert evaluated == pytest.approx(summary["metrics"], rel=1e-4) and r_rel[0] == pytest.approx(r_rel[1], abs=1e-2)
     kitti = (run_dir / "poses_kitti.txt").read_text().splitlines()
     assert len(kitti) == 6 and all(len(line.split()) == 12 for line in kitti)
     np.testing.assert_allclose(read_poses(run_dir / "poses_kitti.txt")[0], np.eye(4), atol=1e-9)
     tum = [line.split() for line in (run_dir / "poses_tum.txt").read_text().splitlines()]
     assert all(len(r) == 8 for r in tum) and [float(r[0]) for r in tum] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
     header = (run_dir / "timings.csv").read_text().splitlines()[0]
-    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,total_ms,rss_mb"
+    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,refine_ms,total_ms,rss_mb"
     rss = [float(line.split(",")[-1]) for line in (run_dir / "timings.csv").read_text().splitlines()[1:]]
     meta = json.loads((run_dir / "metadata.json").read_text())
     assert len(rss) == 6 and all(50 < r <= meta["peak_rss_mb"] + 1 for r in rss)  # resident memory after each frame, MB
     assert meta["timestamps"] == "times.txt" and meta["ground_truth"].endswith("poses.txt")
     assert meta["ground_alignment"]["max_rotation_deg"] == 3.0 and meta["motion_guard"]["max_translation_m"] == 5.0
+    assert meta["refinement"]["kernel_m"] == 0.3 and meta["refinement"]["use_network_weights"] is True
     assert 0 < meta["ground_aligned_steps"] <= 5 and summary["ground_aligned_steps"] == meta["ground_aligned_steps"]
     assert set(meta["replaced_steps"]) <= {str(i) for i in range(1, 6)}
     assert (out / "latest").resolve() == run_dir.resolve()
@@ -63,10 +67,13 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
 def test_run_switches_off_the_deployment_steps(sequence, exported_small, tmp_path):
     _, model_dir = exported_small
     out = tmp_path / "runs"
-    plain = run("run", str(model_dir), str(sequence), "--out", str(out), "--max-frames", "3", "--no-guard", "--no-ground-alignment", "--json")
+    options = ("--max-frames", "3", "--no-guard", "--no-ground-alignment", "--no-refine", "--json")
+    plain = run("run", str(model_dir), str(sequence), "--out", str(out), *options)
     assert plain.returncode == 0, plain.stderr
     meta = json.loads((out / "latest" / "metadata.json").read_text())
-    assert meta["ground_alignment"] == "off" and meta["motion_guard"] == "off"
+    assert meta["ground_alignment"] == "off" and meta["motion_guard"] == "off" and meta["refinement"] == "off"
+    refine_ms = [float(line.split(",")[6]) for line in (out / "latest" / "timings.csv").read_text().splitlines()[1:]]
+    assert refine_ms == [0.0, 0.0, 0.0]  # no refinement: no time in it
     assert meta["ground_aligned_steps"] == 0 and meta["replaced_steps"] == {}
 
 

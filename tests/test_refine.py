@@ -1,0 +1,124 @@
+"""runtime/refine.py: the point-to-plane refinement recovers a transform the test chose, on real kd-trees."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from snowlo.runtime.geometry import KnnIndex
+from snowlo.runtime.refine import Refinement, refine_step
+from snowlo.runtime.solver import rotation_angle, transform_points
+
+from .conftest import se3
+
+
+def planes(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n points on five planes (a sloped floor, three walls, a slanted wall) with exact normals: every
+    degree of freedom is pinned and the point-to-plane residual is exactly 0 at the true pose."""
+    specs = [  # (point on plane, two in-plane axes, extent)
+        (np.array([0.0, 0.0, -1.7]), np.array([1.0, 0.0, 0.02]), np.array([0.0, 1.0, 0.0]), 25.0),
+        (np.array([0.0, 8.0, 0.0]), np.array([1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0]), 20.0),
+        (np.array([0.0, -9.0, 0.0]), np.array([np.cos(0.15), np.sin(0.15), 0.0]), np.array([0.0, 0.0, 1.0]), 20.0),
+        (np.array([18.0, 0.0, 0.0]), np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0]), 8.0),
+        (np.array([-15.0, 0.0, 1.0]), np.array([0.3, 1.0, 0.0]), np.array([0.0, 0.2, 1.0]), 6.0),
+    ]
+    points, normals = [], []
+    for (origin, u, v, extent), count in zip(specs, rng.multinomial(n, [0.3, 0.2, 0.2, 0.15, 0.15])):
+        u, v = u / np.linalg.norm(u), v / np.linalg.norm(v)
+        normal = np.cross(u, v)
+        a, b = rng.uniform(-extent, extent, (2, count))
+        points.append(origin + a[:, None] * u + b[:, None] * v)
+        normals.append(np.tile(normal / np.linalg.norm(normal), (count, 1)))
+    return np.concatenate(points), np.concatenate(normals)
+
+
+def pair(true: np.ndarray, rng: np.random.Generator, n: int = 8192):
+    """Target points (world = target frame) and an independent sample seen from the source pose ``true``."""
+    target, target_normals = planes(n, rng)
+    world, _ = planes(n, rng)
+    source = transform_points(np.linalg.inv(true), world)  # so that true @ source = world
+    return source, target, target_normals
+
+
+def errors(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    d = np.linalg.inv(a) @ b
+    return float(np.linalg.norm(d[:3, 3])), float(rotation_angle(d[:3, :3]))
+
+
+def test_refinement_recovers_the_chosen_transform_from_a_perturbed_start():
+    rng = np.random.default_rng(0)
+    true = se3(rx=0.01, ry=-0.02, rz=0.08, t=(1.2, -0.3, 0.05))
+    source, target, normals = pair(true, rng)
+    start = se3(rz=0.02, t=(0.25, 0.2, -0.1)) @ true  # 25-30 cm and ~1 degree off
+    assert errors(start, true)[0] > 0.2
+    out = refine_step(source, np.ones(len(source)), target, normals, KnnIndex(target).tree, start, Refinement(max_iterations=30))
+    dt, dr = errors(out.pose, true)
+    assert dt < 2e-3 and dr < 2e-4, (dt, dr, out.iterations)
+    assert 1 < out.iterations < 30 and out.inlier_fraction > 0.95
+
+
+def test_the_kernel_keeps_outliers_from_pulling_and_zero_weights_are_never_used():
+    rng = np.random.default_rng(1)
+    true = se3(rz=0.05, t=(0.9, 0.1, 0.0))
+    source, target, normals = pair(true, rng)
+    # a third as many again of snow-like clutter near the surfaces, all with weight 1
+    clutter = source[rng.integers(0, len(source), len(source) // 3)] + rng.normal(0, 0.4, (len(source) // 3, 3))
+    cluttered = np.concatenate([source, clutter])
+    start, tree = se3(t=(0.1, -0.1, 0.0)) @ true, KnnIndex(target).tree
+    robust = refine_step(cluttered, np.ones(len(cluttered)), target, normals, tree, start, Refinement(max_iterations=30))
+    plain = refine_step(cluttered, np.ones(len(cluttered)), target, normals, tree, start, Refinement(max_iterations=30, kernel_m=1e3))
+    assert errors(robust.pose, true)[0] < 5e-3
+    assert errors(plain.pose, true)[0] > 2 * errors(robust.pose, true)[0]  # without the kernel the clutter pulls
+    # the same clutter at weight 0 (what the intensity mask does to snow): as if it were not there
+    masked = refine_step(cluttered, np.r_[np.ones(len(source)), np.zeros(len(clutter))], target, normals, tree, start)
+    clean = refine_step(source, np.ones(len(source)), target, normals, tree, start)
+    np.testing.assert_allclose(masked.pose, clean.pose, atol=1e-10)
+
+
+def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
+    rng = np.random.default_rng(2)
+    true = se3(rz=0.03, t=(0.5, 0.0, 0.0))
+    source, target, normals = pair(true, rng, 4096)
+    tree, start = KnnIndex(target).tree, se3(t=(0.05, 0.0, 0.0)) @ true
+    w = rng.uniform(0.1, 1.0, len(source))
+    a = refine_step(source, w, target, normals, tree, start)
+    b = refine_step(source, w * 1e-6, target, normals, tree, start)  # a network whose weights all shrank
+    np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
+    none = refine_step(source, np.zeros(len(source)), target, normals, tree, start)
+    assert none.iterations == 0 and np.array_equal(none.pose, start)
+    far = refine_step(source, w, target, normals, tree, se3(t=(50.0, 0.0, 0.0)))  # no neighbour within 1 m
+    np.testing.assert_array_equal(far.pose, se3(t=(50.0, 0.0, 0.0)))
+    assert far.inlier_fraction == 0.0
+
+
+@pytest.mark.parametrize("bad", [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0)])
+def test_bad_refinement_settings_are_refused(bad):
+    with pytest.raises(ValueError, match="Refinement"):
+        Refinement(**bad)
+    with pytest.raises(ValueError, match="3 source points but 2 weights"):
+        refine_step(np.zeros((3, 3)), np.ones(2), np.zeros((3, 3)), np.zeros((3, 3)), KnnIndex(np.zeros((3, 3))).tree, np.eye(4))
+
+
+def test_odometry_refines_each_streamed_step_toward_the_simulated_motion(exported_small):
+    """The small test model's scene flow is wild (scaled x30): its steps are far off, and the deployed
+    step, refined from the network's step or (guard) from the prior, follows the simulator's poses."""
+    from snowlo.runtime.io import Scan
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.sim.simulator import SimConfig, Simulator
+
+    _, model_dir = exported_small
+    sim = Simulator(SimConfig(frames=5, seed=3, snow="none"))
+    scans = [Scan(points[:, :3], points[:, 3]) for points, _ in map(sim.scan, range(5))]
+    truth = [np.linalg.inv(sim.poses[i]) @ sim.poses[i + 1] for i in range(4)]
+    refined, plain = Odometry(model_dir, threads=1), Odometry(model_dir, threads=1, refinement=None)
+    steps = {"refined": [], "plain": [], "network": []}
+    for scan in scans:
+        refined.register(scan), plain.register(scan)
+        if refined.last.step is not None:
+            assert refined.last.refined is not None and refined.last.refine_iterations >= 1 and plain.last.refined is None
+            steps["refined"].append(refined.last.step), steps["plain"].append(plain.last.step), steps["network"].append(refined.last.raw)
+    err = {k: max(errors(s, t)[0] for s, t in zip(v, truth)) for k, v in steps.items()}
+    assert err["refined"] < 0.05, err  # 5 cm per step against ~1 m of motion
+    assert err["network"] > 4 * err["refined"], err
+    # the pair API refines too: estimate() is the first streamed step, ground-aligned
+    np.testing.assert_allclose(refined.estimate(scans[1], scans[0]), steps["refined"][0], atol=1e-9)
