@@ -142,7 +142,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         else:
             v = SNOWLO_VARIANTS[name]
             alignment, limits = GroundAlignment() if v.ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
-            if v.streamed:  # Variant.streamed
+            if v.streamed:  # a streaming run of its own, as snowlo run does it
                 odometry = Odometry(
                     model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,
                     constant_velocity_prior=v.prior, refinement=v.refine,

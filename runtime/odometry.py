@@ -243,13 +243,13 @@ class Odometry:
                 start = raw if self.postprocess.plausible(raw, *planes) else (np.eye(4) if prior is None else prior)
                 refined = self.refine(current, self._previous, start)
             t2 = time.perf_counter()
-            self.last = self.postprocess(raw if refined is None else refined.pose, *planes)
-            self.last.raw = raw
+            record = self.postprocess(raw if refined is None else refined.pose, *planes)
             if refined is not None:
-                self.last.refined, self.last.refine_iterations = refined.pose, refined.iterations
-            self._world = self._world @ self.last.step
+                record = dataclasses.replace(record, raw=raw, refined=refined.pose, refine_iterations=refined.iterations)
+            self.last = record
+            self._world = self._world @ record.step
             self.timings_ms["refine"] = (t2 - t1) * 1e3 if refined is not None else 0.0
-            self.timings_ms["pose"] = (time.perf_counter() - t0) * 1e3 - self.timings_ms["refine"]  # network + post-processing
+            self.timings_ms["pose"] = (t1 - t0 + time.perf_counter() - t2) * 1e3  # network + post-processing
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
 

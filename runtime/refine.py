@@ -63,7 +63,8 @@ def refine_step(
     base = np.asarray(source_weights, dtype=np.float64).reshape(-1)
     if len(base) != len(src):
         raise ValueError(f"refine_step: {len(src)} source points but {len(base)} weights")
-    mean = base[base > 0].mean() if np.any(base > 0) else 0.0
+    used = base > 0
+    mean = base[used].mean() if used.any() else 0.0
     if not mean > 0 or not np.isfinite(mean):  # nothing to refine on: keep the start
         return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
     base = base / mean  # scale-free: the solve is, but the mean-1 weights keep pinv's rtol meaningful
@@ -84,7 +85,7 @@ def refine_step(
         pose = update @ pose
         if np.linalg.norm(update[:3, 3]) + 10.0 * rotation_angle(update[:3, :3]) < config.min_update_m:
             break
-    inliers = float(np.count_nonzero(near & (base > 0)) / max(1, np.count_nonzero(base > 0)))
+    inliers = float(np.count_nonzero(near & used) / np.count_nonzero(used))
     return RefinedStep(pose, iterations, inliers)
 
 
