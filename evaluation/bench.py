@@ -99,6 +99,7 @@ def runtime_rows(
     """Each onnxruntime graph, the pose estimator, and register() streaming over the scans; with
     ``profile``, each graph's top ops and MACs per run (graph_cost.py)."""
     from ..runtime.odometry import Odometry
+    from ..runtime.refine import refinement_cloud
 
     odo = Odometry(model_dir, threads=threads)
     frames = [odo.prepare(s) for s in scans[:2]]
@@ -115,7 +116,15 @@ def runtime_rows(
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
     network_step = odo.estimate_encoded(encoded[1], encoded[0]).pose
-    rows.append(("refinement: point-to-plane iterations on level 0 (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat)))
+    cloud = frames[0].refinement_cloud
+    refine_cfg = odo.refinement
+    rows.append(
+        (f"refinement cloud: {refine_cfg.voxel_m:g} m voxels within {refine_cfg.range_m:g} m, normals ({len(cloud.xyz)} points; refine.py)",
+         median_ms(lambda: refinement_cloud(scans[0].xyz, scans[0].intensity, refine_cfg, odo.config.mask_ratio if odo.config.use_mask else None), repeat))
+    )  # fmt: skip
+    rows.append(
+        ("refinement: point-to-plane iterations on the clouds (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat))
+    )
     pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
     register = streaming_ms(odo.register, odo.reset, scans, repeat)

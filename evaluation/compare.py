@@ -37,7 +37,7 @@ class Variant(NamedTuple):
 SNOWLO_VARIANTS = {
     "snowlo (runtime)": Variant(),
     "snowlo, no refinement": Variant(refine=None),
-    "snowlo, refinement without W": Variant(refine=Refinement(use_network_weights=False)),
+    "snowlo, refinement from the prior": Variant(refine=Refinement(start_from_network=False)),
     "snowlo, mask off": Variant(mask=False),
     "snowlo, no prior": Variant(prior=False),
     "network + ground alignment": Variant(guard=False, prior=False, refine=None),
@@ -47,7 +47,7 @@ SNOWLO_VARIANTS = {
 BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")  # KISS-ICP where installed
 METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
 REPORT_METHODS = (*SNOWLO_VARIANTS, *BASELINES)
-HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement without W", "snowlo, mask off", "network only", *BASELINES)
+HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement from the prior", "snowlo, mask off", "network only", *BASELINES)
 
 
 @dataclass(frozen=True)
@@ -117,7 +117,6 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     import importlib.util
 
     from snowlo.evaluation.baselines import IcpPointToPlane, KissIcp, constant_velocity
-    from snowlo.runtime.ground import GroundAlignment
     from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry, StepPostprocess
@@ -141,7 +140,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
         else:
             v = SNOWLO_VARIANTS[name]
-            alignment, limits = GroundAlignment() if v.ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
+            alignment, limits = "auto" if v.ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
             if v.streamed:  # a streaming run of its own, as snowlo run does it
                 odometry = Odometry(
                     model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,

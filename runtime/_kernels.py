@@ -100,13 +100,16 @@ def farthest_point_sample_exact(xyz: np.ndarray, m: int, start: int = 0, points_
 
 @njit(cache=True, nogil=True)
 def pca_normals(cloud: np.ndarray, idx: np.ndarray, count: np.ndarray) -> np.ndarray:
-    """Eigenvector of the smallest eigenvalue of each neighbourhood's covariance (unoriented).
+    """(Q, 3) eigenvector of the smallest eigenvalue of each neighbourhood's covariance (unoriented), and
+    (Q,) its middle over its largest eigenvalue: 0 for neighbours on a line (one scan ring: the normal
+    is then any direction across it), 1 for a round patch of a plane.
 
-    ``idx[i, :count[i]]`` are the neighbours of query i in ``cloud``; fewer than 3 give a zero row.
+    ``idx[i, :count[i]]`` are the neighbours of query i in ``cloud``; fewer than 3 give zero rows.
     A loop in numba instead of batched numpy: the (Q, k, 3) temporaries cost 3x more here.
     """
     q = idx.shape[0]
     out = np.zeros((q, 3))
+    spread = np.zeros(q)
     c = np.zeros((3, 3))
     for i in range(q):
         n = count[i]
@@ -136,8 +139,11 @@ def pca_normals(cloud: np.ndarray, idx: np.ndarray, count: np.ndarray) -> np.nda
         c[1, 0] = c[0, 1]
         c[2, 0] = c[0, 2]
         c[2, 1] = c[1, 2]
-        smallest_eigenvector(c, out[i])
-    return out
+        smallest_eigenvector(c, out[i])  # leaves c diagonal: the eigenvalues
+        largest = max(c[0, 0], c[1, 1], c[2, 2])
+        if largest > 0.0:
+            spread[i] = (c[0, 0] + c[1, 1] + c[2, 2] - largest - min(c[0, 0], c[1, 1], c[2, 2])) / largest
+    return out, spread
 
 
 @njit(cache=True, nogil=True)

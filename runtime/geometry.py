@@ -139,6 +139,7 @@ class Frame:
     morans_i: np.ndarray  # (N3,) float32, spherical Moran's I of each superpoint patch
     pyramid: Pyramid
     ground_plane: np.ndarray | None = None  # (4,) from preprocessing, for the runtime's ground alignment
+    refinement_cloud: object | None = None  # refine.RefinementCloud, built by Odometry.prepare when refining
 
     def level_xyz(self, level: int) -> np.ndarray:
         return self.xyz[self.pyramid.level_points[level]]

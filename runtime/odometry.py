@@ -17,6 +17,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import onnxruntime as ort
@@ -28,7 +29,7 @@ from .io import Scan
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
 from .preprocess import PreprocessConfig, frame_from_scan, preprocess
-from .refine import Refinement, refine_step
+from .refine import Refinement, refine_clouds, refinement_cloud
 from .solver import solve_point_to_plane, transform_points
 from .threads import SINGLE_THREADED_BLAS
 
@@ -184,21 +185,22 @@ class Odometry:
         preprocess_config: PreprocessConfig | None = None,
         use_mask: bool | None = None,
         motion_limits: MotionLimits | None = MotionLimits(),
-        ground_alignment: GroundAlignment | None = GroundAlignment(),
+        ground_alignment: GroundAlignment | None | Literal["auto"] = "auto",
         constant_velocity_prior: bool = True,
         points_l0: int | None = None,
         refinement: Refinement | None = Refinement(),
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
-        ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); ``motion_limits=None``
+        ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); "auto": the gate of
+        ``GroundAlignment.after_refinement()`` with the refinement, ``GroundAlignment()`` without; ``motion_limits=None``
         switches the streaming plausibility guard off (motion_guard.py). Both None: the network's poses.
         ``constant_velocity_prior``: ``register`` starts each pair's coarse-to-fine estimate from the
         previous step (as ICP-po2pl and KISS-ICP do), so the network estimates only the change of
         motion; False starts from the identity. ``estimate`` (one pair) always starts from the identity.
         ``points_l0``: run the same graphs at another N0 (point counts are dynamic dims), the levels
         below scaled alike (N0 / 4, / 16, / 64): a speed / accuracy trade-off, timed by ``snowlo bench --points``.
-        ``refinement``: nearest-neighbour point-to-plane iterations after the network (refine.py), in
-        ``register`` and ``estimate``; None: the network's step as it is."""
+        ``refinement``: point-to-plane iterations on each scan's own cloud after the network (refine.py),
+        in ``register`` and ``estimate``; None: the network's step as it is."""
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
@@ -212,6 +214,8 @@ class Odometry:
             name: GraphSession(self.model_dir.graph_path(name), self.model_dir.graph_bytes[name], spec, options) for name, spec in self.model_dir.specs.items()
         }
         self.timings_ms: dict[str, float] = {}
+        if ground_alignment == "auto":
+            ground_alignment = GroundAlignment.after_refinement() if refinement is not None else GroundAlignment()
         self.postprocess = StepPostprocess(ground_alignment, motion_limits)
         self.constant_velocity_prior = constant_velocity_prior
         self.refinement = refinement
@@ -240,7 +244,8 @@ class Odometry:
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step, or from the prior where the guard rejects it
-                start = raw if self.postprocess.plausible(raw, *planes) else (np.eye(4) if prior is None else prior)
+                trusted = self.refinement.start_from_network and self.postprocess.plausible(raw, *planes)
+                start = raw if trusted else (np.eye(4) if prior is None else prior)
                 refined = self.refine(current, self._previous, start)
             t2 = time.perf_counter()
             record = self.postprocess(raw if refined is None else refined.pose, *planes)
@@ -276,7 +281,12 @@ class Odometry:
             pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
             t1 = time.perf_counter()
             frame = frame_from_scan(scan, self.config, preprocessed=pre)
-        return frame, {"preprocess": (t1 - t0) * 1e3, "pyramid": (time.perf_counter() - t1) * 1e3}
+            t2 = time.perf_counter()
+            if self.refinement is not None:  # the scan's own cloud for refine.py, with the model's mask rule
+                mask_ratio = self.config.mask_ratio if self.config.use_mask else None
+                frame.refinement_cloud = refinement_cloud(scan.xyz, scan.intensity, self.refinement, mask_ratio)
+        timings = {"preprocess": (t1 - t0) * 1e3, "pyramid": (t2 - t1) * 1e3, "refine_cloud": (time.perf_counter() - t2) * 1e3}
+        return frame, timings
 
     def encode(self, frame: Frame) -> EncodedFrame:
         t0 = time.perf_counter()
@@ -293,14 +303,11 @@ class Odometry:
         )
 
     def refine(self, source: EncodedFrame, target: EncodedFrame, start: np.ndarray):
-        """refine.py on level 0: the source's mask x the network's weights W, against the target's
-        points, normals and the kd-tree its cost volume already built."""
-        cfg = self.refinement or Refinement()
-        weights = source.frame.mask[source.frame.pyramid.level_points[0]].astype(np.float64)
-        if cfg.use_network_weights:
-            weights = weights * source.weights[0][0]
+        """refine.py: the source scan's cloud into the target's, from ``start``."""
+        if source.frame.refinement_cloud is None or target.frame.refinement_cloud is None:
+            raise ValueError("refine: a frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         with SINGLE_THREADED_BLAS:  # threads.py
-            return refine_step(source.xyz[0], weights, target.xyz[0], target.normals[0], target.index(0).tree, start, cfg)
+            return refine_clouds(source.frame.refinement_cloud, target.frame.refinement_cloud, start, self.refinement or Refinement())
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by

@@ -31,12 +31,12 @@ from .errors import UsageError
 from .files import atomic_directory
 from .io import Scan, ScanError
 from .metrics import evaluate_trajectory
-from .odometry import GroundAlignment, MotionLimits, Odometry, Refinement
+from .odometry import MotionLimits, Odometry, Refinement
 from .poses import format_kitti, format_tum
 from .sources import ScanSequence, open_sequence
 from .threads import SINGLE_THREADED_BLAS
 
-TIMING_COLUMNS = ("read", "preprocess", "pyramid", "encoder", "pose", "refine")
+TIMING_COLUMNS = ("read", "preprocess", "pyramid", "refine_cloud", "encoder", "pose", "refine")
 
 
 @dataclass
@@ -136,7 +136,7 @@ def run_sequence(
     frames = np.arange(start, stop)
     if odometry is None:
         limits = MotionLimits.for_frame_rate(sequence.frame_rate_hz) if guard else None
-        alignment = GroundAlignment() if ground_alignment else None
+        alignment = "auto" if ground_alignment else None  # the gate that suits the refinement setting (Odometry)
         refinement = Refinement() if refine else None
         odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement)
     lidar_poses, timings, replaced, aligned = [], [], {}, 0

@@ -64,6 +64,7 @@ class Preprocessed:
     intensity: np.ndarray | None  # (N0,) float32 or None
     padded: int  # how many of the N0 points are raw points filled in (fewer than N0 voxels)
     ground_plane: np.ndarray | None  # (4,) a, b, c, d with a x + b y + c z + d = 0 (normal up), or None
+    ground_kept: bool = False  # too little off the ground: this frame's points include the ground
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -95,29 +96,23 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         )
     # crop at max_range
     range2 = np.einsum("ij,ij->i", raw, raw)
-    keep = range2 <= cfg.max_range**2
+    in_range = range2 <= cfg.max_range**2
     lap("crop")
     # ground removal
-    plane = fit_ground(raw[keep], cfg.ground_fit)
-    if plane is not None:
-        keep &= np.abs(raw @ plane[:3] + plane[3]) >= cfg.ground_band
+    plane = fit_ground(raw[in_range], cfg.ground_fit)
+    off_ground = np.abs(raw @ plane[:3] + plane[3]) >= cfg.ground_band if plane is not None else None
     lap("ground")
-    if cfg.drop_below_mask is not None and intensity is not None and keep.any():
-        keep &= intensity >= cfg.drop_below_mask * intensity[keep].max()
-    if not keep.any():
-        raise PreprocessError(f"{scan.name}: no points left after cropping at {cfg.max_range} m and ground removal")
-    # voxelise: the mean position and the mean intensity of each voxel
-    kept = raw[keep]
-    vox, vox_i = voxel_downsample(kept, cfg.voxel_size, intensity[keep] if intensity is not None else None)
-    lap("voxel")
-    if cfg.isolated_radius is not None and len(vox) > cfg.isolated_neighbours:
-        vox32 = np.ascontiguousarray(vox, dtype=np.float32)
-        dist, _ = KDTree(vox32, leafsize=16).query(vox32, k=cfg.isolated_neighbours + 1, distance_upper_bound=cfg.isolated_radius)
-        connected = np.isfinite(dist[:, -1])  # the first neighbour is the voxel itself
-        vox, vox_i = vox[connected], (vox_i[connected] if vox_i is not None else None)
-    lap("isolated")
+    keep, vox, vox_i = _surface_voxels(raw, intensity, in_range if off_ground is None else in_range & off_ground, cfg, lap)
+    ground_kept = False
+    if len(vox) < cfg.min_points and off_ground is not None:
+        # a feature-poor frame (an open field: too little off the ground within the crop to register
+        # on): keep the ground for this frame rather than fail the sequence (docs/paper-silent.md)
+        keep, vox, vox_i = _surface_voxels(raw, intensity, in_range, cfg, lap)
+        ground_kept = True
     if len(vox) < cfg.min_points:
-        raise PreprocessError(f"{scan.name}: only {len(vox)} points after voxelisation (need >= {cfg.min_points})")
+        where = f"within {cfg.max_range:g} m" + (", ground included" if ground_kept else "")
+        raise PreprocessError(f"{scan.name}: only {len(vox)} voxels {where} (need >= {cfg.min_points} to register)")
+    kept = raw[keep]
     # sample / pad to exactly num_points, deterministically
     rng = np.random.default_rng(cfg.seed)
     if len(vox) >= num_points:
@@ -125,8 +120,8 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         padded = 0
         pts, pts_i = vox[pick], (vox_i[pick] if vox_i is not None else None)
     else:
-        # fewer voxels than N0: fill up with distinct raw points of the kept (cropped, non-ground)
-        # cloud, denser where the scan is dense; points repeat only if even those run out
+        # fewer voxels than N0: fill up with distinct raw points of the kept (cropped, masked, non-ground
+        # unless ground_kept) cloud, denser where the scan is dense; points repeat only if even those run out
         padded = num_points - len(vox)
         extra = np.sort(rng.choice(len(kept), padded, replace=len(kept) < padded))
         pts = np.concatenate([vox, kept[extra]])
@@ -142,23 +137,49 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         intensity=pts_i.astype(np.float32) if pts_i is not None else None,
         padded=padded,
         ground_plane=plane,
+        ground_kept=ground_kept,
         timings_ms=timings,
     )
+
+
+def _surface_voxels(raw, intensity, keep, cfg: PreprocessConfig, lap) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The points of ``keep`` that pass the mask (``drop_below_mask``), voxelised, isolated voxels
+    dropped: (the kept points' mask, voxel means, voxel intensities)."""
+    if cfg.drop_below_mask is not None and intensity is not None and keep.any():
+        keep = keep & (intensity >= cfg.drop_below_mask * intensity[keep].max())
+    if not keep.any():
+        return keep, np.empty((0, 3)), (np.empty(0) if intensity is not None else None)
+    # voxelise: the mean position and the mean intensity of each voxel
+    vox, vox_i = voxel_downsample(raw[keep], cfg.voxel_size, intensity[keep] if intensity is not None else None)
+    lap("voxel")
+    if cfg.isolated_radius is not None and len(vox) > cfg.isolated_neighbours:
+        vox32 = np.ascontiguousarray(vox, dtype=np.float32)
+        dist, _ = KDTree(vox32, leafsize=16).query(vox32, k=cfg.isolated_neighbours + 1, distance_upper_bound=cfg.isolated_radius)
+        connected = np.isfinite(dist[:, -1])  # the first neighbour is the voxel itself
+        vox, vox_i = vox[connected], (vox_i[connected] if vox_i is not None else None)
+    lap("isolated")
+    return keep, vox, vox_i
 
 
 def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
     """PCA normals at ``query`` from up to ``max_nn`` cloud neighbours within ``radius`` (Open3D's hybrid
     search), flipped to face the origin. Fewer than 3 neighbours: the unit vector towards the sensor."""
+    return normals_and_spread_at(cloud, query, radius, max_nn)[0]
+
+
+def normals_and_spread_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``estimate_normals_at``, with each neighbourhood's spread (middle / largest eigenvalue: 0 a line,
+    1 a disc; _kernels.pca_normals) and its neighbour count."""
     # pykdtree (OpenMP): faster than scipy's cKDTree for this build + 50-NN query (docs/paper-silent.md)
     cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
     dist, idx = KDTree(cloud32, leafsize=16).query(np.ascontiguousarray(query, dtype=np.float32), k=max_nn, distance_upper_bound=radius)
     count = np.isfinite(dist).sum(axis=1)  # missing neighbours come back as inf, sorted last
-    normals = pca_normals(cloud32, idx, count)  # only the first count[i] (valid) neighbours are read
+    normals, spread = pca_normals(cloud32, idx, count)  # only the first count[i] (valid) neighbours are read
     to_sensor = -query / np.maximum(np.linalg.norm(query, axis=1, keepdims=True), 1e-9)
     normals = np.where(count[:, None] >= 3, normals, to_sensor)
     flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
     normals[flip] *= -1
-    return normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    return normals / np.linalg.norm(normals, axis=1, keepdims=True), spread, count
 
 
 def frame_from_scan(scan: Scan, config: ModelConfig, cfg: PreprocessConfig | None = None, preprocessed: Preprocessed | None = None) -> Frame:

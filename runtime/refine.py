@@ -3,19 +3,25 @@
 The network's coarse-to-fine estimate ends with one weighted point-to-plane solve per level against
 its predicted pseudo targets D_l = P_l + SF_l (paper III-C). On scenes unlike its training data the
 scene flow is what fails first (docs/accuracy.md: "network only"), while the geometry it is solved
-against is still there. So the deployed step is refined by a few iterations of the same solve
-(solver.py, paper eq. svd) against the target's own level-0 points:
+against is still there. So the deployed step is refined by iterations of the same solve (solver.py,
+paper eq. svd) against the target scan's own geometry:
 
-    warp P_0 by T -> nearest neighbour q_i of each warped point in Q_0 (the kd-tree the cost volume
-    built) -> residual r_i = n_q . (T p_i - q_i) along the target's normal -> weight
-    w_i = mask_i * W_i * rho(r_i) -> T = solve(w) T, until the update is below ``min_update_m``.
+    warp the source cloud by T -> nearest neighbour q_i of each warped point in the target cloud
+    -> residual r_i = n_q . (T p_i - q_i) along the target's normal -> weight w_i = rho(r_i)
+    -> T = solve(w) T, until the update is below ``min_update_m``.
 
-W is the network's predicted point weight (PPWP), normalised to mean 1; rho is a Geman-McClure kernel
-(as KISS-ICP uses) so that snow the mask missed, moving cars and wrong neighbours fade out instead of
-pulling; pairs farther apart than ``max_distance_m`` get weight 0. The iteration starts from the
-network's step, or, when the motion guard already finds that step implausible, from the
-constant-velocity prior (a wrong start ends in a wrong basin). ``Odometry(refinement=None)`` or
-``snowlo run --no-refine`` is the network's step alone.
+The cloud is not the network's 8,192 level-0 points: on a feature-poor stretch (an open road, a field)
+those are a few hundred voxels padded with repeats, ground removed, within 30 m, and pin x, y and yaw
+weakly. Each scan gets its own ``RefinementCloud`` instead (built while the scan is prepared): every
+``voxel_m`` voxel of the masked scan within ``range_m``, the ground included, with PCA normals; a
+voxel whose neighbours lie on a line (one ring of a sparse sensor on the ground) has no defined
+normal and is left out, since its arbitrary normal tilts roll and pitch (vlp32: 8 deg/100 m of drift).
+
+rho is a Geman-McClure kernel (as KISS-ICP uses) so that snow the mask missed, moving cars and wrong
+neighbours fade out instead of pulling; pairs farther apart than ``max_distance_m`` get weight 0. The
+iteration starts from the network's step, or, when the motion guard already finds that step
+implausible, from the constant-velocity prior (a wrong start ends in a wrong basin).
+``Odometry(refinement=None)`` or ``snowlo run --no-refine`` is the network's step alone.
 """
 
 from __future__ import annotations
@@ -23,21 +29,60 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from pykdtree.kdtree import KDTree
 
+from .geometry import intensity_mask
+from .preprocess import normals_and_spread_at
 from .solver import rotation_angle, solve_point_to_plane, transform_points
+from .voxels import voxel_downsample
 
 
 @dataclass(frozen=True)
 class Refinement:
-    max_iterations: int = 10
+    max_iterations: int = 30  # as ICP-po2pl; a converged step stops after 5-7 (a wrong first step of the network needs ~25)
     max_distance_m: float = 1.0  # a pair farther apart than this is no correspondence (ICP-po2pl's 1 m)
     kernel_m: float = 0.3  # Geman-McClure scale: a 0.3 m residual has weight 1/4
     min_update_m: float = 1e-4  # stop when an update moves no point within 10 m of the sensor by more than this
-    use_network_weights: bool = True  # W of the network (PPWP) in the weights; False: mask and kernel only
+    start_from_network: bool = True  # False: always from the constant-velocity prior (the network unused: an ablation)
+    # the cloud of each scan (RefinementCloud): ICP-po2pl's crop and normals (evaluation/baselines.py),
+    # coarser voxels (a third of the points for the same accuracy on the held-out sets)
+    range_m: float = 60.0
+    voxel_m: float = 0.5
+    normal_radius_m: float = 1.0
+    normal_max_nn: int = 30
+    min_neighbours: int = 5  # a voxel with fewer within normal_radius_m (itself included) has no reliable normal
+    min_spread: float = 0.1  # middle / largest eigenvalue of its neighbourhood below this: a line, no normal
 
     def __post_init__(self):
-        if self.max_iterations < 1 or not self.max_distance_m > 0 or not self.kernel_m > 0 or not self.min_update_m >= 0:
-            raise ValueError(f"Refinement: needs max_iterations >= 1 and positive distances, got {self}")
+        positive = (self.max_distance_m, self.kernel_m, self.range_m, self.voxel_m, self.normal_radius_m)
+        if self.max_iterations < 1 or not all(v > 0 for v in positive) or not self.min_update_m >= 0 or self.normal_max_nn < 3 or not 0 <= self.min_spread <= 1:
+            raise ValueError(f"Refinement: needs max_iterations >= 1, positive distances, normal_max_nn >= 3 and 0 <= min_spread <= 1, got {self}")
+
+
+@dataclass
+class RefinementCloud:
+    """One scan's geometry for the refinement, built once and used as source and then as target."""
+
+    xyz: np.ndarray  # (V, 3) float32 voxel means
+    normals: np.ndarray  # (V, 3) float32, unit, facing the sensor
+    tree: KDTree | None  # over xyz (answers query(points, k=1)); None: no usable voxel
+
+
+def refinement_cloud(xyz: np.ndarray, intensity: np.ndarray | None, config: Refinement = Refinement(), mask_ratio: float | None = None) -> RefinementCloud:
+    """The scan's finite points within ``range_m`` that pass the intensity mask (``mask_ratio``, paper
+    eq. mask; None or no intensity: all), as ``voxel_m`` voxel means with a defined normal."""
+    xyz = np.asarray(xyz)
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN or inf coordinates: a range never <= range_m
+        keep = np.einsum("ij,ij->i", xyz, xyz) <= config.range_m**2
+    if mask_ratio is not None and intensity is not None and keep.any():
+        keep &= intensity_mask(np.nan_to_num(np.asarray(intensity)), mask_ratio)
+    voxels, _ = voxel_downsample(xyz[keep], config.voxel_m)
+    if len(voxels) < config.min_neighbours:  # nothing to register on: refine_clouds keeps the start
+        return RefinementCloud(np.empty((0, 3), np.float32), np.empty((0, 3), np.float32), None)
+    normals, spread, count = normals_and_spread_at(voxels, voxels, config.normal_radius_m, config.normal_max_nn)
+    usable = (count >= config.min_neighbours) & (spread >= config.min_spread)
+    points = np.ascontiguousarray(voxels[usable], dtype=np.float32)
+    return RefinementCloud(points, normals[usable].astype(np.float32), KDTree(points, leafsize=16) if len(points) else None)
 
 
 @dataclass
@@ -89,4 +134,11 @@ def refine_step(
     return RefinedStep(pose, iterations, inliers)
 
 
-__all__ = ["RefinedStep", "Refinement", "refine_step"]
+def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.ndarray, config: Refinement = Refinement()) -> RefinedStep:
+    """``refine_step`` of one scan's cloud into the previous one's, every voxel weighted alike."""
+    if target.tree is None or len(target.xyz) == 0 or len(source.xyz) == 0:
+        return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
+    return refine_step(source.xyz, np.ones(len(source.xyz)), target.xyz, target.normals, target.tree, initial, config)
+
+
+__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "refine_clouds", "refine_step", "refinement_cloud"]

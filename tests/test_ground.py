@@ -109,6 +109,18 @@ def test_align_leaves_the_step_when_it_cannot_trust_the_planes():
     assert align_to_ground(truth, None, target_plane) == (truth, False)
 
 
+def test_the_gate_after_the_refinement_takes_only_what_flat_ground_can_correct():
+    truth = pose(yaw=2.0, t=(1.0, 0.0, 0.0))
+    source_plane, target_plane = planes_for(truth, np.array([0.0, 0.0, 1.0]), 1.73)
+    gate = GroundAlignment.after_refinement()
+    slightly = pose(pitch=0.05) @ truth  # what is left after the refinement on flat ground: corrected
+    aligned, changed = align_to_ground(slightly, source_plane, target_plane, gate)
+    assert changed and np.degrees(rotation_angle(aligned[:3, :3].T @ truth[:3, :3])) < 1e-6
+    tilted = pose(pitch=0.8) @ truth  # two patches of rolling ground 0.8 deg apart: not the same plane
+    assert align_to_ground(tilted, source_plane, target_plane, gate) == (tilted, False)
+    assert align_to_ground(tilted, source_plane, target_plane)[1]  # the network's gate (3 deg) would take it
+
+
 def test_simulated_scans_ground_planes_agree_with_ground_truth():
     """Two scans of the simulator: the ground-truth step is (nearly) a fixed point of the alignment,
     and a step wrong in z, roll and pitch is brought back to it."""

@@ -119,6 +119,22 @@ def test_preprocess_drops_nan_and_inf_points_and_keeps_the_rest(rng):
     np.testing.assert_array_equal(got.normals, want.normals)
 
 
+def test_a_feature_poor_scan_keeps_its_ground_instead_of_failing(rng):
+    """An open field: the ground and three posts within the crop, under 256 voxels off the ground. The
+    frame keeps the ground (flagged) rather than end the sequence; with nothing at all it still fails."""
+    ground = np.c_[rng.uniform(-25, 25, (60000, 2)), np.full(60000, -1.7) + rng.normal(0, 0.01, 60000)]
+    posts = np.concatenate([np.c_[np.full(300, x), np.full(300, 4.0), rng.uniform(-1.7, 1.0, 300)] for x in (3.0, 9.0, 15.0)])
+    xyz = np.concatenate([ground, posts]).astype(np.float32)
+    scan = Scan(xyz, np.full(len(xyz), 0.5, np.float32), name="field")
+    out = preprocess(scan, 4096)
+    assert out.ground_kept and out.xyz.shape == (4096, 3)
+    assert (np.abs(out.xyz[:, 2] + 1.7) < 0.1).mean() > 0.9  # mostly ground points now
+    street = preprocess(Scan(*_cloud(rng)), 4096)
+    assert not street.ground_kept  # a scan with enough off the ground is preprocessed as the paper does
+    with pytest.raises(PreprocessError, match=r"dot: only \d+ voxels within 30 m, ground included \(need >= 256"):
+        preprocess(Scan(xyz[:40], np.full(40, 0.5, np.float32), name="dot"), 4096)
+
+
 def test_folder_natural_order_and_empty_folder(tmp_path):
     for name in ("10.bin", "2.bin", "1.bin", "notes.txt"):
         (tmp_path / name).write_bytes(b"\0" * 16)

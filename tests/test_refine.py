@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from snowlo.runtime.geometry import KnnIndex
-from snowlo.runtime.refine import Refinement, refine_step
+from snowlo.runtime.refine import Refinement, refine_clouds, refine_step, refinement_cloud
 from snowlo.runtime.solver import rotation_angle, transform_points
 
 from .conftest import se3
@@ -91,12 +91,55 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
     assert far.inlier_fraction == 0.0
 
 
-@pytest.mark.parametrize("bad", [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0)])
+@pytest.mark.parametrize(
+    "bad", [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0), dict(voxel_m=0.0), dict(min_spread=1.5), dict(normal_max_nn=2)]
+)
 def test_bad_refinement_settings_are_refused(bad):
     with pytest.raises(ValueError, match="Refinement"):
         Refinement(**bad)
     with pytest.raises(ValueError, match="3 source points but 2 weights"):
         refine_step(np.zeros((3, 3)), np.ones(2), np.zeros((3, 3)), np.zeros((3, 3)), KnnIndex(np.zeros((3, 3))).tree, np.eye(4))
+
+
+def test_refinement_cloud_keeps_planar_voxels_and_drops_lines_masked_far_and_nan_points():
+    rng = np.random.default_rng(4)
+    # a dense floor patch at z = -1.7 (a plane), one sparse ring far out (a line: 2 m from the floor
+    # patch, its voxels see only each other), a dim patch the mask drops, a patch beyond range, NaNs
+    floor = np.c_[rng.uniform(2, 12, (20000, 2)), np.full(20000, -1.7)]
+    angle = rng.uniform(0, 0.5, 3000)
+    ring = np.c_[25 * np.cos(angle), 25 * np.sin(angle), np.full(3000, -1.7)]
+    dim = np.c_[rng.uniform(-12, -2, (5000, 2)), np.full(5000, -1.7)]
+    far = np.c_[rng.uniform(70, 80, (5000, 2)), np.full(5000, -1.7)]
+    xyz = np.concatenate([floor, ring, dim, far, np.full((10, 3), np.nan)]).astype(np.float32)
+    intensity = np.r_[np.full(23000, 0.5), np.full(5000, 0.001), np.full(5010, 0.5)].astype(np.float32)
+    cloud = refinement_cloud(xyz, intensity, Refinement(), mask_ratio=0.01)
+    assert len(cloud.xyz) > 300 and np.isfinite(cloud.xyz).all()
+    assert (cloud.xyz[:, 0] > 1.5).all() and (cloud.xyz[:, 0] < 12.5).all()  # the floor patch only
+    np.testing.assert_allclose(cloud.normals, np.tile([0.0, 0.0, 1.0], (len(cloud.xyz), 1)), atol=1e-3)  # up, towards the sensor
+    with_ring = refinement_cloud(xyz, intensity, Refinement(min_spread=0.0), mask_ratio=0.01)
+    assert (with_ring.xyz[:, 0] > 20).sum() > 5  # the ring's voxels, kept when lines are allowed
+    unmasked = refinement_cloud(xyz, intensity, Refinement(), mask_ratio=None)
+    assert (unmasked.xyz[:, 0] < -1.5).sum() > 100  # the dim patch, kept without the mask
+    empty = refinement_cloud(xyz[:3], None, Refinement())
+    assert len(empty.xyz) == 0 and empty.tree is None
+    start = se3(t=(1.0, 0.0, 0.0))
+    kept = refine_clouds(empty, cloud, start)
+    assert kept.iterations == 0 and np.array_equal(kept.pose, start)
+
+
+def test_refine_clouds_recovers_the_simulated_motion_between_two_scans():
+    """Two scans of the simulator (a real beam pattern, the ground and snow) against its own poses."""
+    from snowlo.sim.simulator import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(frames=3, seed=5, snow="heavy"))
+    (a, _), (b, _) = sim.scan(0), sim.scan(2)
+    truth = np.linalg.inv(sim.poses[0]) @ sim.poses[2]  # scan 2 into scan 0's frame, ~2 m
+    clouds = [refinement_cloud(s[:, :3], s[:, 3], Refinement(), mask_ratio=0.01) for s in (a, b)]
+    start = se3(rz=0.01, t=(0.3, -0.2, 0.05)) @ truth
+    out = refine_clouds(clouds[1], clouds[0], start, Refinement(max_iterations=30))
+    dt, dr = errors(out.pose, truth)
+    assert dt < 0.03 and np.degrees(dr) < 0.1, (dt, np.degrees(dr), out.iterations)
+    assert errors(start, truth)[0] > 10 * dt
 
 
 def test_odometry_refines_each_streamed_step_toward_the_simulated_motion(exported_small):

@@ -46,14 +46,15 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     tum = [line.split() for line in (run_dir / "poses_tum.txt").read_text().splitlines()]
     assert all(len(r) == 8 for r in tum) and [float(r[0]) for r in tum] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
     header = (run_dir / "timings.csv").read_text().splitlines()[0]
-    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,encoder_ms,pose_ms,refine_ms,total_ms,rss_mb"
+    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,refine_cloud_ms,encoder_ms,pose_ms,refine_ms,total_ms,rss_mb"
     rss = [float(line.split(",")[-1]) for line in (run_dir / "timings.csv").read_text().splitlines()[1:]]
     meta = json.loads((run_dir / "metadata.json").read_text())
     assert len(rss) == 6 and all(50 < r <= meta["peak_rss_mb"] + 1 for r in rss)  # resident memory after each frame, MB
     assert meta["timestamps"] == "times.txt" and meta["ground_truth"].endswith("poses.txt")
-    assert meta["ground_alignment"]["max_rotation_deg"] == 3.0 and meta["motion_guard"]["max_translation_m"] == 5.0
-    assert meta["refinement"]["kernel_m"] == 0.3 and meta["refinement"]["use_network_weights"] is True
-    assert 0 < meta["ground_aligned_steps"] <= 5 and summary["ground_aligned_steps"] == meta["ground_aligned_steps"]
+    # with the refinement on, the ground alignment's gate is the tight one (ground.py: after_refinement)
+    assert meta["ground_alignment"]["max_rotation_deg"] == 0.1 and meta["motion_guard"]["max_translation_m"] == 5.0
+    assert meta["refinement"]["kernel_m"] == 0.3 and meta["refinement"]["range_m"] == 60.0 and meta["refinement"]["start_from_network"] is True
+    assert 0 <= meta["ground_aligned_steps"] <= 5 and summary["ground_aligned_steps"] == meta["ground_aligned_steps"]
     assert set(meta["replaced_steps"]) <= {str(i) for i in range(1, 6)}
     assert (out / "latest").resolve() == run_dir.resolve()
     second = run("run", str(model_dir), str(sequence), "--out", str(out), "--max-frames", "3", "--start", "2")
@@ -72,8 +73,9 @@ def test_run_switches_off_the_deployment_steps(sequence, exported_small, tmp_pat
     assert plain.returncode == 0, plain.stderr
     meta = json.loads((out / "latest" / "metadata.json").read_text())
     assert meta["ground_alignment"] == "off" and meta["motion_guard"] == "off" and meta["refinement"] == "off"
-    refine_ms = [float(line.split(",")[6]) for line in (out / "latest" / "timings.csv").read_text().splitlines()[1:]]
-    assert refine_ms == [0.0, 0.0, 0.0]  # no refinement: no time in it
+    rows = [line.split(",") for line in (out / "latest" / "timings.csv").read_text().splitlines()[1:]]
+    assert [float(r[7]) for r in rows] == [0.0, 0.0, 0.0]  # no refinement: no time in it
+    assert all(float(r[4]) < 1.0 for r in rows)  # and no refinement cloud built
     assert meta["ground_aligned_steps"] == 0 and meta["replaced_steps"] == {}
 
 
