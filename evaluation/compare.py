@@ -37,7 +37,7 @@ class Variant(NamedTuple):
 SNOWLO_VARIANTS = {
     "snowlo (runtime)": Variant(),
     "snowlo, no refinement": Variant(refine=None),
-    "snowlo, refinement from the prior": Variant(refine=Refinement(start_from_network=False)),
+    "snowlo, refinement from the prior": Variant(refine=Refinement(starts="prior")),
     "snowlo, mask off": Variant(mask=False),
     "snowlo, no prior": Variant(prior=False),
     "network + ground alignment": Variant(guard=False, prior=False, refine=None),

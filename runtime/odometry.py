@@ -243,10 +243,8 @@ class Odometry:
             raw = self.estimate_encoded(current, self._previous, prior).pose
             t1 = time.perf_counter()
             refined = None
-            if self.refinement is not None:  # from the network's step, or from the prior where the guard rejects it
-                trusted = self.refinement.start_from_network and self.postprocess.plausible(raw, *planes)
-                start = raw if trusted else (np.eye(4) if prior is None else prior)
-                refined = self.refine(current, self._previous, start)
+            if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
+                refined = min((self.refine(current, self._previous, s) for s in self._starts(raw, prior, planes)), key=lambda r: r.cost)
             t2 = time.perf_counter()
             record = self.postprocess(raw if refined is None else refined.pose, *planes)
             if refined is not None:
@@ -257,6 +255,14 @@ class Odometry:
             self.timings_ms["pose"] = (t1 - t0 + time.perf_counter() - t2) * 1e3  # network + post-processing
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
+
+    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes) -> list[np.ndarray]:
+        """Where the refinement starts: the network's step, the prior (identity at the first pair), or both."""
+        prior = np.eye(4) if prior is None else prior
+        how = self.refinement.starts
+        if how == "prior" or not self.postprocess.plausible(raw, *planes):  # a wild step starts nothing
+            return [prior]
+        return [raw, prior] if how == "both" else [raw]
 
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:

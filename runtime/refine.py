@@ -27,6 +27,7 @@ implausible, from the constant-velocity prior (a wrong start ends in a wrong bas
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pykdtree.kdtree import KDTree
@@ -43,7 +44,10 @@ class Refinement:
     max_distance_m: float = 1.0  # a pair farther apart than this is no correspondence (ICP-po2pl's 1 m)
     kernel_m: float = 0.3  # Geman-McClure scale: a 0.3 m residual has weight 1/4
     min_update_m: float = 1e-4  # stop when an update moves no point within 10 m of the sensor by more than this
-    start_from_network: bool = True  # False: always from the constant-velocity prior (the network unused: an ablation)
+    # where each step's iterations start (Odometry.register): "both" refines from the network's step and
+    # from the constant-velocity prior and keeps the lower cost; "network": the network's step where
+    # the motion guard accepts it, else the prior; "prior": the prior alone (the network unused: an ablation)
+    starts: Literal["both", "network", "prior"] = "both"
     # the cloud of each scan (RefinementCloud): ICP-po2pl's crop and normals (evaluation/baselines.py),
     # coarser voxels (a third of the points for the same accuracy on the held-out sets)
     range_m: float = 60.0
@@ -55,6 +59,8 @@ class Refinement:
 
     def __post_init__(self):
         positive = (self.max_distance_m, self.kernel_m, self.range_m, self.voxel_m, self.normal_radius_m)
+        if self.starts not in ("both", "network", "prior"):
+            raise ValueError(f"Refinement: starts must be 'both', 'network' or 'prior', got {self.starts!r}")
         if self.max_iterations < 1 or not all(v > 0 for v in positive) or not self.min_update_m >= 0 or self.normal_max_nn < 3 or not 0 <= self.min_spread <= 1:
             raise ValueError(f"Refinement: needs max_iterations >= 1, positive distances, normal_max_nn >= 3 and 0 <= min_spread <= 1, got {self}")
 
@@ -90,6 +96,7 @@ class RefinedStep:
     pose: np.ndarray  # (4, 4) float64
     iterations: int
     inlier_fraction: float  # of the weighted source points, those with a neighbour within max_distance_m at the end
+    cost: float = 1.0  # the weighted mean kernel loss at the end: rho(r) / rho(inf) in 0..1, 1 for no neighbour
 
 
 def refine_step(
@@ -114,15 +121,19 @@ def refine_step(
         return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
     base = base / mean  # scale-free: the solve is, but the mean-1 weights keep pinv's rtol meaningful
     tgt, normals = np.asarray(target_xyz, dtype=np.float64), np.asarray(target_normals, dtype=np.float64)
-    pose = np.asarray(initial, dtype=np.float64).copy()
-    k2, iterations = config.kernel_m**2, 0
-    for iterations in range(1, config.max_iterations + 1):  # noqa: B007 (the count is returned)
+    k2 = config.kernel_m**2
+
+    def correspond(pose):  # warped points, their neighbours and normals, the residuals, who has one
         warped = transform_points(pose, src)
         distance, nearest = target_tree.query(warped.astype(np.float32), k=1)
         nearest = np.asarray(nearest, dtype=np.int64).reshape(-1)
         near = np.asarray(distance).reshape(-1) < config.max_distance_m
         n, q = normals[nearest], tgt[nearest]
-        residual = np.einsum("ij,ij->i", n, warped - q)
+        return warped, q, n, np.einsum("ij,ij->i", n, warped - q), near
+
+    pose, iterations = np.asarray(initial, dtype=np.float64).copy(), 0
+    for iterations in range(1, config.max_iterations + 1):  # noqa: B007 (the count is returned)
+        warped, q, n, residual, near = correspond(pose)
         weights = base * near * (k2 / (k2 + residual**2)) ** 2  # Geman-McClure IRLS weight
         if not np.any(weights > 0):
             break
@@ -130,8 +141,11 @@ def refine_step(
         pose = update @ pose
         if np.linalg.norm(update[:3, 3]) + 10.0 * rotation_angle(update[:3, :3]) < config.min_update_m:
             break
+    *_, residual, near = correspond(pose)  # at the pose returned
+    loss = np.where(near, residual**2 / (k2 + residual**2), 1.0)  # Geman-McClure, 1 at infinity
+    cost = float(np.sum(base * loss) / np.sum(base))
     inliers = float(np.count_nonzero(near & used) / np.count_nonzero(used))
-    return RefinedStep(pose, iterations, inliers)
+    return RefinedStep(pose, iterations, inliers, cost)
 
 
 def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.ndarray, config: Refinement = Refinement()) -> RefinedStep:

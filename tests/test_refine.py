@@ -92,7 +92,9 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
 
 
 @pytest.mark.parametrize(
-    "bad", [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0), dict(voxel_m=0.0), dict(min_spread=1.5), dict(normal_max_nn=2)]
+    "bad",
+    [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0), dict(voxel_m=0.0), dict(min_spread=1.5)]
+    + [dict(normal_max_nn=2), dict(starts="random")],
 )
 def test_bad_refinement_settings_are_refused(bad):
     with pytest.raises(ValueError, match="Refinement"):

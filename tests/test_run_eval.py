@@ -53,7 +53,7 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     assert meta["timestamps"] == "times.txt" and meta["ground_truth"].endswith("poses.txt")
     # with the refinement on, the ground alignment's gate is the tight one (ground.py: after_refinement)
     assert meta["ground_alignment"]["max_rotation_deg"] == 0.1 and meta["motion_guard"]["max_translation_m"] == 5.0
-    assert meta["refinement"]["kernel_m"] == 0.3 and meta["refinement"]["range_m"] == 60.0 and meta["refinement"]["start_from_network"] is True
+    assert meta["refinement"]["kernel_m"] == 0.3 and meta["refinement"]["range_m"] == 60.0 and meta["refinement"]["starts"] == "both"
     assert 0 <= meta["ground_aligned_steps"] <= 5 and summary["ground_aligned_steps"] == meta["ground_aligned_steps"]
     assert set(meta["replaced_steps"]) <= {str(i) for i in range(1, 6)}
     assert (out / "latest").resolve() == run_dir.resolve()
