@@ -117,6 +117,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
     import importlib.util
 
     from snowlo.evaluation.baselines import IcpPointToPlane, KissIcp, constant_velocity
+    from snowlo.runtime.ground import GroundAlignment
     from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry, StepPostprocess
@@ -140,7 +141,8 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
         else:
             v = SNOWLO_VARIANTS[name]
-            alignment, limits = "auto" if v.ground else None, MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
+            alignment = GroundAlignment.for_refinement(v.refine is not None) if v.ground else None
+            limits = MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
             if v.streamed:  # a streaming run of its own, as snowlo run does it
                 odometry = Odometry(
                     model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,

@@ -123,6 +123,11 @@ class GroundAlignment:
         a 3 deg gate let them tilt good steps (rural road: 0.6 -> 5 % t_rel), so the gate is tight."""
         return cls(max_rotation_deg=0.1, max_translation_m=0.05)
 
+    @classmethod
+    def for_refinement(cls, refining: bool) -> GroundAlignment:
+        """The gate for a step that the refinement solved (``refining``) or that is the network's own."""
+        return cls.after_refinement() if refining else cls()
+
 
 def align_to_ground(
     step: np.ndarray, source_plane: np.ndarray | None, target_plane: np.ndarray | None, limits: GroundAlignment = GroundAlignment()

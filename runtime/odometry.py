@@ -215,7 +215,7 @@ class Odometry:
         }
         self.timings_ms: dict[str, float] = {}
         if ground_alignment == "auto":
-            ground_alignment = GroundAlignment.after_refinement() if refinement is not None else GroundAlignment()
+            ground_alignment = GroundAlignment.for_refinement(refinement is not None)
         self.postprocess = StepPostprocess(ground_alignment, motion_limits)
         self.constant_velocity_prior = constant_velocity_prior
         self.refinement = refinement

@@ -55,6 +55,11 @@ def test_refinement_recovers_the_chosen_transform_from_a_perturbed_start():
     dt, dr = errors(out.pose, true)
     assert dt < 2e-3 and dr < 2e-4, (dt, dr, out.iterations)
     assert 1 < out.iterations < 30 and out.inlier_fraction > 0.95
+    # exact planes: at the true pose the source points beyond the target's extent cost 1 each, and
+    # little else does (a few neighbours across a corner, on the other plane)
+    assert 1.0 - out.inlier_fraction <= out.cost < 1.0 - out.inlier_fraction + 0.02
+    wrong = refine_step(source, np.ones(len(source)), target, normals, KnnIndex(target).tree, start, Refinement(max_iterations=1))
+    assert wrong.cost > out.cost + 0.005, (wrong.cost, out.cost)  # one iteration from 30 cm off: what Odometry's choice of start compares
 
 
 def test_the_kernel_keeps_outliers_from_pulling_and_zero_weights_are_never_used():
@@ -88,7 +93,7 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
     assert none.iterations == 0 and np.array_equal(none.pose, start)
     far = refine_step(source, w, target, normals, tree, se3(t=(50.0, 0.0, 0.0)))  # no neighbour within 1 m
     np.testing.assert_array_equal(far.pose, se3(t=(50.0, 0.0, 0.0)))
-    assert far.inlier_fraction == 0.0
+    assert far.inlier_fraction == 0.0 and far.cost == 1.0
 
 
 @pytest.mark.parametrize(
