@@ -244,7 +244,7 @@ class Odometry:
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
-                refined = min((self.refine(current, self._previous, s) for s in self._starts(raw, prior, planes)), key=lambda r: r.cost)
+                refined = self._refine_best(current, self._previous, self._starts(raw, prior, planes))
             t2 = time.perf_counter()
             record = self.postprocess(raw if refined is None else refined.pose, *planes)
             if refined is not None:
@@ -256,21 +256,26 @@ class Odometry:
         self._previous = current  # its encoder outputs serve again when it is the target
         return self._world.copy()
 
-    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes) -> list[np.ndarray]:
-        """Where the refinement starts: the network's step, the prior (identity at the first pair), or both."""
+    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None) -> list[np.ndarray]:
+        """Where the refinement starts: the network's step, the prior (the identity without one), or both;
+        with ``planes`` (streaming) a step the motion guard rejects is no start."""
         prior = np.eye(4) if prior is None else prior
         how = self.refinement.starts
-        if how == "prior" or not self.postprocess.plausible(raw, *planes):  # a wild step starts nothing
+        if how == "prior" or (planes is not None and not self.postprocess.plausible(raw, *planes)):
             return [prior]
         return [raw, prior] if how == "both" else [raw]
+
+    def _refine_best(self, source: EncodedFrame, target: EncodedFrame, starts: list[np.ndarray]):
+        """The refinement from each start; the one with the lowest robust cost (refine.RefinedStep.cost)."""
+        return min((self.refine(source, target, s) for s in starts), key=lambda r: r.cost)
 
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
         """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
         src, tgt = self.encode(self.prepare(source)), self.encode(self.prepare(target))
         pose = self.estimate_encoded(src, tgt).pose
-        if self.refinement is not None:
-            pose = self.refine(src, tgt, pose).pose
+        if self.refinement is not None:  # as register's first pair: from the network's step and the identity
+            pose = self._refine_best(src, tgt, self._starts(pose, None)).pose
         return self.postprocess.align(pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
 
     # ----- steps -----

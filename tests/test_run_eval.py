@@ -244,3 +244,22 @@ def test_graph_profile_counts_the_macs_of_a_known_product():
     profile = profile_graph("known", model.SerializeToString(), feeds, ort.SessionOptions(), runs=2)
     assert profile.macs == 3 * 40 * 16 * 24 + 50 * 24 * 8
     assert {op for op, _, _ in profile.top_ops()} <= {"MatMul", "Gemm"} and profile.ms_per_run > 0
+
+
+def test_every_row_of_the_accuracy_report_runs_and_the_replayed_rows_match_their_streamed_twins(sequence, exported_small):
+    """compare_methods runs each report row (streamed or replayed) on real scans; a replayed row equals
+    streaming the same settings (the replay takes the gate that an unrefined step gets)."""
+    from snowlo.evaluation.compare import REPORT_METHODS, compare_methods
+    from snowlo.runtime.motion_guard import MotionLimits
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.sources import open_sequence
+
+    _, model_dir = exported_small
+    methods = tuple(m for m in REPORT_METHODS if m != "KISS-ICP")  # an optional peer
+    _, results, _ = compare_methods(model_dir, sequence, threads=1, methods=methods)
+    assert set(results) == set(methods) and all(np.isfinite(r.poses).all() for r in results.values())
+    streamed = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=None)
+    seq = open_sequence(sequence)
+    poses = np.stack([streamed.register(seq.read(i)) for i in range(len(seq))])
+    np.testing.assert_allclose(results["network + ground alignment"].poses, poses, atol=1e-9)
+    assert MotionLimits.for_frame_rate(seq.frame_rate_hz) == MotionLimits()  # 10 Hz: the replay's guard is the default
