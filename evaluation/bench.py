@@ -122,9 +122,7 @@ def runtime_rows(
         (f"refinement cloud: {refine_cfg.voxel_m:g} m voxels within {refine_cfg.range_m:g} m, normals ({len(cloud.xyz)} points; refine.py)",
          median_ms(lambda: refinement_cloud(scans[0].xyz, scans[0].intensity, refine_cfg, odo.config.mask_ratio if odo.config.use_mask else None), repeat))
     )  # fmt: skip
-    rows.append(
-        ("refinement: point-to-plane iterations on the clouds (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat))
-    )
+    rows.append(("refinement: point-to-plane iterations, one start (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat)))
     pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
     register = streaming_ms(odo.register, odo.reset, scans, repeat)
