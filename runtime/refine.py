@@ -108,8 +108,8 @@ def refine_step(
     initial: np.ndarray,
     config: Refinement = Refinement(),
 ) -> RefinedStep:
-    """Refine ``initial`` (source into target) on the points: ``source_weights`` (N,) already holds
-    mask x W (zero: never used); ``target_tree`` answers ``query(points, k=1) -> (distances, indices)``
+    """Refine ``initial`` (source into target) on the points: ``source_weights`` (N,) per point (zero:
+    never used; refine_clouds gives every voxel 1); ``target_tree`` answers ``query(points, k=1) -> (distances, indices)``
     over ``target_xyz`` (pykdtree, as geometry.KnnIndex keeps it)."""
     src = np.asarray(source_xyz, dtype=np.float64)
     base = np.asarray(source_weights, dtype=np.float64).reshape(-1)
