@@ -18,9 +18,10 @@ voxel whose neighbours lie on a line (one ring of a sparse sensor on the ground)
 normal and is left out, since its arbitrary normal tilts roll and pitch (vlp32: 8 deg/100 m of drift).
 
 rho is a Geman-McClure kernel (as KISS-ICP uses) so that snow the mask missed, moving cars and wrong
-neighbours fade out instead of pulling; pairs farther apart than ``max_distance_m`` get weight 0. The
-iteration starts from the network's step, or, when the motion guard already finds that step
-implausible, from the constant-velocity prior (a wrong start ends in a wrong basin).
+neighbours fade out instead of pulling; pairs farther apart than ``max_distance_m`` get weight 0.
+Odometry runs the iterations from the network's step and from the constant-velocity prior and keeps
+the lower ``RefinedStep.cost`` (a wrong start ends in a wrong basin, and either start can be the
+wrong one); a step the motion guard already rejects is no start (``Refinement.starts``).
 ``Odometry(refinement=None)`` or ``snowlo run --no-refine`` is the network's step alone.
 """
 
