@@ -270,8 +270,8 @@ def parity(
         poses = [(p.name, f"{p.rotation_rad:.2e}", f"{p.translation_m:.2e}", _mark(p.ok)) for p in report.poses]
         title = f"poses (<= {tol['rotation_rad']:g} rad, <= {tol['translation_m']:g} m)"
         console.print(_table(title, ("pose", "rotation err (rad)", "translation err (m)", ""), poses, right=(1, 2)))
-        neighbours = [(str(n.level), str(n.queries), str(n.differing), _mark(n.ok)) for n in report.neighbours]
-        console.print(_table("cost-volume neighbour sets: torch search vs runtime kNN", ("level", "query points", "differing", ""), neighbours))
+        neighbours = [(str(n.level), str(n.queries), str(n.differing), str(n.tied), _mark(n.ok)) for n in report.neighbours]
+        console.print(_table("cost-volume neighbour sets: torch search vs runtime kNN", ("level", "query points", "differing", "tied at k-th", ""), neighbours))
     if json_file is not None:
         atomic_write_text(json_file, json.dumps(report.to_dict(), indent=2) + "\n", overwrite=force)
     console.print("[bold green]PARITY OK[/bold green]" if report.ok else "[bold red]PARITY FAILED[/bold red]")

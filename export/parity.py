@@ -39,7 +39,8 @@ class PoseDiff:
 class NeighbourDiff:
     level: int
     queries: int  # query points compared over all pairs
-    differing: int  # query points whose k-neighbour sets differ
+    differing: int  # query points whose k-neighbour sets differ by more than a tie
+    tied: int = 0  # query points whose sets differ only where candidates tie at the k-th distance
 
     @property
     def ok(self) -> bool:
@@ -177,9 +178,24 @@ def _compare_pair(model: SnowLO, odometry: Odometry, source: Frame, target: Fram
         k = model.config.cost_volume_k
         t_idx = model.neighbour_search(torch.from_numpy(tgt_r.xyz[l])[None], torch.from_numpy(warped)[None], k)[0].numpy()
         r_idx = knn(tgt_r.xyz[l], warped, k)
-        differing = int((np.sort(t_idx, axis=1) != np.sort(r_idx, axis=1)).any(axis=1).sum())
-        neighbours.append(NeighbourDiff(l, len(warped), differing))
+        neighbours.append(NeighbourDiff(l, len(warped), *compare_neighbour_sets(tgt_r.xyz[l], warped, t_idx, r_idx)))
     return diffs, poses, neighbours
+
+
+TIE_M = 1e-6  # two float32 searches may order candidates within this of the k-th distance either way
+
+
+def compare_neighbour_sets(ref: np.ndarray, query: np.ndarray, a: np.ndarray, b: np.ndarray, tie_m: float = TIE_M) -> tuple[int, int]:
+    """(differing, tied) query points between two (Q, k) neighbour index sets into ``ref``. A row whose
+    sets differ but whose sorted distances (float64) agree within ``tie_m`` is a tie at the k-th
+    neighbour, where float32 rounding decides, not a different search: both sets are nearest."""
+    rows = np.flatnonzero((np.sort(a, axis=1) != np.sort(b, axis=1)).any(axis=1))
+    ref, query = np.asarray(ref, dtype=np.float64), np.asarray(query, dtype=np.float64)
+    tied = sum(
+        np.allclose(np.sort(np.linalg.norm(ref[a[i]] - query[i], axis=1)), np.sort(np.linalg.norm(ref[b[i]] - query[i], axis=1)), rtol=0.0, atol=tie_m)
+        for i in rows
+    )
+    return len(rows) - tied, tied
 
 
 def _pose_diff(name: str, a: np.ndarray, b: np.ndarray, tol: dict) -> PoseDiff:

@@ -121,10 +121,11 @@ def build_pyramid(xyz: np.ndarray, config: ModelConfig) -> Pyramid:
         fps_idx.append(local)
         levels.append(levels[-1][local])
     pts = [xyz[lv] for lv in levels]
-    group_idx = tuple(knn(pts[l - 1], pts[l], config.grouping_k) for l in (1, 2, 3))
-    up_idx = tuple(knn(pts[l + 1], pts[l], 3) for l in (0, 1, 2))
-    flow_idx = tuple(knn(pts[l], pts[l], config.flow_k) for l in range(4))
-    patch_idx = knn(pts[0], pts[3], config.patch_size)
+    tree = [KnnIndex(p) for p in pts]  # one kd-tree per level serves every search into it
+    group_idx = tuple(tree[l - 1].query(pts[l], config.grouping_k) for l in (1, 2, 3))
+    up_idx = tuple(tree[l + 1].query(pts[l], 3) for l in (0, 1, 2))
+    flow_idx = tuple(tree[l].query(pts[l], config.flow_k) for l in range(4))
+    patch_idx = tree[0].query(pts[3], config.patch_size)
     return Pyramid(tuple(fps_idx), group_idx, patch_idx, up_idx, flow_idx, tuple(levels))
 
 

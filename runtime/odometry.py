@@ -29,7 +29,7 @@ from .io import Scan
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
 from .preprocess import PreprocessConfig, frame_from_scan, preprocess
-from .refine import Refinement, refine_clouds, refinement_cloud
+from .refine import Refinement, motion_at_10m, refine_clouds, refinement_cloud
 from .solver import solve_point_to_plane, transform_points
 from .threads import SINGLE_THREADED_BLAS
 
@@ -257,13 +257,16 @@ class Odometry:
         return self._world.copy()
 
     def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None) -> list[np.ndarray]:
-        """Where the refinement starts: the network's step, the prior (the identity without one), or both;
-        with ``planes`` (streaming) a step the motion guard rejects is no start."""
+        """Where the refinement starts: the network's step, the prior (the identity without one), or both
+        (the network's alone where the two lie within ``Refinement.same_start_m``); with ``planes``
+        (streaming) a step the motion guard rejects is no start."""
         prior = np.eye(4) if prior is None else prior
         how = self.refinement.starts
         if how == "prior" or (planes is not None and not self.postprocess.plausible(raw, *planes)):
             return [prior]
-        return [raw, prior] if how == "both" else [raw]
+        if how == "network" or motion_at_10m(np.linalg.inv(prior) @ raw) < self.refinement.same_start_m:
+            return [raw]
+        return [raw, prior]
 
     def _refine_best(self, source: EncodedFrame, target: EncodedFrame, starts: list[np.ndarray]):
         """The refinement from each start; the one with the lowest robust cost (refine.RefinedStep.cost)."""

@@ -49,6 +49,9 @@ class Refinement:
     # from the constant-velocity prior and keeps the lower cost; "network": the network's step where
     # the motion guard accepts it, else the prior; "prior": the prior alone (the network unused: an ablation)
     starts: Literal["both", "network", "prior"] = "both"
+    # two starts this close (a point 10 m away moved by less, as min_update_m) end in the same basin: the
+    # network's alone is refined (one run of the iterations saved per step where the network agrees with the prior)
+    same_start_m: float = 0.05
     # the cloud of each scan (RefinementCloud): ICP-po2pl's crop and normals (evaluation/baselines.py),
     # coarser voxels (a third of the points for the same accuracy on the held-out sets)
     range_m: float = 60.0
@@ -62,7 +65,14 @@ class Refinement:
         positive = (self.max_distance_m, self.kernel_m, self.range_m, self.voxel_m, self.normal_radius_m)
         if self.starts not in ("both", "network", "prior"):
             raise ValueError(f"Refinement: starts must be 'both', 'network' or 'prior', got {self.starts!r}")
-        if self.max_iterations < 1 or not all(v > 0 for v in positive) or not self.min_update_m >= 0 or self.normal_max_nn < 3 or not 0 <= self.min_spread <= 1:
+        if (
+            self.max_iterations < 1
+            or not all(v > 0 for v in positive)
+            or not self.min_update_m >= 0
+            or not self.same_start_m >= 0
+            or self.normal_max_nn < 3
+            or not 0 <= self.min_spread <= 1
+        ):
             raise ValueError(f"Refinement: needs max_iterations >= 1, positive distances, normal_max_nn >= 3 and 0 <= min_spread <= 1, got {self}")
 
 
@@ -140,13 +150,18 @@ def refine_step(
             break
         update = solve_point_to_plane(warped, q, n, weights)
         pose = update @ pose
-        if np.linalg.norm(update[:3, 3]) + 10.0 * rotation_angle(update[:3, :3]) < config.min_update_m:
+        if motion_at_10m(update) < config.min_update_m:
             break
     *_, residual, near = correspond(pose)  # at the pose returned
     loss = np.where(near, residual**2 / (k2 + residual**2), 1.0)  # Geman-McClure, 1 at infinity
     cost = float(np.sum(base * loss) / np.sum(base))
     inliers = float(np.count_nonzero(near & used) / np.count_nonzero(used))
     return RefinedStep(pose, iterations, inliers, cost)
+
+
+def motion_at_10m(transform: np.ndarray) -> float:
+    """How far ``transform`` moves a point 10 m from the sensor, at most (translation + 10 m x angle)."""
+    return float(np.linalg.norm(transform[:3, 3]) + 10.0 * rotation_angle(transform[:3, :3]))
 
 
 def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.ndarray, config: Refinement = Refinement()) -> RefinedStep:
@@ -156,4 +171,4 @@ def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.
     return refine_step(source.xyz, np.ones(len(source.xyz)), target.xyz, target.normals, target.tree, initial, config)
 
 
-__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "refine_clouds", "refine_step", "refinement_cloud"]
+__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "refine_clouds", "motion_at_10m", "refine_step", "refinement_cloud"]

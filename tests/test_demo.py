@@ -15,16 +15,17 @@ from .conftest import run_cli as run
 WADS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wads-10"  # real scans beside the checkout
 
 
-def test_bundled_checkpoint_is_the_default_architecture():
+def test_bundled_checkpoint_is_the_default_architecture_with_the_superpoint_non_local_block():
     ckpt = bundled_checkpoint()
     if ckpt is None:
         pytest.skip("this checkout ships no trained checkpoint")
     assert ckpt.stat().st_size <= 20 * 2**20
     payload = read_checkpoint(ckpt)
-    # the default architecture as it was trained: before attention_prenorm (the MPWP fix) existed
-    assert ModelConfig.from_saved(payload["config"]) == ModelConfig(attention_prenorm=False)
+    # the default architecture as it was trained (before attention_prenorm, the MPWP fix, existed),
+    # switched to the superpoint non-local block with the same weights (scripts/superpoint_checkpoint.py)
+    assert ModelConfig.from_saved(payload["config"]) == ModelConfig(attention_prenorm=False, nonlocal_variant="superpoint")
     assert "training" not in payload["meta"]  # shipped without optimiser state
-    assert {"recipe", "epochs"} <= set(payload["meta"])
+    assert {"recipe", "epochs", "nonlocal_variant_switched"} <= set(payload["meta"])
 
 
 @pytest.mark.slow

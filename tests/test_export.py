@@ -355,3 +355,16 @@ def test_parity_default_configuration_at_two_point_counts(tmp_path):
     report = check_parity(ckpt, model_dir, test_frames=frames)
     assert report.ok, report.to_dict()
     assert any(d.shape == (1, 4096, 3) for d in report.outputs)
+
+
+def test_neighbour_sets_that_differ_only_where_candidates_tie_are_the_same_search():
+    from snowlo.export.parity import compare_neighbour_sets
+
+    # one query at the origin; reference points at 1, 2, 3 m and two at exactly 4 m, one at 5 m
+    ref = np.array([[1, 0, 0], [0, 2, 0], [0, 0, 3], [4, 0, 0], [0, -4, 0], [5, 0, 0]], dtype=np.float32)
+    query = np.zeros((1, 3), np.float32)
+    nearest = np.array([[0, 1, 2, 3]])
+    assert compare_neighbour_sets(ref, query, nearest, np.array([[2, 1, 0, 3]])) == (0, 0)  # same set, other order
+    assert compare_neighbour_sets(ref, query, nearest, np.array([[0, 1, 2, 4]])) == (0, 1)  # the other 4 m point: a tie
+    assert compare_neighbour_sets(ref, query, nearest, np.array([[0, 1, 2, 5]])) == (1, 0)  # the 5 m point: a different search
+    assert compare_neighbour_sets(ref, query, nearest, np.array([[0, 1, 2, 5]]), tie_m=1.5) == (0, 1)

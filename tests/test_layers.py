@@ -40,3 +40,7 @@ def test_cost_volume_equals_the_mlp_over_concatenated_pairs():
                 rel = tx[b, j] - sx[b, i]
                 literal[b, i] += volume.weightnet(rel) * volume.mlp(torch.cat([sf[b, i], tf[b, j], rel]))
     torch.testing.assert_close(volume(sx, sf, tx, tf, idx), literal, rtol=1e-5, atol=1e-5)
+    # the q_k - p term is split into one per point: at a LiDAR's ranges (both clouds 30 m out, the
+    # same relative positions) the difference of the two float32 terms still gives the same volume
+    far = torch.tensor([30.0, -20.0, 1.5])
+    torch.testing.assert_close(volume(sx + far, sf, tx + far, tf, idx), literal, rtol=1e-4, atol=1e-4)

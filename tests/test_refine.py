@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from snowlo.runtime.geometry import KnnIndex
-from snowlo.runtime.refine import Refinement, refine_clouds, refine_step, refinement_cloud
+from snowlo.runtime.refine import Refinement, motion_at_10m, refine_clouds, refine_step, refinement_cloud
 from snowlo.runtime.solver import rotation_angle, transform_points
 
 from .conftest import se3
@@ -99,7 +99,7 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
 @pytest.mark.parametrize(
     "bad",
     [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0), dict(voxel_m=0.0), dict(min_spread=1.5)]
-    + [dict(normal_max_nn=2), dict(starts="random")],
+    + [dict(normal_max_nn=2), dict(starts="random"), dict(same_start_m=-1.0)],
 )
 def test_bad_refinement_settings_are_refused(bad):
     with pytest.raises(ValueError, match="Refinement"):
@@ -172,3 +172,23 @@ def test_odometry_refines_each_streamed_step_toward_the_simulated_motion(exporte
     assert err["network"] > 4 * err["refined"], err
     # the pair API refines too: estimate() is the first streamed step, ground-aligned
     np.testing.assert_allclose(refined.estimate(scans[1], scans[0]), steps["refined"][0], atol=1e-9)
+
+
+def test_motion_at_10m_is_translation_plus_the_arc_at_10m():
+    step = se3(rz=0.002, t=(0.03, -0.04, 0.0))
+    assert motion_at_10m(step) == pytest.approx(0.05 + 10 * 0.002, rel=1e-9)
+
+
+def test_two_starts_this_close_are_refined_once(exported_small):
+    """``same_start_m``: where the network's step and the prior agree, one start (the network's);
+    where they do not, both; ``starts`` chooses otherwise."""
+    from snowlo.runtime.odometry import Odometry
+
+    _, model_dir = exported_small
+    prior = se3(rz=0.01, t=(1.0, 0.1, 0.0))
+    close, apart = prior @ se3(t=(0.02, 0.0, 0.0)), prior @ se3(t=(0.3, 0.0, 0.0))
+    both = Odometry(model_dir, threads=1)
+    assert [s is close for s in both._starts(close, prior)] == [True]
+    assert [s is apart for s in both._starts(apart, prior)] == [True, False]
+    assert len(Odometry(model_dir, threads=1, refinement=Refinement(same_start_m=0.0))._starts(close, prior)) == 2
+    assert [s is prior for s in Odometry(model_dir, threads=1, refinement=Refinement(starts="prior"))._starts(close, prior)] == [True]
