@@ -73,7 +73,8 @@ class Refinement:
             or self.normal_max_nn < 3
             or not 0 <= self.min_spread <= 1
         ):
-            raise ValueError(f"Refinement: needs max_iterations >= 1, positive distances, normal_max_nn >= 3 and 0 <= min_spread <= 1, got {self}")
+            needs = "max_iterations >= 1, positive distances, min_update_m and same_start_m >= 0, normal_max_nn >= 3 and 0 <= min_spread <= 1"
+            raise ValueError(f"Refinement: needs {needs}, got {self}")
 
 
 @dataclass
@@ -171,4 +172,4 @@ def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.
     return refine_step(source.xyz, np.ones(len(source.xyz)), target.xyz, target.normals, target.tree, initial, config)
 
 
-__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "refine_clouds", "motion_at_10m", "refine_step", "refinement_cloud"]
+__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "motion_at_10m", "refine_clouds", "refine_step", "refinement_cloud"]

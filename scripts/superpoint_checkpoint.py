@@ -9,8 +9,8 @@ mean of the values over all points. The ``superpoint`` variant takes the keys an
 N3 = 128 l3 points instead: the same parameters, so the same state dict, and a mean over 128 FPS
 samples instead of 8192 points. On a simulated hdl64 frame the block's output moves by 3.7 %, the
 encoder graph runs in a third of the time (49 -> 16 ms on 2 cores), and the deployed and network-only
-accuracy of docs/accuracy.md's development sets did not change (docs/accuracy.md, "Which non-local
-variant is shipped"). A checkpoint whose attention has learnt something needs retraining instead.
+accuracy on the seed-904 development sets did not change (docs/paper-silent.md, row "non-local block
+at l0"). A checkpoint whose attention has learnt something needs retraining instead.
 The third argument switches back (the default: superpoint).
 """
 
