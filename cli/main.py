@@ -539,7 +539,7 @@ def accuracy(
     report: Path = typer.Option(Path("docs/accuracy.md"), "--report", help="Markdown file whose results block is rewritten."),
     data_root: Path = typer.Option(Path("accuracy-data"), "--data", help="Where the evaluation sequences are simulated (reused)."),
     frames: int = typer.Option(300, "--frames", min=20, help="Scans per sequence."),
-    seed: int = typer.Option(903, "--seed", help="Simulation seed (never used in training or to choose a setting; 900 and 902 chose the refinement's)."),
+    seed: int = typer.Option(909, "--seed", help="Simulation seed (never used in training or to choose a setting: 900, 902-908 chose the refinement's)."),
     threads: int = typer.Option(None, "--threads", help="onnxruntime intra-op threads."),
 ) -> None:
     """Regenerate the accuracy report: clear and heavy snow, snowlo (with/without mask) vs ICP and constant velocity."""

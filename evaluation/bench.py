@@ -127,6 +127,9 @@ def runtime_rows(
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
     register = streaming_ms(odo.register, odo.reset, scans, repeat)
     rows.append((f"register(): streaming over {len(scans)} scans, per frame", register))
+    if odo.local_map is not None and len(odo.local_map) > 1:  # as the streaming run above left it
+        scans_in_map, points = len(odo.local_map), len(odo.local_map.target().xyz)
+        rows.append((f"local map: {scans_in_map} scans, {points} points (local_map.py, within register)", median_ms(odo.local_map.build, repeat)))
     overlapped = overlapped_ms(odo, scans, repeat)
     rows.append(("snowlo run's loop: next scan prepared while the graphs run, per frame", overlapped))
     # profiled last: its sessions (and their thread pools) exist only after every timing above

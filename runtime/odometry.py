@@ -26,10 +26,11 @@ from .geometry import Frame, KnnIndex
 from .graphs import GraphSpec
 from .ground import GroundAlignment, align_to_ground
 from .io import Scan
+from .local_map import LocalMap
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
 from .preprocess import PreprocessConfig, frame_from_scan, preprocess
-from .refine import Refinement, motion_at_10m, refine_clouds, refinement_cloud
+from .refine import Refinement, RefinementCloud, motion_at_10m, refine_clouds, refinement_cloud
 from .solver import solve_point_to_plane, transform_points
 from .threads import SINGLE_THREADED_BLAS
 
@@ -219,6 +220,10 @@ class Odometry:
         self.postprocess = StepPostprocess(ground_alignment, motion_limits)
         self.constant_velocity_prior = constant_velocity_prior
         self.refinement = refinement
+        # streaming, the refinement's target: the previous scan and the ground of the ones before it (local_map.py)
+        self.local_map = (
+            LocalMap(refinement.map_scans, refinement.map_ground_band_m, refinement.voxel_m, refinement.range_m) if refinement is not None else None
+        )
         self.reset()
 
     # ----- streaming -----
@@ -227,6 +232,8 @@ class Odometry:
         self._world = np.eye(4)
         self.last = StepRecord()
         self.postprocess.reset()
+        if self.local_map is not None:
+            self.local_map.reset()
 
     def register(self, scan: Scan) -> np.ndarray:
         """Add the next scan; returns its world pose (the first scan's sensor frame is the world)."""
@@ -244,7 +251,7 @@ class Odometry:
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
-                refined = self._refine_best(current, self._previous, self._starts(raw, prior, planes))
+                refined = self._refine_best(current, self.local_map.target(), self._starts(raw, prior, planes))
             t2 = time.perf_counter()
             record = self.postprocess(raw if refined is None else refined.pose, *planes)
             if refined is not None:
@@ -254,6 +261,8 @@ class Odometry:
             self.timings_ms["refine"] = (t2 - t1) * 1e3 if refined is not None else 0.0
             self.timings_ms["pose"] = (t1 - t0 + time.perf_counter() - t2) * 1e3  # network + post-processing
         self._previous = current  # its encoder outputs serve again when it is the target
+        if self.local_map is not None:
+            self.local_map.add(current.frame.refinement_cloud, self._world, current.frame.ground_plane)
         return self._world.copy()
 
     def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None) -> list[np.ndarray]:
@@ -268,7 +277,7 @@ class Odometry:
             return [raw]
         return [raw, prior]
 
-    def _refine_best(self, source: EncodedFrame, target: EncodedFrame, starts: list[np.ndarray]):
+    def _refine_best(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, starts: list[np.ndarray]):
         """The refinement from each start; the one with the lowest robust cost (refine.RefinedStep.cost)."""
         return min((self.refine(source, target, s) for s in starts), key=lambda r: r.cost)
 
@@ -316,12 +325,13 @@ class Odometry:
             [frame.level_normals(l) for l in range(4)],
         )
 
-    def refine(self, source: EncodedFrame, target: EncodedFrame, start: np.ndarray):
-        """refine.py: the source scan's cloud into the target's, from ``start``."""
-        if source.frame.refinement_cloud is None or target.frame.refinement_cloud is None:
+    def refine(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, start: np.ndarray):
+        """refine.py: the source scan's cloud into the target's (a frame's, or the local map), from ``start``."""
+        target_cloud = target if isinstance(target, RefinementCloud) else target.frame.refinement_cloud
+        if source.frame.refinement_cloud is None or target_cloud is None:
             raise ValueError("refine: a frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         with SINGLE_THREADED_BLAS:  # threads.py
-            return refine_clouds(source.frame.refinement_cloud, target.frame.refinement_cloud, start, self.refinement or Refinement())
+            return refine_clouds(source.frame.refinement_cloud, target_cloud, start, self.refinement or Refinement())
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by

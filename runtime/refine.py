@@ -17,6 +17,11 @@ weakly. Each scan gets its own ``RefinementCloud`` instead (built while the scan
 voxel whose neighbours lie on a line (one ring of a sparse sensor on the ground) has no defined
 normal and is left out, since its arbitrary normal tilts roll and pitch (vlp32: 8 deg/100 m of drift).
 
+Those iterations see a neighbour only within ``max_distance_m`` (1 m): from a start ~2 m off they settle
+in a nearer, wrong basin. So each start is also refined after a coarse pass (``coarse_distance_m`` = 2 m
+reach, a wider kernel), and the lower cost of the fine pass from the start and the fine pass from the
+coarse pass's end is kept (``refine_clouds``).
+
 rho is a Geman-McClure kernel (as KISS-ICP uses) so that snow the mask missed, moving cars and wrong
 neighbours fade out instead of pulling; pairs farther apart than ``max_distance_m`` get weight 0.
 Odometry runs the iterations from the network's step and from the constant-velocity prior and keeps
@@ -27,7 +32,7 @@ wrong one); a step the motion guard already rejects is no start (``Refinement.st
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -52,6 +57,18 @@ class Refinement:
     # two starts this close (a point 10 m away moved by less, as min_update_m) end in the same basin: the
     # network's alone is refined (one run of the iterations saved per step where the network agrees with the prior)
     same_start_m: float = 0.05
+    # a wider first pass: from a start ~2 m off (a constant-velocity prior lost on an open road, a network step far
+    # off) most true neighbours lie beyond max_distance_m and the iterations settle in a nearer, wrong basin (rural
+    # snow: the fine pass from a near-zero prior 2 m short, at twice the cost of the true pose). A pass with this
+    # reach, coarse_kernel_m scale and at most coarse_iterations finds the basin; the fine pass from its end competes
+    # with the fine pass from the start on cost (refine_clouds). None: the fine pass alone.
+    coarse_distance_m: float | None = 2.0
+    coarse_kernel_m: float = 0.6
+    coarse_iterations: int = 15
+    # streaming, the target is the previous scan's cloud plus, where it has no point, the ground (within
+    # map_ground_band_m of each scan's own ground plane) of the map_scans - 1 scans before it (local_map.py); 1: the previous scan alone
+    map_scans: int = 5
+    map_ground_band_m: float = 0.5
     # the cloud of each scan (RefinementCloud): ICP-po2pl's crop and normals (evaluation/baselines.py),
     # coarser voxels (a third of the points for the same accuracy on the held-out sets)
     range_m: float = 60.0
@@ -62,18 +79,23 @@ class Refinement:
     min_spread: float = 0.1  # middle / largest eigenvalue of its neighbourhood below this: a line, no normal
 
     def __post_init__(self):
-        positive = (self.max_distance_m, self.kernel_m, self.range_m, self.voxel_m, self.normal_radius_m)
+        positive = (self.max_distance_m, self.kernel_m, self.coarse_kernel_m, self.map_ground_band_m, self.range_m, self.voxel_m, self.normal_radius_m)
+        if self.coarse_distance_m is not None and not self.coarse_distance_m > 0:
+            raise ValueError(f"Refinement: coarse_distance_m must be positive or None, got {self.coarse_distance_m}")
         if self.starts not in ("both", "network", "prior"):
             raise ValueError(f"Refinement: starts must be 'both', 'network' or 'prior', got {self.starts!r}")
         if (
             self.max_iterations < 1
+            or self.coarse_iterations < 1
+            or self.map_scans < 1
             or not all(v > 0 for v in positive)
             or not self.min_update_m >= 0
             or not self.same_start_m >= 0
             or self.normal_max_nn < 3
             or not 0 <= self.min_spread <= 1
         ):
-            needs = "max_iterations >= 1, positive distances, min_update_m and same_start_m >= 0, normal_max_nn >= 3 and 0 <= min_spread <= 1"
+            needs = "max_iterations, coarse_iterations and map_scans >= 1, positive distances, min_update_m and same_start_m >= 0, "
+            needs += "normal_max_nn >= 3 and 0 <= min_spread <= 1"
             raise ValueError(f"Refinement: needs {needs}, got {self}")
 
 
@@ -166,10 +188,25 @@ def motion_at_10m(transform: np.ndarray) -> float:
 
 
 def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.ndarray, config: Refinement = Refinement()) -> RefinedStep:
-    """``refine_step`` of one scan's cloud into the previous one's, every voxel weighted alike."""
+    """One scan's cloud into the previous one's, every voxel weighted alike: the fine
+    pass from ``initial``, and with ``coarse_distance_m`` the fine pass from the coarse pass's end where
+    that ends elsewhere (beyond ``same_start_m``); the lower cost is kept, its iterations counting all passes."""
     if target.tree is None or len(target.xyz) == 0 or len(source.xyz) == 0:
         return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
-    return refine_step(source.xyz, np.ones(len(source.xyz)), target.xyz, target.normals, target.tree, initial, config)
+    weights = np.ones(len(source.xyz))
+
+    def run(start: np.ndarray, pass_config: Refinement) -> RefinedStep:
+        return refine_step(source.xyz, weights, target.xyz, target.normals, target.tree, start, pass_config)
+
+    fine = run(initial, config)
+    if config.coarse_distance_m is None:
+        return fine
+    coarse = run(initial, replace(config, max_distance_m=config.coarse_distance_m, kernel_m=config.coarse_kernel_m, max_iterations=config.coarse_iterations))
+    if motion_at_10m(np.linalg.inv(fine.pose) @ coarse.pose) < config.same_start_m:  # the same basin
+        return replace(fine, iterations=fine.iterations + coarse.iterations)
+    from_coarse = run(coarse.pose, config)
+    best = min(fine, from_coarse, key=lambda r: r.cost)
+    return replace(best, iterations=fine.iterations + coarse.iterations + from_coarse.iterations)
 
 
 __all__ = ["RefinedStep", "Refinement", "RefinementCloud", "motion_at_10m", "refine_clouds", "refine_step", "refinement_cloud"]

@@ -20,6 +20,7 @@ from snowlo.model import FrameInputs, ModelConfig, SnowLO, load_checkpoint, save
 from snowlo.runtime.geometry import prepare_frame
 from snowlo.runtime.manifest import MANIFEST_FORMAT, ModelDirError, open_model_dir, sha256_file
 from snowlo.runtime.odometry import InputError, Odometry
+from snowlo.runtime.refine import Refinement
 from snowlo.sim.synthetic import scene_points, se3, synthetic_frames
 
 from .conftest import pair_frames
@@ -291,8 +292,10 @@ def test_runtime_runs_where_torch_open3d_and_matplotlib_cannot_be_imported(small
 
 def test_streaming_register_runs_the_encoder_once_per_frame(small):
     _, model_dir = small
-    # the guard needs history that estimate() has not; estimate() starts from the identity, so no prior here
-    odo = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False)
+    # the guard needs history that estimate() has not; estimate() starts from the identity, so no prior here;
+    # and estimate() refines against the one target scan, so no local map either (map_scans=1)
+    one_scan = Refinement(map_scans=1)
+    odo = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=one_scan)
     rng = np.random.default_rng(3)
     from snowlo.runtime import Scan
 
@@ -313,8 +316,13 @@ def test_streaming_register_runs_the_encoder_once_per_frame(small):
         want = want @ rel
         np.testing.assert_allclose(worlds[i + 1], want, atol=1e-9)
     # and a second run over the same scans gives the same poses, bit for bit
-    again = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False)
+    again = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=one_scan)
     np.testing.assert_array_equal(np.array([again.register(s) for s in scans]), np.array(worlds))
+    # with the local map (the default) the streamed poses are as deterministic, and differ from the pairwise ones
+    mapped = [Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False) for _ in range(2)]
+    runs = [np.array([o.register(s) for s in scans]) for o in mapped]
+    np.testing.assert_array_equal(runs[0], runs[1])
+    assert not np.allclose(runs[0][-1], worlds[-1], atol=1e-9)
 
 
 def test_the_constant_velocity_prior_starts_each_step_from_the_previous_one_as_torch_does(small):

@@ -99,7 +99,8 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
 @pytest.mark.parametrize(
     "bad",
     [dict(max_iterations=0), dict(max_distance_m=0.0), dict(kernel_m=-1.0), dict(min_update_m=-1.0), dict(voxel_m=0.0), dict(min_spread=1.5)]
-    + [dict(normal_max_nn=2), dict(starts="random"), dict(same_start_m=-1.0)],
+    + [dict(normal_max_nn=2), dict(starts="random"), dict(same_start_m=-1.0), dict(coarse_distance_m=0.0), dict(coarse_kernel_m=0.0)]
+    + [dict(coarse_iterations=0), dict(map_scans=0), dict(map_ground_band_m=0.0)],
 )
 def test_bad_refinement_settings_are_refused(bad):
     with pytest.raises(ValueError, match="Refinement"):
@@ -147,6 +148,29 @@ def test_refine_clouds_recovers_the_simulated_motion_between_two_scans():
     dt, dr = errors(out.pose, truth)
     assert dt < 0.03 and np.degrees(dr) < 0.1, (dt, np.degrees(dr), out.iterations)
     assert errors(start, truth)[0] > 10 * dt
+
+
+def test_the_coarse_pass_finds_a_basin_the_fine_pass_misses_from_a_start_far_off():
+    """Scans 0 and 2 of a simulated street (1.65 m apart) from the identity, as a lost prior would start:
+    the fine pass alone settles 1.8 m off; with the coarse pass the step is found, at a lower cost."""
+    from snowlo.sim.simulator import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(frames=3, seed=6, snow="heavy"))
+    (a, _), (b, _) = sim.scan(0), sim.scan(2)
+    truth = np.linalg.inv(sim.poses[0]) @ sim.poses[2]
+    clouds = [refinement_cloud(s[:, :3], s[:, 3], Refinement(), mask_ratio=0.01) for s in (a, b)]
+    fine = refine_clouds(clouds[1], clouds[0], np.eye(4), Refinement(coarse_distance_m=None))
+    both = refine_clouds(clouds[1], clouds[0], np.eye(4), Refinement())
+    assert errors(np.eye(4), truth)[0] > 1.5
+    assert errors(fine.pose, truth)[0] > 0.5, errors(fine.pose, truth)
+    dt, dr = errors(both.pose, truth)
+    assert dt < 0.03 and np.degrees(dr) < 0.1, (dt, np.degrees(dr))
+    assert both.cost < fine.cost and both.iterations > fine.iterations  # the passes' iterations all count
+    # from a start in the right basin the coarse pass ends where the fine one does: the fine result stands
+    near = se3(rz=0.005, t=(0.1, 0.05, 0.0)) @ truth
+    assert refine_clouds(clouds[1], clouds[0], near, Refinement()).pose == pytest.approx(
+        refine_clouds(clouds[1], clouds[0], near, Refinement(coarse_distance_m=None)).pose, abs=1e-3
+    )
 
 
 def test_odometry_refines_each_streamed_step_toward_the_simulated_motion(exported_small):

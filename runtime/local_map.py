@@ -1,0 +1,81 @@
+"""The refinement's target in streaming: the previous scan and the ground of the few before it (paper silent).
+
+One scan is a poor target on open ground: its rings sample the ground every few metres, and the next
+scan's rings lie at the same ranges from the sensor, so on rolling ground the nearest neighbour of a
+ring point is the same ring of the previous scan whatever the vehicle did, and the refinement is drawn
+towards zero motion (a rural road: the wrong step's cost below the true one's). Scans taken from other
+positions fill the ground between the rings, as KISS-ICP's local map does. Here the map is the previous
+scan's refinement cloud, every point, plus the points of the ``Refinement.map_scans - 1`` scans before it
+that lie within ``map_ground_band_m`` of their own scan's ground plane, each scan placed by its world
+pose, in the previous scan's frame, where the previous scan has no point within the voxel (``voxel_m``).
+Only the ground is taken from older scans: falling snow is elsewhere in each scan, and older scans'
+snow in the map pulled the heavy-snow drives off (docs/accuracy.md). Each point keeps its own scan's
+normal (rotated), so nothing is recomputed.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+from pykdtree.kdtree import KDTree
+
+from .refine import RefinementCloud
+from .solver import transform_points
+
+
+class LocalMap:
+    """``add(cloud, world_pose, ground_plane)`` per registered scan; ``target()``: the map in the newest scan's frame."""
+
+    def __init__(self, scans: int, ground_band_m: float, voxel_m: float, range_m: float):
+        self.ground_band_m, self.voxel_m, self.range_m = ground_band_m, voxel_m, range_m
+        self._scans: deque[tuple[RefinementCloud, np.ndarray, np.ndarray | None]] = deque(maxlen=scans)
+        self._target: RefinementCloud | None = None  # built on first use after each add
+
+    def reset(self) -> None:
+        self._scans.clear()
+        self._target = None
+
+    def __len__(self) -> int:
+        return len(self._scans)
+
+    def add(self, cloud: RefinementCloud, world_pose: np.ndarray, ground_plane: np.ndarray | None) -> None:
+        """``ground_plane`` (a, b, c, d) in the scan's frame, or None: the scan serves only as the newest."""
+        self._scans.append((cloud, np.asarray(world_pose, dtype=np.float64), ground_plane))
+        self._target = None
+
+    def target(self) -> RefinementCloud:
+        """``build()``, once per added scan."""
+        if self._target is None:
+            self._target = self.build()
+        return self._target
+
+    def build(self) -> RefinementCloud:
+        """The map in the newest scan's frame (its cloud itself where no older scan adds a point)."""
+        newest, newest_pose, _ = self._scans[-1]
+        to_newest = np.linalg.inv(newest_pose)
+        xyz, normals = [newest.xyz.astype(np.float64)], [newest.normals.astype(np.float64)]
+        for cloud, pose, plane in reversed(list(self._scans)[:-1]):  # newer first: each voxel keeps its first point
+            if plane is None:
+                continue
+            ground = np.abs(cloud.xyz.astype(np.float64) @ plane[:3] + plane[3]) < self.ground_band_m
+            relative = to_newest @ pose
+            points = transform_points(relative, cloud.xyz[ground].astype(np.float64))
+            near = np.einsum("ij,ij->i", points, points) <= self.range_m**2  # of the newest scan's sensor
+            xyz.append(points[near])
+            normals.append(cloud.normals[ground][near].astype(np.float64) @ relative[:3, :3].T)
+        if len(xyz) == 1 or len(newest.xyz) == 0:
+            return newest
+        xyz, normals = np.concatenate(xyz), np.concatenate(normals)
+        cell = np.floor(xyz / self.voxel_m).astype(np.int64)
+        cell -= cell.min(axis=0)
+        extent = cell.max(axis=0) + 1
+        key = cell[:, 0] + extent[0] * (cell[:, 1] + extent[1] * cell[:, 2])
+        _, first = np.unique(key, return_index=True)  # each voxel's first point: the newest scan's where it has one
+        older = np.sort(first[first >= len(newest.xyz)])  # voxels the newest scan leaves empty
+        keep = np.concatenate([np.arange(len(newest.xyz)), older])  # every point of the newest scan, in its order
+        points = np.ascontiguousarray(xyz[keep], dtype=np.float32)
+        return RefinementCloud(points, normals[keep].astype(np.float32), KDTree(points, leafsize=16))
+
+
+__all__ = ["LocalMap"]

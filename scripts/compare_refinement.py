@@ -1,0 +1,81 @@
+"""The deployed odometry with the default refinement and with changed settings, on the same sequences.
+
+    .venv/bin/python scripts/compare_refinement.py MODEL_DIR SEQ_DIR... [--set FIELD=VALUE ...]
+
+Each SEQ_DIR is a simulated sequence with ground truth (``snowlo simulate``, or the folders that
+``snowlo accuracy --seed N`` writes into accuracy-data/). Prints t_rel %, r_rel deg/100 m and the motion
+guard's replacements for "snowlo (runtime)" with ``Refinement()`` and with ``Refinement(FIELD=VALUE, ...)``,
+one line per sequence. It is how the refinement's settings were chosen on development seeds
+(docs/paper-silent.md, rows on the refinement), e.g. ``--set coarse_distance_m=None`` or ``--set map_scans=1``.
+``--time N`` also registers the first N scans of each sequence with both settings, scan by scan in turn
+in one process (so the machine's drift hits both alike), and prints the median ms per frame of the
+refinement and of ``register``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import statistics
+import time
+from pathlib import Path
+
+from snowlo.evaluation import compare
+from snowlo.runtime.refine import Refinement
+
+
+def parse_setting(text: str) -> tuple[str, object]:
+    field, _, value = text.partition("=")
+    if field not in Refinement.__dataclass_fields__:
+        raise SystemExit(f"--set {text}: Refinement has no field {field!r}")
+    try:
+        return field, ast.literal_eval(value)
+    except (ValueError, SyntaxError):
+        return field, value  # a string, e.g. starts=prior
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("model_dir", type=Path)
+    parser.add_argument("sequences", type=Path, nargs="+")
+    parser.add_argument("--set", dest="settings", action="append", default=[], type=parse_setting, metavar="FIELD=VALUE")
+    parser.add_argument("--time", type=int, default=0, metavar="N", help="also time both on the first N scans, interleaved")
+    args = parser.parse_args()
+    changed = Refinement(**dict(args.settings))
+    rows = {"default": compare.Variant(), "changed": compare.Variant(refine=changed)}
+    print(f"changed: {changed}")
+    for seq in args.sequences:
+        cells = []
+        for label, variant in rows.items():
+            compare.SNOWLO_VARIANTS[label] = variant  # compare_methods looks a snowlo row up by name
+            r = compare.compare_methods(args.model_dir, seq, methods=(label,))[1][label]
+            cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d}")
+        print(f"{seq.name:40s} " + " | ".join(cells), flush=True)
+        if args.time:
+            print(" " * 41 + interleaved_timing(args.model_dir, seq, {"default": Refinement(), "changed": changed}, args.time), flush=True)
+
+
+def interleaved_timing(model_dir: Path, seq_dir: Path, settings: dict[str, Refinement], frames: int) -> str:
+    from snowlo.runtime.motion_guard import MotionLimits
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.sources import open_sequence
+
+    seq = open_sequence(seq_dir)
+    limits = MotionLimits.for_frame_rate(seq.frame_rate_hz)
+    runs = {label: Odometry(model_dir, refinement=r, motion_limits=limits) for label, r in settings.items()}
+    refine_ms, register_ms = {label: [] for label in runs}, {label: [] for label in runs}
+    for i in range(min(frames, len(seq))):
+        scan = seq.read(i)
+        for label, odometry in runs.items():
+            t0 = time.perf_counter()
+            odometry.register(scan)
+            if i:  # the first scan has no pair
+                register_ms[label].append((time.perf_counter() - t0) * 1e3)
+                refine_ms[label].append(odometry.timings_ms["refine"])
+    return " | ".join(
+        f"{label} refine {statistics.median(refine_ms[label]):5.1f} ms, register {statistics.median(register_ms[label]):5.1f} ms" for label in runs
+    )
+
+
+if __name__ == "__main__":
+    main()
