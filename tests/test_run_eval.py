@@ -223,6 +223,8 @@ def test_bench_profile_counts_the_graphs_macs_and_names_their_top_ops(sequence, 
     assert graphs["encoder"]["macs"] > n0 * n0 * 2 * width  # at least the l0 attention's Q K^T and A V
     assert all(g["ms"] > 0 and g["macs"] > 0 and g["top_ops"] for g in graphs.values())
     assert all(0 < sum(o["share"] for o in g["top_ops"]) <= 1 + 1e-9 for g in graphs.values())
+    local_map = [ms for name, ms in report["median_ms"].items() if name.startswith("local map: 3 scans")]  # the streaming run's map
+    assert len(local_map) == 1 and local_map[0] > 0
 
 
 def test_graph_profile_counts_the_macs_of_a_known_product():
