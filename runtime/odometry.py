@@ -241,6 +241,8 @@ class Odometry:
 
     def register_frame(self, frame: Frame) -> np.ndarray:
         """``register`` for a scan already through ``prepare`` (which may run ahead, in another thread)."""
+        if self.refinement is not None and frame.refinement_cloud is None:
+            raise ValueError("register_frame: the frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         current = self.encode(frame)
         prior = self.last.step if self.constant_velocity_prior else None  # the previous step used (None at first)
         self.last = StepRecord()

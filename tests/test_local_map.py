@@ -85,6 +85,9 @@ def test_odometry_streams_into_the_map_and_starts_afresh_after_reset(exported_sm
     assert np.linalg.norm(poses[-1][:3, 3] - truth[:3, 3]) < 0.1  # three steps of ~1 m each, against the map
     odo.reset()
     assert len(odo.local_map) == 0
-    assert Odometry(model_dir, threads=1, refinement=None).local_map is None
+    plain = Odometry(model_dir, threads=1, refinement=None)
+    assert plain.local_map is None
+    with pytest.raises(ValueError, match="no refinement cloud"):  # a frame prepared without one, as a refining odometry's input
+        odo.register_frame(plain.prepare(scans[0]))
     with pytest.raises(ValueError, match="map_scans"):
         Refinement(map_scans=0)
