@@ -22,6 +22,7 @@ from pykdtree.kdtree import KDTree
 
 from .refine import RefinementCloud
 from .solver import transform_points
+from .voxels import cell_keys
 
 
 class LocalMap:
@@ -29,7 +30,7 @@ class LocalMap:
 
     def __init__(self, scans: int, ground_band_m: float, voxel_m: float, range_m: float):
         self.ground_band_m, self.voxel_m, self.range_m = ground_band_m, voxel_m, range_m
-        self._scans: deque[tuple[RefinementCloud, np.ndarray, np.ndarray | None]] = deque(maxlen=scans)
+        self._scans: deque[tuple[RefinementCloud, np.ndarray, tuple[np.ndarray, np.ndarray] | None]] = deque(maxlen=scans)
         self._target: RefinementCloud | None = None  # built on first use after each add
 
     def reset(self) -> None:
@@ -41,7 +42,12 @@ class LocalMap:
 
     def add(self, cloud: RefinementCloud, world_pose: np.ndarray, ground_plane: np.ndarray | None) -> None:
         """``ground_plane`` (a, b, c, d) in the scan's frame, or None: the scan serves only as the newest."""
-        self._scans.append((cloud, np.asarray(world_pose, dtype=np.float64), ground_plane))
+        xyz = cloud.xyz.astype(np.float64)
+        ground = None  # its points within the band, selected once: what it adds to the map while older
+        if ground_plane is not None:
+            band = np.abs(xyz @ ground_plane[:3] + ground_plane[3]) < self.ground_band_m
+            ground = (xyz[band], cloud.normals[band].astype(np.float64))
+        self._scans.append((cloud, np.asarray(world_pose, dtype=np.float64), ground))
         self._target = None
 
     def target(self) -> RefinementCloud:
@@ -55,22 +61,19 @@ class LocalMap:
         newest, newest_pose, _ = self._scans[-1]
         to_newest = np.linalg.inv(newest_pose)
         xyz, normals = [newest.xyz.astype(np.float64)], [newest.normals.astype(np.float64)]
-        for cloud, pose, plane in reversed(list(self._scans)[:-1]):  # newer first: each voxel keeps its first point
-            if plane is None:
+        for _, pose, ground in reversed(list(self._scans)[:-1]):  # newer first: each voxel keeps its first point
+            if ground is None:
                 continue
-            ground = np.abs(cloud.xyz.astype(np.float64) @ plane[:3] + plane[3]) < self.ground_band_m
             relative = to_newest @ pose
-            points = transform_points(relative, cloud.xyz[ground].astype(np.float64))
+            points = transform_points(relative, ground[0])
             near = np.einsum("ij,ij->i", points, points) <= self.range_m**2  # of the newest scan's sensor
             xyz.append(points[near])
-            normals.append(cloud.normals[ground][near].astype(np.float64) @ relative[:3, :3].T)
+            normals.append(ground[1][near] @ relative[:3, :3].T)
         if len(xyz) == 1 or len(newest.xyz) == 0:
             return newest
         xyz, normals = np.concatenate(xyz), np.concatenate(normals)
-        cell = np.floor(xyz / self.voxel_m).astype(np.int64)
-        cell -= cell.min(axis=0)
-        extent = cell.max(axis=0) + 1
-        key = cell[:, 0] + extent[0] * (cell[:, 1] + extent[1] * cell[:, 2])
+        cell = np.floor(xyz.T / self.voxel_m).astype(np.int64)
+        key, _ = cell_keys(cell - cell.min(axis=1, keepdims=True))
         _, first = np.unique(key, return_index=True)  # each voxel's first point: the newest scan's where it has one
         older = np.sort(first[first >= len(newest.xyz)])  # voxels the newest scan leaves empty
         keep = np.concatenate([np.arange(len(newest.xyz)), older])  # every point of the newest scan, in its order

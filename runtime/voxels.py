@@ -14,6 +14,12 @@ import numpy as np
 _DENSE_CELLS_PER_POINT = 4
 
 
+def cell_keys(cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One int64 key per point from its (3, N) non-negative voxel indices (x fastest), and the grid's extent."""
+    extent = cell.max(axis=1) + 1
+    return cell[0] + extent[0] * (cell[1] + extent[1] * cell[2]), extent  # < 2^63 for any scan extent
+
+
 def voxel_downsample(points: np.ndarray, voxel: float, values: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """(V, 3) float64 voxel means of ``points`` (N, 3), and of ``values`` (N,) when given."""
     if len(points) == 0:
@@ -23,8 +29,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, values: np.ndarray | None
     axes = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
     origin = axes.min(axis=1) - 0.5 * voxel
     cell = np.floor((axes - origin[:, None]) / voxel).astype(np.int64)
-    extent = cell.max(axis=1) + 1
-    key = cell[0] + extent[0] * (cell[1] + extent[1] * cell[2])  # < 2^63 for any scan extent
+    key, extent = cell_keys(cell)
     cells = int(np.prod(extent))
     values = np.asarray(values, dtype=np.float64) if values is not None else None
     if cells <= _DENSE_CELLS_PER_POINT * len(key):
