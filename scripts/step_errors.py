@@ -70,7 +70,8 @@ def main() -> None:
             true_step = np.linalg.inv(truth[i - 1]) @ truth[i]
             rec = odometry.last
             off = lambda step: motion_at_10m(np.linalg.inv(true_step) @ step) if step is not None else float("nan")  # noqa: E731
-            line = f"{i:4d} true {np.linalg.norm(true_step[:3, 3]):5.2f} m | off: network {off(rec.raw):7.2f}, refined {off(rec.refined):6.2f}, used {off(rec.step):6.2f}"
+            line = f"{i:4d} true {np.linalg.norm(true_step[:3, 3]):5.2f} m"
+            line += f" | off: network {off(rec.raw):7.2f}, refined {off(rec.refined):6.2f}, used {off(rec.step):6.2f}"
             line += f" | {rec.refine_iterations:2d} iterations" + (f" | guard: {rec.replaced}" if rec.replaced else "")
             if args.costs:
                 line += " | " + costs(current, previous, true_step, odometry.refinement or Refinement())
