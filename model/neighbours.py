@@ -2,7 +2,9 @@
 
 ``TorchKnn`` (default) is exact brute force on tensors; ``HostKnn`` calls the runtime's
 ``geometry.knn`` (pykdtree), i.e. exactly what the deployed runtime does. Parity checks that
-both give the same neighbour sets on the test frames. Indices carry no gradient.
+both give the same neighbour sets on the test frames. Indices carry no gradient. Training picks
+``TorchKnn`` on a GPU and ``HostKnn`` on a CPU, where brute force over 8192 x 8192 points per level
+was three quarters of each step (model/train.py).
 """
 
 from __future__ import annotations
@@ -43,7 +45,7 @@ class HostKnn:
 
     @torch.no_grad()
     def __call__(self, ref: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
-        r = ref.detach().cpu().numpy()
-        q = query.detach().cpu().numpy()
+        r = ref.detach().float().cpu().numpy()  # float32 (numpy has no bfloat16; autocast may hand one over)
+        q = query.detach().float().cpu().numpy()
         idx = np.stack([geometry.knn(r[b], q[b], k) for b in range(len(r))])
         return torch.from_numpy(idx).to(ref.device)

@@ -43,6 +43,7 @@ from .checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_
 from .distributed import Placement
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
+from .neighbours import HostKnn, TorchKnn
 from .network import SnowLO
 
 
@@ -306,6 +307,9 @@ def _placed(run: RunState, place: Placement) -> RunState:
     """The model on the device (in train mode, autocast set), the optimiser on its parameters, DDP around it."""
     run.model.to(place.device).train()
     run.model.autocast_dtype = place.amp
+    # the warp-dependent kNN (cost volumes, loss): brute force on a GPU, the runtime's kd-tree on a CPU, where
+    # cdist + topk over 8192 x 8192 were three quarters of a step (10.9 s a batch of 2; model/neighbours.py)
+    run.model.neighbour_search = HostKnn() if place.device.type == "cpu" else TorchKnn()
     run.optimiser, run.scheduler = _optimiser(run.model, run.config)
     run.place, run.network = place, place.wrap(run.model)
     run.scaler = torch.amp.GradScaler(place.device.type, enabled=place.amp == torch.float16)
