@@ -47,5 +47,10 @@ class HostKnn:
     def __call__(self, ref: torch.Tensor, query: torch.Tensor, k: int) -> torch.Tensor:
         r = ref.detach().float().cpu().numpy()  # float32 (numpy has no bfloat16; autocast may hand one over)
         q = query.detach().float().cpu().numpy()
-        idx = np.stack([geometry.knn(r[b], q[b], k) for b in range(len(r))])
+        # a query of a diverged forward (non-finite, or so far off that float32 distances overflow and the kd-tree
+        # answers an index past the end) gets index 0: in range, as brute force's arbitrary answer is, so that the
+        # step fails in the solve and training skips it (train.py)
+        lost = ~np.isfinite(q).all(axis=-1)
+        idx = np.stack([geometry.knn(r[b], np.where(lost[b, :, None], 0.0, q[b]), k) for b in range(len(r))])
+        idx[lost | (idx >= r.shape[1]).any(axis=-1)] = 0
         return torch.from_numpy(idx).to(ref.device)

@@ -30,7 +30,7 @@ import torch
 from torch.utils.data import DataLoader, Dataset
 
 from ..runtime.config import ModelConfig, config_from_dict
-from ..runtime.errors import MissingFileError, UsageError
+from ..runtime.errors import MissingFileError, SnowloError, UsageError
 from ..runtime.files import OutputExistsError, atomic_write_text
 from ..runtime.geometry import Frame
 from ..runtime.ground import align_to_ground
@@ -62,6 +62,9 @@ class TrainConfig:
     seed: int = 0
     workers: int | None = None  # data-loader processes per training process; None: from the core count
     grad_clip: float = 10.0  # max gradient norm: the SVD solve can give rare gradient spikes
+    # a step whose loss or gradient is not finite is skipped (no update); this many in a row stop the run
+    # with TrainingDiverged, the last epoch's checkpoint intact
+    max_skipped_steps: int = 10
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
@@ -110,6 +113,7 @@ class EpochLog:
     val_aligned_r_rel: float = float("nan")
     val_aligned_ate: float = float("nan")
     step_losses: list[float] = field(default_factory=list)
+    skipped_steps: int = 0  # steps with a non-finite loss or gradient, left without an update
 
 
 @dataclass
@@ -364,14 +368,23 @@ def train_epoch(run: RunState, loader: DataLoader, epoch: int, on_step: Callable
     t0 = time.perf_counter()
     loader.sampler.epoch = epoch
     torch.manual_seed(cfg.seed * 1000 + epoch)
-    losses = []
+    losses, in_a_row = [], 0
     for step, (source, target) in enumerate(loader):
         losses.append(_optimisation_step(run, source, target))
+        in_a_row = 0 if np.isfinite(losses[-1]) else in_a_row + 1
+        if in_a_row >= cfg.max_skipped_steps:
+            raise TrainingDiverged(
+                f"epoch {epoch + 1}, step {step + 1}: {in_a_row} steps in a row gave a non-finite loss or gradient and were skipped; "
+                f"the run has diverged (losses before: {', '.join(f'{v:.4g}' for v in losses[-in_a_row - 3 : -in_a_row])}). "
+                "The last epoch's checkpoint is intact: start again from it with a lower lr (--init), or change the data"
+            )
         if on_step:
             on_step(step + 1, len(loader), losses[-1])
     lr = run.optimiser.param_groups[0]["lr"]
     run.scheduler.step()
-    return EpochLog(epoch + 1, float(np.mean(losses)), lr, time.perf_counter() - t0, step_losses=losses)
+    finite = [v for v in losses if np.isfinite(v)]
+    mean = float(np.mean(finite)) if finite else float("nan")
+    return EpochLog(epoch + 1, mean, lr, time.perf_counter() - t0, step_losses=losses, skipped_steps=len(losses) - len(finite))
 
 
 def _optimisation_step(run: RunState, source: FrameInputs, target: FrameInputs) -> float:
@@ -379,11 +392,18 @@ def _optimisation_step(run: RunState, source: FrameInputs, target: FrameInputs) 
     device, model = run.place.device, run.model
     source, target = source.to(device, non_blocking=True), target.to(device, non_blocking=True)
     run.optimiser.zero_grad(set_to_none=True)
-    out = run.network(source, target)
+    try:
+        out = run.network(source, target)
+    except torch.linalg.LinAlgError:  # the solve's SVD on non-finite input: a diverged forward
+        if run.place.world > 1:  # the other processes wait in the backward's all-reduce: stop them all
+            raise TrainingDiverged("a forward gave a non-finite solve (the run has diverged); under torchrun no step can be skipped alone") from None
+        return float("nan")
     loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
     run.scaler.scale(loss).backward()
     run.scaler.unscale_(run.optimiser)
-    torch.nn.utils.clip_grad_norm_(model.parameters(), run.config.grad_clip)
+    norm = torch.nn.utils.clip_grad_norm_(model.parameters(), run.config.grad_clip)  # after the all-reduce: alike in every process
+    if not (torch.isfinite(norm) and torch.isfinite(loss.detach())) and not run.scaler.is_enabled():
+        return float("nan")  # no update from it (with fp16 the scaler skips such a step itself)
     run.scaler.step(run.optimiser)
     run.scaler.update()
     return run.place.mean(loss.item())  # of all processes' pairs: the loss the equivalent single process sees
@@ -432,15 +452,19 @@ def validate(model: SnowLO, sequence: ScanSequence, max_frames: int | None = Non
     return errors(steps), errors(aligned)
 
 
+class TrainingDiverged(SnowloError, RuntimeError):
+    """Steps in a row gave non-finite losses or gradients (TrainConfig.max_skipped_steps)."""
+
+
 def _write_log(path: Path, history: list[EpochLog]) -> None:
     buf = StringIO()
     w = csv.writer(buf)
     val = ("val_t_rel", "val_r_rel", "val_ate", "val_aligned_t_rel", "val_aligned_r_rel", "val_aligned_ate")
     units = ("_percent", "_deg_per_100m", "_m") * 2
-    w.writerow(["epoch", "train_loss", "lr", "seconds", *(v + u for v, u in zip(val, units))])
+    w.writerow(["epoch", "train_loss", "lr", "seconds", *(v + u for v, u in zip(val, units)), "skipped_steps"])
     for h in history:
-        w.writerow([h.epoch, f"{h.train_loss:.6f}", f"{h.lr:.3g}", f"{h.seconds:.1f}", *(f"{getattr(h, v):.4f}" for v in val)])
+        w.writerow([h.epoch, f"{h.train_loss:.6f}", f"{h.lr:.3g}", f"{h.seconds:.1f}", *(f"{getattr(h, v):.4f}" for v in val), h.skipped_steps])
     atomic_write_text(path, buf.getvalue(), overwrite=True)
 
 
-__all__ = ["EpochLog", "PairDataset", "TrainConfig", "measure_throughput", "train", "validate"]
+__all__ = ["EpochLog", "PairDataset", "TrainConfig", "TrainingDiverged", "measure_throughput", "train", "validate"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 import torch
 
@@ -38,7 +39,7 @@ def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
     for name in ("epoch_001.pt", "epoch_002.pt", "last.pt", "train_log.csv"):
         assert (tmp_path / "split" / name).exists()
     log = (tmp_path / "full" / "train_log.csv").read_text().splitlines()
-    assert log[0].startswith("epoch,train_loss,lr") and log[0].endswith(",val_aligned_r_rel_deg_per_100m,val_aligned_ate_m") and len(log) == 3
+    assert log[0].startswith("epoch,train_loss,lr") and log[0].endswith(",val_aligned_r_rel_deg_per_100m,val_aligned_ate_m,skipped_steps") and len(log) == 3
 
 
 def test_training_refuses_to_reuse_a_run_folder(data, tmp_path):
@@ -68,6 +69,28 @@ def test_fine_tuning_starts_from_the_given_weights(data, tmp_path):
     a, b = load_checkpoint(start).state_dict(), load_checkpoint(tmp_path / "tune" / "last.pt").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are exactly the initial ones
     assert len(tuned) == 1
+
+
+def test_non_finite_steps_are_skipped_without_an_update_and_a_diverged_run_stops_by_name(data, tmp_path):
+    from snowlo.model import SnowLO, save_checkpoint
+    from snowlo.model.train import TrainingDiverged
+
+    seq, _ = data
+    torch.manual_seed(6)
+    broken = SnowLO(TINY)
+    with torch.no_grad():  # one weight at the edge of float32: every forward overflows, as in a run that has diverged
+        broken.flow_heads[3].to_flow.bias[0] = 3e38
+    start = save_checkpoint(broken, tmp_path / "broken.pt")
+    cfg = dataclasses.replace(FAST, epochs=1, pairs_per_epoch=6, batch_size=1, max_skipped_steps=3)
+    with pytest.raises(TrainingDiverged, match=r"epoch 1, step 3: 3 steps in a row gave a non-finite loss or gradient"):
+        train([seq], tmp_path / "run", None, cfg, init=start)
+    assert not (tmp_path / "run" / "last.pt").exists()  # no epoch finished, nothing written over
+    # with room for them, the skipped steps are counted and no weight moved (a NaN update would spread everywhere)
+    history = train([seq], tmp_path / "run2", None, dataclasses.replace(cfg, max_skipped_steps=10), init=start)
+    assert history[0].skipped_steps == 6 and not np.isfinite(history[0].train_loss)
+    after = load_checkpoint(tmp_path / "run2" / "last.pt").state_dict()
+    assert all(torch.equal(v, after[k]) for k, v in broken.state_dict().items())
+    assert (tmp_path / "run2" / "train_log.csv").read_text().splitlines()[0].endswith(",skipped_steps")
 
 
 def _tiny_config_file(path, batch_size: int) -> str:
