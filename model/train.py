@@ -20,6 +20,7 @@ import dataclasses
 import json
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from io import StringIO
@@ -58,6 +59,10 @@ class TrainConfig:
     lr_step_epochs: int = 20  # paper: step decay every 20 epochs
     lr_gamma: float = 0.5  # paper silent on the factor
     frame_skips: tuple[int, ...] = (1, 2)  # pair (t + s, t) for each s: skips augment motion size
+    # pairs whose ground-truth poses lie farther apart are left out: from the identity start the cost
+    # volume cannot reach them, and their unbounded loss diverged a run (docs/accuracy.md); None: keep all.
+    # Sequences without poses.txt keep every pair.
+    max_pair_motion_m: float | None = 4.0
     pairs_per_epoch: int | None = None  # a random subset per epoch (None: all pairs)
     seed: int = 0
     workers: int | None = None  # data-loader processes per training process; None: from the core count
@@ -75,14 +80,30 @@ class PairDataset(Dataset):
     """(source = newer frame t + s, target = older frame t) pairs from one or more sequences."""
 
     def __init__(
-        self, sequences: Sequence[ScanSequence], model_config: ModelConfig, skips: Sequence[int] = (1,), preprocess_config: PreprocessConfig | None = None
+        self,
+        sequences: Sequence[ScanSequence],
+        model_config: ModelConfig,
+        skips: Sequence[int] = (1,),
+        preprocess_config: PreprocessConfig | None = None,
+        max_motion_m: float | None = None,
     ):
         self.sequences = list(sequences)
         self.cfg = model_config
         self.pre = preprocess_config or PreprocessConfig.for_model(model_config)
-        self.pairs = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq) - s)]
+        candidates = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq) - s)]
+        self.pairs = [pair for pair in candidates if max_motion_m is None or self.motion_m(pair) <= max_motion_m]
+        self.left_out = len(candidates) - len(self.pairs)
         if not self.pairs:
-            raise UsageError("no frame pairs: every sequence needs at least 2 scans")
+            limit = f" within max_pair_motion_m = {max_motion_m} m" if candidates else ""
+            raise UsageError(f"no frame pairs{limit}: every sequence needs at least 2 scans")
+
+    def motion_m(self, pair: tuple[int, int, int]) -> float:
+        """Ground-truth distance between a pair's two scans (0 where the sequence has no poses)."""
+        seq, src, tgt = pair
+        poses = self.sequences[seq].gt_poses
+        if poses is None or max(src, tgt) >= len(poses):
+            return 0.0
+        return float(np.linalg.norm(poses[src][:3, 3] - poses[tgt][:3, 3]))
 
     def __len__(self) -> int:
         return len(self.pairs)
@@ -93,6 +114,15 @@ class PairDataset(Dataset):
     def __getitem__(self, i: int) -> tuple[Frame, Frame]:
         seq, src, tgt = self.pairs[i]
         return self.frame(seq, src), self.frame(seq, tgt)
+
+
+def training_pairs(sequences: Sequence[ScanSequence], run: RunState) -> PairDataset:
+    cfg = run.config
+    pairs = PairDataset(sequences, run.model.config, cfg.frame_skips, max_motion_m=cfg.max_pair_motion_m)
+    if pairs.left_out and run.place.is_main:
+        total = pairs.left_out + len(pairs)
+        warnings.warn(f"{pairs.left_out} of {total} pairs left out: their scans are over max_pair_motion_m = {cfg.max_pair_motion_m} m apart", stacklevel=2)
+    return pairs
 
 
 def collate(batch: list[tuple[Frame, Frame]]) -> tuple[FrameInputs, FrameInputs]:
@@ -164,7 +194,7 @@ def train(
             run = resume_run(out_dir / "last.pt", model_config, train_config, epochs, place)
         else:
             run = start_run(out_dir / "last.pt", model_config, train_config, epochs, init, place)
-        loader = pair_loader(PairDataset(sequences, run.model.config, run.config.frame_skips), run.config, place)
+        loader = pair_loader(training_pairs(sequences, run), run.config, place)
         created = not out_dir.exists()
         if place.is_main:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -206,7 +236,7 @@ def measure_throughput(
     place = distributed.start(device, amp)
     try:
         run = start_run(None, model_config, train_config, None, None, place)
-        loader = pair_loader(PairDataset(open_sequences(data, topic), run.model.config, run.config.frame_skips), run.config, place)
+        loader = pair_loader(training_pairs(open_sequences(data, topic), run), run.config, place)
         timing = {"wait": 0.0, "steps": 0}
         batches = iter(loader)
         for step in range(steps + 1):
@@ -296,7 +326,8 @@ def resume_run(
         raise CheckpointError(f"{last}: not a resumable training checkpoint (no optimiser state); start a new run with --init {last}")
     if model_config is not None and model_config != model.config:
         raise UsageError(f"{last}: was trained with a different model config than the one given")
-    stored = TrainConfig.from_dict({"optimiser": "adam", **json.loads(state["train_config"])})  # runs before AdamW used Adam
+    # runs from before a field existed resume as they ran: Adam before AdamW, every pair before max_pair_motion_m
+    stored = TrainConfig.from_dict({"optimiser": "adam", "max_pair_motion_m": None, **json.loads(state["train_config"])})
     if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
         raise UsageError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
     if epochs is not None:

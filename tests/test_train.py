@@ -170,3 +170,22 @@ def test_profile_steps_prints_the_training_throughput(data, tmp_path):
     result = run_cli("train", str(seq), "--config", _tiny_config_file(tmp_path / "tiny.json", 2), "--profile-steps", "2", "--device", "cpu")
     assert result.returncode == 0, result.stderr
     assert "pairs_per_second" in result.stdout and "data_wait_share" in result.stdout and not (tmp_path / "training").exists()
+
+
+def test_pairs_farther_apart_than_max_pair_motion_are_left_out_by_their_ground_truth(data, tmp_path):
+    from snowlo.model.train import PairDataset
+    from snowlo.runtime.sources import open_sequence
+
+    seq = open_sequence(data[0])
+    positions = seq.gt_poses[:, :3, 3]
+    every = PairDataset([seq], TINY, skips=(1, 2, 3))
+    apart = {pair: float(np.sqrt(((positions[pair[1]] - positions[pair[2]]) ** 2).sum())) for pair in every.pairs}
+    limit = float(np.median(list(apart.values())))  # half the pairs, by a literal distance of their poses
+    kept = PairDataset([seq], TINY, skips=(1, 2, 3), max_motion_m=limit)
+    assert set(kept.pairs) == {pair for pair, d in apart.items() if d <= limit} and 0 < len(kept) < len(every)
+    assert kept.left_out == len(every) - len(kept)
+    with pytest.raises(ValueError, match="max_pair_motion_m"):
+        PairDataset([seq], TINY, skips=(1,), max_motion_m=0.0)
+    cfg = dataclasses.replace(FAST, frame_skips=(1, 2, 3), max_pair_motion_m=limit, epochs=1, pairs_per_epoch=2)
+    with pytest.warns(UserWarning, match=rf"^{kept.left_out} of {len(every)} pairs left out: their scans are over max_pair_motion_m = {limit} m apart$"):
+        train([data[0]], tmp_path / "run", TINY, cfg)
