@@ -2,8 +2,8 @@
 
     .venv/bin/python scripts/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq SEQ_DIR ...] [--exports DIR]
 
-Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused when
-its graphs are already there) and run over every SEQ_DIR (simulated, with ground truth) as
+Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused while
+the manifest's checkpoint sha256 matches the file: a last.pt that has moved on is exported again) and run over every SEQ_DIR (simulated, with ground truth) as
 ``snowlo run`` deploys it and as the network alone. Prints t_rel % / r_rel deg/100 m and the motion
 guard's replacements per checkpoint and sequence, then each checkpoint's mean deployed t_rel, the rule
 by which the shipped epoch was chosen (docs/accuracy.md, "Which epoch is shipped"). The sequences
@@ -13,20 +13,23 @@ must be ones the report never uses (e.g. val-200 and seeds 906 / 960, not the re
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
 from pathlib import Path
 
 from snowlo.evaluation import compare
 from snowlo.export.exporter import export_model
+from snowlo.runtime.manifest import MANIFEST_NAME, sha256_file
 
 ROWS = ("snowlo (runtime)", "network only")
 
 
 def exported(checkpoint: Path, exports: Path) -> Path:
     out = exports / f"{checkpoint.parent.name}-{checkpoint.stem}"
-    if not (out / "manifest.json").is_file():
-        export_model(checkpoint, out)
-    return out
+    manifest = out / MANIFEST_NAME
+    if manifest.is_file() and json.loads(manifest.read_text())["checkpoint"]["sha256"] == sha256_file(checkpoint):
+        return out
+    return export_model(checkpoint, out, overwrite=True)  # none yet, or graphs of an earlier state of this file
 
 
 def main() -> None:
