@@ -100,8 +100,8 @@ class PairDataset(Dataset):
     def motion_m(self, pair: tuple[int, int, int]) -> float:
         """Ground-truth distance between a pair's two scans (0 where the sequence has no poses)."""
         seq, src, tgt = pair
-        poses = self.sequences[seq].gt_poses
-        if poses is None or max(src, tgt) >= len(poses):
+        poses = self.sequences[seq].gt_poses  # one per scan where present (ScanSequence checks the count)
+        if poses is None:
             return 0.0
         return float(np.linalg.norm(poses[src][:3, 3] - poses[tgt][:3, 3]))
 
