@@ -189,3 +189,32 @@ def test_pairs_farther_apart_than_max_pair_motion_are_left_out_by_their_ground_t
     cfg = dataclasses.replace(FAST, frame_skips=(1, 2, 3), max_pair_motion_m=limit, epochs=1, pairs_per_epoch=2)
     with pytest.warns(UserWarning, match=rf"^{kept.left_out} of {len(every)} pairs left out: their scans are over max_pair_motion_m = {limit} m apart$"):
         train([data[0]], tmp_path / "run", TINY, cfg)
+
+
+def test_ship_checkpoint_keeps_the_weights_and_the_recipe_and_drops_the_optimiser(data, tmp_path):
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from snowlo.model import read_checkpoint
+
+    seq, _ = data
+    train([seq], tmp_path / "run", TINY, dataclasses.replace(FAST, pairs_per_epoch=2))
+    script = Path(__file__).resolve().parents[1] / "scripts" / "ship_checkpoint.py"
+    source, out = tmp_path / "run" / "epoch_001.pt", tmp_path / "shipped.pt"
+    command = [sys.executable, str(script), str(source), str(out), "--recipe", "two tiny epochs", "--selected-by", "the first"]
+    shipped = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert shipped.returncode == 0, shipped.stderr
+    a, b = load_checkpoint(source).state_dict(), load_checkpoint(out).state_dict()
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)  # bit for bit
+    meta = read_checkpoint(out)["meta"]
+    assert "training" not in meta and meta["recipe"] == "two tiny epochs" and meta["selected_by"] == "the first"
+    history = json.loads(meta["history"])
+    assert meta["epochs"] == 1 and [row["epoch"] for row in history] == [1] and meta["source"] == "run/epoch_001.pt"
+    assert meta["train_wall_s"] == pytest.approx(history[0]["seconds"], abs=0.1)
+    assert out.stat().st_size < source.stat().st_size  # the optimiser state was the rest
+    again = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert again.returncode != 0 and "already exists; pass --overwrite" in again.stderr
+    shipped_twice = subprocess.run(command[:2] + [str(out), str(tmp_path / "twice.pt")] + command[4:], capture_output=True, text=True, timeout=300)
+    assert shipped_twice.returncode != 0 and "not a training checkpoint" in shipped_twice.stderr
