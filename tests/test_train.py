@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from snowlo.model import ModelConfig, load_checkpoint
+from snowlo.model import ModelConfig, load_checkpoint, read_checkpoint
 from snowlo.model.train import TrainConfig, train
 from snowlo.sim.simulator import SimConfig, write_sequence
 
@@ -192,13 +196,6 @@ def test_pairs_farther_apart_than_max_pair_motion_are_left_out_by_their_ground_t
 
 
 def test_ship_checkpoint_keeps_the_weights_and_the_recipe_and_drops_the_optimiser(data, tmp_path):
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    from snowlo.model import read_checkpoint
-
     seq, _ = data
     train([seq], tmp_path / "run", TINY, dataclasses.replace(FAST, pairs_per_epoch=2))
     script = Path(__file__).resolve().parents[1] / "scripts" / "ship_checkpoint.py"
