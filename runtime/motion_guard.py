@@ -7,6 +7,12 @@ previous accepted step (constant velocity) and the frame is flagged. After ``max
 replacements in a row the estimate is trusted again if it is within the absolute limits, so that a
 real change of motion (a dropped scan, a hard stop) cannot lock the guard onto an old step.
 
+The change limits judge a step only against a *confirmed* previous step, one that itself agreed
+with the step before it (``MotionLimits.confirmed_reference``). The first step of a stream has no
+prior and is the one most often wrong (at 25 m/s on an open road its refinement from the identity
+ends near zero motion), and judged against it the true steps that follow were replaced as
+"translation changes", holding the wrong speed for the whole drive (docs/accuracy.md).
+
 The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md), and
 ``MotionLimits.for_frame_rate`` scales them to the data's frame rate.
 """
@@ -27,6 +33,10 @@ class MotionLimits:
     max_translation_change_m: float = 1.0  # vs the previous step: 100 m/s^2, 10 g, at 10 Hz
     max_rotation_change_deg: float = 3.0  # a car's yaw rate changes by well under 1 deg per frame
     max_consecutive: int = 5  # replacements in a row before the absolute limits alone decide
+    # the change limits apply only against a previous step that agreed with the one before it (the
+    # first step of a stream, or the one accepted after max_consecutive replacements, must be confirmed
+    # first); False: against any accepted step (the guard before 2026-12-18)
+    confirmed_reference: bool = True
 
     @classmethod
     def for_frame_rate(cls, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:
@@ -44,6 +54,7 @@ class MotionLimits:
             max_translation_change_m=base.max_translation_change_m * scale**2,
             max_rotation_change_deg=min(base.max_rotation_change_deg * scale**2, 180.0),
             max_consecutive=base.max_consecutive,
+            confirmed_reference=base.confirmed_reference,
         )
 
 
@@ -56,10 +67,17 @@ class MotionGuard:
 
     def reset(self) -> None:
         self._previous: np.ndarray | None = None
+        self._confirmed = False  # whether the previous accepted step agreed with the one before it
         self._replaced_in_a_row = 0
 
     def violation(self, step: np.ndarray) -> str | None:
-        """Why ``step`` is implausible, or None."""
+        """Why ``step`` is implausible against the previous accepted step, confirmed or not, or None
+        (Odometry drops such a network step as a refinement start: a start is only one of two)."""
+        if (reason := self._absolute(step)) is not None or self._previous is None or self._replaced_in_a_row >= self.limits.max_consecutive:
+            return reason
+        return self._change(step)
+
+    def _absolute(self, step: np.ndarray) -> str | None:
         lim = self.limits
         translation, rotation = np.linalg.norm(step[:3, 3]), np.degrees(rotation_angle(step[:3, :3]))
         if not np.all(np.isfinite(step)):
@@ -68,8 +86,11 @@ class MotionGuard:
             return f"translation {translation:.3g} m > {lim.max_translation_m:g} m"
         if rotation > lim.max_rotation_deg:
             return f"rotation {rotation:.3g} deg > {lim.max_rotation_deg:g} deg"
-        if self._previous is None or self._replaced_in_a_row >= lim.max_consecutive:
-            return None
+        return None
+
+    def _change(self, step: np.ndarray) -> str | None:
+        """Why ``step`` is too far from the previous accepted step, or None."""
+        lim = self.limits
         change = np.linalg.inv(self._previous) @ step
         dt, dr = np.linalg.norm(step[:3, 3] - self._previous[:3, 3]), np.degrees(rotation_angle(change[:3, :3]))
         if dt > lim.max_translation_change_m:
@@ -80,7 +101,10 @@ class MotionGuard:
 
     def check(self, step: np.ndarray) -> tuple[np.ndarray, str | None]:
         reason = self.violation(step)
+        if reason is not None and self.limits.confirmed_reference and not self._confirmed and self._absolute(step) is None:
+            reason = None  # only a change from a step that never agreed with its own predecessor: no reason to replace
         if reason is None:
+            self._confirmed = self._previous is not None and self._change(step) is None
             self._previous, self._replaced_in_a_row = step, 0
             return step, None
         self._replaced_in_a_row += 1
