@@ -7,11 +7,11 @@ previous accepted step (constant velocity) and the frame is flagged. After ``max
 replacements in a row the estimate is trusted again if it is within the absolute limits, so that a
 real change of motion (a dropped scan, a hard stop) cannot lock the guard onto an old step.
 
-The change limits judge a step only against a *confirmed* previous step, one that itself agreed
-with the step before it (``MotionLimits.confirmed_reference``). The first step of a stream has no
-prior and is the one most often wrong (at 25 m/s on an open road its refinement from the identity
-ends near zero motion), and judged against it the true steps that follow were replaced as
-"translation changes", holding the wrong speed for the whole drive (docs/accuracy.md).
+``MotionLimits.confirmed_reference`` (off by default) judges a step's change only against a
+*confirmed* previous step, one that itself agreed with the step before it: the first step of a
+stream has no prior, and on a development rural road at 25 m/s, judged against its wrong near-zero
+step, the true steps that followed were replaced as "translation changes". It fixed that drive and
+failed the held-out report's clear rural road (docs/accuracy.md), so it stays off.
 
 The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md), and
 ``MotionLimits.for_frame_rate`` scales them to the data's frame rate.
@@ -33,10 +33,10 @@ class MotionLimits:
     max_translation_change_m: float = 1.0  # vs the previous step: 100 m/s^2, 10 g, at 10 Hz
     max_rotation_change_deg: float = 3.0  # a car's yaw rate changes by well under 1 deg per frame
     max_consecutive: int = 5  # replacements in a row before the absolute limits alone decide
-    # the change limits apply only against a previous step that agreed with the one before it (the
+    # True: the change limits apply only against a previous step that agreed with the one before it (the
     # first step of a stream, or the one accepted after max_consecutive replacements, must be confirmed
-    # first); False: against any accepted step (the guard before 2026-12-18)
-    confirmed_reference: bool = True
+    # first); False, the default: against any accepted step (True failed the held-out gate, module docstring)
+    confirmed_reference: bool = False
 
     @classmethod
     def for_frame_rate(cls, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:

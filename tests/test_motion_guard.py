@@ -36,7 +36,6 @@ def test_plausible_steps_pass_unchanged():
 def test_an_implausible_step_becomes_the_previous_one(wild, words):
     guard = MotionGuard()
     guard.check(step(1.0))
-    guard.check(step(1.0))  # agrees with the first: now a reference for the change limits
     used, reason = guard.check(wild)
     assert reason == words
     np.testing.assert_array_equal(used, step(1.0))
@@ -52,7 +51,6 @@ def test_first_step_implausible_gives_identity():
 def test_guard_does_not_lock_onto_an_old_motion():
     guard = MotionGuard(MotionLimits(max_consecutive=3))
     guard.check(step(0.2))
-    guard.check(step(0.2))
     reasons = [guard.check(step(2.0))[1] for _ in range(4)]  # a real jump in speed (a dropped scan, say)
     assert [r is not None for r in reasons] == [True, True, True, False]
     assert guard.check(step(2.1))[1] is None  # compared with the newly accepted 2.0 m step
@@ -60,8 +58,8 @@ def test_guard_does_not_lock_onto_an_old_motion():
 
 def test_a_first_step_that_nothing_confirmed_does_not_hold_the_speed():
     """At speed, the first step of a stream (no prior) can end near zero motion; the true steps after
-    it are then no "translation change" until a step has agreed with the one before it."""
-    guard = MotionGuard()
+    it are then no "translation change" until a step has agreed with the one before it (opt-in)."""
+    guard = MotionGuard(MotionLimits(confirmed_reference=True))
     assert guard.check(step(0.05))[1] is None  # the first step: wrong, but nothing to judge it by
     used, reason = guard.check(step(2.4))  # the true speed: 2.35 m from an unconfirmed step
     assert reason is None and used[0, 3] == 2.4
@@ -69,14 +67,14 @@ def test_a_first_step_that_nothing_confirmed_does_not_hold_the_speed():
     used, reason = guard.check(step(0.05))  # a fall back into the zero-motion basin is now caught
     assert reason == "translation change 2.3 m > 1 m" and used[0, 3] == 2.35
     assert guard.check(step(1e4))[1].startswith("translation 1e+04 m")  # the absolute limits hold throughout
-    before = MotionGuard(MotionLimits(confirmed_reference=False))  # the guard as it was: the first step is the reference
+    before = MotionGuard()  # the default: the first step is the reference
     before.check(step(0.05))
     used, reason = before.check(step(2.4))
     assert reason == "translation change 2.35 m > 1 m" and used[0, 3] == 0.05
 
 
 def test_an_absolute_limit_holds_against_an_unconfirmed_step():
-    guard = MotionGuard()
+    guard = MotionGuard(MotionLimits(confirmed_reference=True))
     guard.check(step(1.0))
     used, reason = guard.check(step(1.0, 45.0))
     assert reason == "rotation 45 deg > 20 deg" and used[0, 3] == 1.0
