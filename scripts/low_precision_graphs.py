@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +26,7 @@ import onnxruntime as ort
 from onnxruntime.quantization import QuantType, quantize_dynamic
 from onnxruntime.transformers.float16 import convert_float_to_float16
 
-from snowlo.evaluation.bench import simulated_scans
+from snowlo.evaluation.bench import median_ms, simulated_scans
 from snowlo.runtime.odometry import Odometry, session_options
 from snowlo.runtime.solver import rotation_angle
 
@@ -42,16 +40,6 @@ def fp16_graph(source: Path, out: Path) -> None:
 
 
 KINDS = {"int8": int8_graph, "fp16": fp16_graph}
-
-
-def median_ms(session: ort.InferenceSession, feeds: dict, repeat: int) -> float:
-    session.run(None, feeds)
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        session.run(None, feeds)
-        times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
 
 
 def captured_inputs(odo: Odometry, frames) -> dict[str, dict[str, np.ndarray]]:
@@ -92,8 +80,9 @@ def main() -> None:
                 inputs = {t.name: feeds[name][t.name] for t in session.spec.inputs}
                 outputs = zip(float32[name].run(None, inputs), low.run(None, inputs))
                 diff = max(float(np.abs(a - b).max() / max(float(np.abs(a).max()), 1e-12)) for a, b in outputs)
-                timing = {"fp32_ms": median_ms(float32[name], inputs, args.repeat), "ms": median_ms(low, inputs, args.repeat)}
-                graphs.append({"kind": kind, "graph": name, **timing, "max_rel_diff": diff})
+                fp32_ms = median_ms(lambda: float32[name].run(None, inputs), args.repeat)  # noqa: B023 (called at once)
+                low_ms = median_ms(lambda: low.run(None, inputs), args.repeat)  # noqa: B023
+                graphs.append({"kind": kind, "graph": name, "fp32_ms": fp32_ms, "ms": low_ms, "max_rel_diff": diff})
                 session.session = low  # the pipeline with this kind's graphs in place of float32
             poses[kind] = network_poses()
             for name, session in odo.sessions.items():
