@@ -73,9 +73,13 @@ class MotionGuard:
     def violation(self, step: np.ndarray) -> str | None:
         """Why ``step`` is implausible against the previous accepted step, confirmed or not, or None
         (Odometry drops such a network step as a refinement start: a start is only one of two)."""
-        if (reason := self._absolute(step)) is not None or self._previous is None or self._replaced_in_a_row >= self.limits.max_consecutive:
-            return reason
-        return self._change(step)
+        absolute, change = self._reasons(step)
+        return absolute or (change if self._replaced_in_a_row < self.limits.max_consecutive else None)
+
+    def _reasons(self, step: np.ndarray) -> tuple[str | None, str | None]:
+        """(why ``step`` breaks an absolute limit, why it is too far from the previous accepted step); None where it does not."""
+        absolute = self._absolute(step)
+        return absolute, (self._change(step) if absolute is None and self._previous is not None else None)
 
     def _absolute(self, step: np.ndarray) -> str | None:
         lim = self.limits
@@ -100,11 +104,14 @@ class MotionGuard:
         return None
 
     def check(self, step: np.ndarray) -> tuple[np.ndarray, str | None]:
-        reason = self.violation(step)
-        if reason is not None and self.limits.confirmed_reference and not self._confirmed and self._absolute(step) is None:
-            reason = None  # only a change from a step that never agreed with its own predecessor: no reason to replace
+        lim = self.limits
+        absolute, change = self._reasons(step)
+        # the change counts against a previous step that is judged: not after max_consecutive replacements, and
+        # with confirmed_reference not against a step that never agreed with its own predecessor
+        judged = self._replaced_in_a_row < lim.max_consecutive and (self._confirmed or not lim.confirmed_reference)
+        reason = absolute or (change if judged else None)
         if reason is None:
-            self._confirmed = self._previous is not None and self._change(step) is None
+            self._confirmed = self._previous is not None and change is None
             self._previous, self._replaced_in_a_row = step, 0
             return step, None
         self._replaced_in_a_row += 1
