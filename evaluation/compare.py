@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,6 +25,8 @@ class Variant(NamedTuple):
     guard: bool = True  # the motion guard (runtime/motion_guard.py)
     prior: bool = True  # each step's estimate starts from the previous step used
     refine: Refinement | None = Refinement()  # point-to-plane iterations after the network (runtime/refine.py)
+    # MotionLimits fields set instead of their defaults at the sequence's frame rate, e.g. (("confirmed_reference", "never"),)
+    guard_settings: tuple[tuple[str, object], ...] = ()
 
     @property
     def streamed(self) -> bool:
@@ -142,7 +145,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         else:
             v = SNOWLO_VARIANTS[name]
             alignment = GroundAlignment.for_refinement(v.refine is not None) if v.ground else None
-            limits = MotionLimits.for_frame_rate(seq.frame_rate_hz) if v.guard else None
+            limits = dataclasses.replace(MotionLimits.for_frame_rate(seq.frame_rate_hz), **dict(v.guard_settings)) if v.guard else None
             if v.streamed:  # a streaming run of its own, as snowlo run does it
                 odometry = Odometry(
                     model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,

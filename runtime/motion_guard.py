@@ -7,11 +7,14 @@ previous accepted step (constant velocity) and the frame is flagged. After ``max
 replacements in a row the estimate is trusted again if it is within the absolute limits, so that a
 real change of motion (a dropped scan, a hard stop) cannot lock the guard onto an old step.
 
-``MotionLimits.confirmed_reference`` (off by default) judges a step's change only against a
-*confirmed* previous step, one that itself agreed with the step before it: the first step of a
-stream has no prior, and on a development rural road at 25 m/s, judged against its wrong near-zero
-step, the true steps that followed were replaced as "translation changes". It fixed that drive and
-failed the held-out report's clear rural road (docs/accuracy.md), so it stays off.
+Until a stream has a *confirmed* step, one that agreed with the step before it, the change limits do
+not apply (``MotionLimits.confirmed_reference = "first"``, the default): the first step has no prior
+and nothing to judge it by, and on a development rural road at 25 m/s its refinement ended near zero
+motion; judged against it, the true steps found next were replaced as "translation changes" and the
+wrong speed held for the whole drive. The absolute limits hold throughout. Relaxing the change limits
+after *every* unconfirmed step (``"always"``, the end of each replacement streak included) fixed that
+drive too but let a wrong step through on the held-out report's rural road; ``"never"`` is the guard
+before 2026-12-18 (docs/accuracy.md, "Development rural drives").
 
 The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md), and
 ``MotionLimits.for_frame_rate`` scales them to the data's frame rate.
@@ -20,6 +23,7 @@ The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/pape
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -33,10 +37,14 @@ class MotionLimits:
     max_translation_change_m: float = 1.0  # vs the previous step: 100 m/s^2, 10 g, at 10 Hz
     max_rotation_change_deg: float = 3.0  # a car's yaw rate changes by well under 1 deg per frame
     max_consecutive: int = 5  # replacements in a row before the absolute limits alone decide
-    # True: the change limits apply only against a previous step that agreed with the one before it (the
-    # first step of a stream, or the one accepted after max_consecutive replacements, must be confirmed
-    # first); False, the default: against any accepted step (True failed the held-out gate, module docstring)
-    confirmed_reference: bool = False
+    # against which accepted steps the change limits apply: "first" (the default): none until the stream's first
+    # confirmed step (one that agreed with the step before it), then any; "never": any; "always": only a confirmed
+    # step, so also none after a streak of max_consecutive replacements ends (failed the held-out gate, module docstring)
+    confirmed_reference: Literal["first", "never", "always"] = "first"
+
+    def __post_init__(self):
+        if self.confirmed_reference not in ("first", "never", "always"):
+            raise ValueError(f"MotionLimits: confirmed_reference must be 'first', 'never' or 'always', got {self.confirmed_reference!r}")
 
     @classmethod
     def for_frame_rate(cls, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:
@@ -68,6 +76,7 @@ class MotionGuard:
     def reset(self) -> None:
         self._previous: np.ndarray | None = None
         self._confirmed = False  # whether the previous accepted step agreed with the one before it
+        self._any_confirmed = False  # whether any accepted step of this stream did
         self._replaced_in_a_row = 0
 
     def violation(self, step: np.ndarray) -> str | None:
@@ -107,11 +116,13 @@ class MotionGuard:
         lim = self.limits
         absolute, change = self._reasons(step)
         # the change counts against a previous step that is judged: not after max_consecutive replacements, and
-        # with confirmed_reference not against a step that never agreed with its own predecessor
-        judged = self._replaced_in_a_row < lim.max_consecutive and (self._confirmed or not lim.confirmed_reference)
+        # one that never agreed with its own predecessor only as confirmed_reference says
+        judge_unconfirmed = {"first": self._any_confirmed, "never": True, "always": False}[lim.confirmed_reference]
+        judged = self._replaced_in_a_row < lim.max_consecutive and (self._confirmed or judge_unconfirmed)
         reason = absolute or (change if judged else None)
         if reason is None:
             self._confirmed = self._previous is not None and change is None
+            self._any_confirmed |= self._confirmed
             self._previous, self._replaced_in_a_row = step, 0
             return step, None
         self._replaced_in_a_row += 1

@@ -1,14 +1,16 @@
-"""The deployed odometry with the default refinement and with changed settings, on the same sequences.
+"""The deployed odometry with the default refinement and guard and with changed settings, on the same sequences.
 
-    .venv/bin/python scripts/compare_refinement.py MODEL_DIR SEQ_DIR... [--set FIELD=VALUE ...]
+    .venv/bin/python scripts/compare_refinement.py MODEL_DIR SEQ_DIR... [--set FIELD=VALUE ...] [--guard FIELD=VALUE ...]
 
 Each SEQ_DIR is a simulated sequence with ground truth (``snowlo simulate``, or the folders that
 ``snowlo accuracy --seed N`` writes into accuracy-data/). Prints t_rel %, r_rel deg/100 m and the motion
-guard's replacements for "snowlo (runtime)" with ``Refinement()`` and with ``Refinement(FIELD=VALUE, ...)``,
-one line per sequence. It is how the refinement's settings were chosen on development seeds
-(docs/paper-silent.md, rows on the refinement), e.g. ``--set coarse_distance_m=None`` or ``--set map_scans=1``.
-``--time N`` also registers the first N scans of each sequence with both settings, scan by scan in turn
-in one process (so the machine's drift hits both alike), and prints the median ms per frame of the
+guard's replacements for "snowlo (runtime)" with the defaults and with ``Refinement(FIELD=VALUE, ...)``
+(``--set``) and the motion guard's ``MotionLimits`` fields (``--guard``, set as given, after the scaling to
+the sequence's frame rate), one line per sequence. It is how the refinement's settings were chosen on
+development seeds (docs/paper-silent.md, rows on the refinement), e.g. ``--set coarse_distance_m=None``
+or ``--set map_scans=1``, and the guard's ``--guard confirmed_reference=never`` (docs/accuracy.md).
+``--time N`` also registers the first N scans of each sequence with both refinement settings, scan by scan
+in turn in one process (so the machine's drift hits both alike), and prints the median ms per frame of the
 refinement and of ``register``.
 """
 
@@ -21,29 +23,36 @@ import time
 from pathlib import Path
 
 from snowlo.evaluation import compare
+from snowlo.runtime.motion_guard import MotionLimits
 from snowlo.runtime.refine import Refinement
 
 
-def parse_setting(text: str) -> tuple[str, object]:
-    field, _, value = text.partition("=")
-    if field not in Refinement.__dataclass_fields__:
-        raise SystemExit(f"--set {text}: Refinement has no field {field!r}")
-    try:
-        return field, ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-        return field, value  # a string, e.g. starts=prior
+def setting_parser(option: str, settings: type):
+    """argparse type for ``option FIELD=VALUE``: a field of the dataclass ``settings`` and a Python literal."""
+
+    def parse(text: str) -> tuple[str, object]:
+        field, _, value = text.partition("=")
+        if field not in settings.__dataclass_fields__:
+            raise argparse.ArgumentTypeError(f"{option} {text}: {settings.__name__} has no field {field!r}")
+        try:
+            return field, ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            return field, value  # a string, e.g. starts=prior
+
+    return parse
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("model_dir", type=Path)
     parser.add_argument("sequences", type=Path, nargs="+")
-    parser.add_argument("--set", dest="settings", action="append", default=[], type=parse_setting, metavar="FIELD=VALUE")
+    parser.add_argument("--set", dest="settings", action="append", default=[], type=setting_parser("--set", Refinement), metavar="FIELD=VALUE")
+    parser.add_argument("--guard", action="append", default=[], type=setting_parser("--guard", MotionLimits), metavar="FIELD=VALUE")
     parser.add_argument("--time", type=int, default=0, metavar="N", help="also time both on the first N scans, interleaved")
     args = parser.parse_args()
     changed = Refinement(**dict(args.settings))
-    rows = {"default": compare.Variant(), "changed": compare.Variant(refine=changed)}
-    print(f"changed: {changed}")
+    rows = {"default": compare.Variant(), "changed": compare.Variant(refine=changed, guard_settings=tuple(args.guard))}
+    print(f"changed: {changed}" + (f", guard {dict(args.guard)}" if args.guard else ""))
     for seq in args.sequences:
         cells = []
         for label, variant in rows.items():
@@ -56,7 +65,6 @@ def main() -> None:
 
 
 def interleaved_timing(model_dir: Path, seq_dir: Path, settings: dict[str, Refinement], frames: int) -> str:
-    from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry
     from snowlo.runtime.sources import open_sequence
 

@@ -36,6 +36,7 @@ def test_plausible_steps_pass_unchanged():
 def test_an_implausible_step_becomes_the_previous_one(wild, words):
     guard = MotionGuard()
     guard.check(step(1.0))
+    guard.check(step(1.0))  # agrees with the first: from here on the change limits apply
     used, reason = guard.check(wild)
     assert reason == words
     np.testing.assert_array_equal(used, step(1.0))
@@ -51,15 +52,17 @@ def test_first_step_implausible_gives_identity():
 def test_guard_does_not_lock_onto_an_old_motion():
     guard = MotionGuard(MotionLimits(max_consecutive=3))
     guard.check(step(0.2))
+    guard.check(step(0.2))  # confirmed
     reasons = [guard.check(step(2.0))[1] for _ in range(4)]  # a real jump in speed (a dropped scan, say)
     assert [r is not None for r in reasons] == [True, True, True, False]
     assert guard.check(step(2.1))[1] is None  # compared with the newly accepted 2.0 m step
 
 
-def test_a_first_step_that_nothing_confirmed_does_not_hold_the_speed():
+@pytest.mark.parametrize("mode", ["first", "always"])
+def test_a_first_step_that_nothing_confirmed_does_not_hold_the_speed(mode):
     """At speed, the first step of a stream (no prior) can end near zero motion; the true steps after
-    it are then no "translation change" until a step has agreed with the one before it (opt-in)."""
-    guard = MotionGuard(MotionLimits(confirmed_reference=True))
+    it are then no "translation change" until a step has agreed with the one before it."""
+    guard = MotionGuard(MotionLimits(confirmed_reference=mode))
     assert guard.check(step(0.05))[1] is None  # the first step: wrong, but nothing to judge it by
     used, reason = guard.check(step(2.4))  # the true speed: 2.35 m from an unconfirmed step
     assert reason is None and used[0, 3] == 2.4
@@ -67,14 +70,39 @@ def test_a_first_step_that_nothing_confirmed_does_not_hold_the_speed():
     used, reason = guard.check(step(0.05))  # a fall back into the zero-motion basin is now caught
     assert reason == "translation change 2.3 m > 1 m" and used[0, 3] == 2.35
     assert guard.check(step(1e4))[1].startswith("translation 1e+04 m")  # the absolute limits hold throughout
-    before = MotionGuard()  # the default: the first step is the reference
+    before = MotionGuard(MotionLimits(confirmed_reference="never"))  # the guard before: the first step is the reference
     before.check(step(0.05))
     used, reason = before.check(step(2.4))
     assert reason == "translation change 2.35 m > 1 m" and used[0, 3] == 0.05
 
 
+@pytest.mark.parametrize("mode", ["first", "always"])
+def test_an_unconfirmed_reference_after_a_replacement_streak(mode):
+    """Mode "first" relaxes the change limits only at the start of a stream, until a step is confirmed;
+    "always" also after a streak of max_consecutive replacements ends in an unconfirmed step."""
+    guard = MotionGuard(MotionLimits(confirmed_reference=mode, max_consecutive=2))
+    assert guard.check(step(0.05))[1] is None
+    assert guard.check(step(2.4))[1] is None  # nothing confirmed yet: no change limit, in both modes
+    assert guard.check(step(2.35))[1] is None  # confirmed
+    assert [guard.check(step(0.05))[1] is not None for _ in range(3)] == [True, True, False]  # accepted after 2: unconfirmed
+    used, reason = guard.check(step(2.4))
+    if mode == "first":  # the stream has had a confirmed step: judged against the accepted 0.05 m step
+        assert reason == "translation change 2.35 m > 1 m" and used[0, 3] == 0.05
+    else:
+        assert reason is None and used[0, 3] == 2.4
+    guard.reset()  # a new stream starts unconfirmed again
+    guard.check(step(0.05))
+    assert guard.check(step(2.4))[1] is None
+
+
+def test_confirmed_reference_names_its_modes():
+    with pytest.raises(ValueError, match="confirmed_reference must be 'first', 'never' or 'always', got True"):
+        MotionLimits(confirmed_reference=True)
+    assert MotionLimits.for_frame_rate(5.0).confirmed_reference == MotionLimits().confirmed_reference == "first"
+
+
 def test_an_absolute_limit_holds_against_an_unconfirmed_step():
-    guard = MotionGuard(MotionLimits(confirmed_reference=True))
+    guard = MotionGuard(MotionLimits(confirmed_reference="always"))
     guard.check(step(1.0))
     used, reason = guard.check(step(1.0, 45.0))
     assert reason == "rotation 45 deg > 20 deg" and used[0, 3] == 1.0

@@ -121,7 +121,10 @@ def test_two_processes_train_as_one_with_twice_the_batch_and_resume(data, tmp_pa
     one = train([seq], tmp_path / "one", TINY, dataclasses.replace(FAST, epochs=2, batch_size=2, frame_skips=(1,)))
     ddp = load_checkpoint(tmp_path / "ddp" / "last.pt")
     a, b = ddp.state_dict(), load_checkpoint(tmp_path / "one" / "last.pt").state_dict()
-    assert max((a[k] - b[k]).abs().max().item() for k in a) < 1e-5  # float rounding of the gradient all-reduce only
+    # float rounding of the gradient all-reduce only: AdamW divides each gradient by its running RMS, so where
+    # a gradient is near its rounding level that rounding moves the weight by a fraction of lr (1e-3) per step;
+    # 3e-5 after 8 steps on an AVX2 CPU (AVX-512: under 1e-5). The epoch losses must still agree to 1e-5 (below)
+    assert max((a[k] - b[k]).abs().max().item() for k in a) < 2e-4
     log = (tmp_path / "ddp" / "train_log.csv").read_text().splitlines()
     assert len(log) == 3 and [float(row.split(",")[1]) for row in log[1:]] == pytest.approx([h.train_loss for h in one], rel=1e-5)
     assert not list((tmp_path / "ddp").glob("*.tmp*"))  # rank 0 alone wrote, atomically
