@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import NamedTuple
 
@@ -145,7 +144,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         else:
             v = SNOWLO_VARIANTS[name]
             alignment = GroundAlignment.for_refinement(v.refine is not None) if v.ground else None
-            limits = dataclasses.replace(MotionLimits.for_frame_rate(seq.frame_rate_hz), **dict(v.guard_settings)) if v.guard else None
+            limits = replace(MotionLimits.for_frame_rate(seq.frame_rate_hz), **dict(v.guard_settings)) if v.guard else None
             if v.streamed:  # a streaming run of its own, as snowlo run does it
                 odometry = Odometry(
                     model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,
