@@ -22,7 +22,7 @@ The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/pape
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -56,13 +56,12 @@ class MotionLimits:
         if not hz > 0:
             raise ValueError(f"frame rate {hz} Hz: must be positive")
         scale, base = reference_hz / hz, cls()
-        return cls(
+        return replace(  # the limits scaled, every other field as the defaults have it
+            base,
             max_translation_m=base.max_translation_m * scale,
             max_rotation_deg=min(base.max_rotation_deg * scale, 180.0),
             max_translation_change_m=base.max_translation_change_m * scale**2,
             max_rotation_change_deg=min(base.max_rotation_change_deg * scale**2, 180.0),
-            max_consecutive=base.max_consecutive,
-            confirmed_reference=base.confirmed_reference,
         )
 
 
