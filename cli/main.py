@@ -26,6 +26,8 @@ class _UserErrors(TyperGroup):
     def invoke(self, ctx: typer.Context):
         try:
             return super().invoke(ctx)
+        except BrokenPipeError:  # the reader went away (snowlo ... | head): click's main exits 1 quietly
+            raise
         except (SnowloError, OSError) as exc:  # domain errors, and the system's (no such file, no permission, disk full)
             if ctx.params.get("debug"):
                 raise

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -39,6 +40,20 @@ def test_console_script_help_and_info():
     info = run_script("info")
     assert info.returncode == 0
     assert "onnxruntime" in info.stdout and "points_per_level" in info.stdout and "(8192, 2048, 512, 128)" in info.stdout
+
+
+def test_output_into_a_pipe_whose_reader_goes_away_stops_quietly():
+    # snowlo bench --help | head -40: the reader closes after 40 of the ~45 lines, and the rest fails to be
+    # written; no "error: [Errno 32] Broken pipe" line, no traceback, exit 1 (click's rule)
+    read_end, write_end = os.pipe()
+    child = subprocess.Popen([SNOWLO, "bench", "--help"], stdout=write_end, stderr=subprocess.PIPE)
+    os.close(write_end)
+    seen = b""
+    while seen.count(b"\n") < 40 and (chunk := os.read(read_end, 4096)):
+        seen += chunk
+    os.close(read_end)
+    _, stderr = child.communicate(timeout=120)
+    assert stderr == b"" and child.returncode in (0, 1)  # 0: it wrote everything before the reader went
 
 
 def test_parity_exit_codes_and_json(exported, tmp_path):
