@@ -138,7 +138,9 @@ def _graph_cost_table(report):
     from snowlo.evaluation.graph_cost import gflops
 
     peak = report.gemm_peak_gflops
-    per_frame = {"graph": "[bold]per frame[/bold]", "ms": sum(g["ms"] for g in report.graphs), "macs": sum(g["macs"] for g in report.graphs), "top_ops": []}
+    deployed = [g for g in report.graphs if g.get("deployed", True)]  # the graphs a streamed frame runs (Odometry.finest_level)
+    label = "per frame" if len(deployed) == len(report.graphs) else f"per frame ({', '.join(g['graph'] for g in deployed)})"
+    per_frame = {"graph": f"[bold]{label}[/bold]", "ms": sum(g["ms"] for g in deployed), "macs": sum(g["macs"] for g in deployed), "top_ops": []}
     rows = []
     for g in (*report.graphs, per_frame):
         rate = gflops(g["macs"], g["ms"])
@@ -280,6 +282,14 @@ def parity(
     raise typer.Exit(0 if report.ok else 1)
 
 
+def _finest_level(value: str) -> int | str:
+    if value == "auto":
+        return value
+    if value not in ("0", "1", "2", "3"):
+        raise typer.BadParameter(f"{value!r} is not a pyramid level 0..3 or 'auto'")
+    return int(value)
+
+
 @app.command()
 def run(
     model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
@@ -301,6 +311,12 @@ def run(
     refine: bool = typer.Option(
         True, "--refine/--no-refine", help="Refine the network's step by point-to-plane iterations on its level-0 points and weights (runtime/refine.py)."
     ),
+    finest_level: str = typer.Option(
+        "auto",
+        "--finest-level",
+        help="The finest level the network runs: 0 (all four flow heads), 1, 2, 3, or auto (1 with the refinement, 0 without).",
+        callback=_finest_level,
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
@@ -319,7 +335,7 @@ def run(
             progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
         options = dict(threads=threads, start=start, max_frames=max_frames, guard=guard, ground_alignment=ground_alignment, overlap=overlap)
-        options.update(topic=topic, prior=prior, refine=refine)
+        options.update(topic=topic, prior=prior, refine=refine, finest_level=finest_level)
         result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
     if result.sequence.times is None:

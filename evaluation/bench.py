@@ -115,6 +115,9 @@ def runtime_rows(
     for l in (3, 2, 1, 0):
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
+    if odo.finest_level > 0:  # what register runs: the refinement does the last alignment (Odometry's finest_level)
+        deployed = median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0], finest_level=odo.finest_level), repeat)
+        rows.append((f"pose estimator as deployed: flow heads 3..{odo.finest_level} + host kNN + solves", deployed))
     network_step = odo.estimate_encoded(encoded[1], encoded[0]).pose
     cloud = frames[0].refinement_cloud
     refine_cfg = odo.refinement
@@ -148,6 +151,7 @@ def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | 
         out.append(
             {
                 "graph": name,
+                "deployed": name == "encoder" or int(name.removeprefix("flow_head")) >= odo.finest_level,
                 "ms": p.ms_per_run,
                 "macs": p.macs,
                 "top_ops": [{"op": op, "ms": ms, "share": share} for op, ms, share in p.top_ops()],

@@ -26,6 +26,7 @@ class Variant(NamedTuple):
     refine: Refinement | None = Refinement()  # point-to-plane iterations after the network (runtime/refine.py)
     # MotionLimits fields set instead of their defaults at the sequence's frame rate, e.g. (("confirmed_reference", "never"),)
     guard_settings: tuple[tuple[str, object], ...] = ()
+    finest_level: int | str = "auto"  # the finest level the network runs (Odometry's finest_level; 0: all four)
 
     @property
     def streamed(self) -> bool:
@@ -148,17 +149,17 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
             if v.streamed:  # a streaming run of its own, as snowlo run does it
                 odometry = Odometry(
                     model_dir, threads=threads, use_mask=v.mask, motion_limits=limits, ground_alignment=alignment,
-                    constant_velocity_prior=v.prior, refinement=v.refine,
+                    constant_velocity_prior=v.prior, refinement=v.refine, finest_level=v.finest_level,
                 )  # fmt: skip
                 steps, ms = _stream(odometry, scans)
             else:  # the network's steps from the identity, run once per mask setting; this row's post-processing replayed
-                if v.mask not in network:
+                if (v.mask, v.finest_level) not in network:
                     odometry = Odometry(
                         model_dir, threads=threads, use_mask=v.mask, motion_limits=None, ground_alignment=None,
-                        constant_velocity_prior=False, refinement=None,
+                        constant_velocity_prior=False, refinement=None, finest_level=v.finest_level,
                     )  # fmt: skip
-                    network[v.mask] = _stream(odometry, scans)
-                records, ms = network[v.mask]
+                    network[v.mask, v.finest_level] = _stream(odometry, scans)
+                records, ms = network[v.mask, v.finest_level]
                 post = StepPostprocess(alignment, limits)
                 steps = [post(r.raw, *r.planes) for r in records]
             results[name] = MethodResult(

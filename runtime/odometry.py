@@ -1,7 +1,7 @@
 """The deployed odometry: host geometry + onnxruntime graphs + float64 solve, no torch.
 
 Per frame:  preprocess -> pyramid, mask, Moran's I (host) -> encoder graph (features, weights)
-Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line):
+Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line; deployed, with the refinement, to l = 1):
     warp P_l by the current pose -> kNN of warped P_l in Q_l (host) -> flow-head graph l
     -> D_l = P_l + SF_l -> weighted point-to-plane solve (float64) -> T = dT_l T
 Then (deployment, not the network: ``estimate_encoded`` alone is what parity compares):
@@ -166,6 +166,12 @@ def session_options(threads: int | None) -> ort.SessionOptions:
     return opts
 
 
+def _pyramid_level(level) -> int:
+    if level not in (0, 1, 2, 3):
+        raise ValueError(f"finest_level must be a pyramid level 0..3 or 'auto', got {level!r}")
+    return level
+
+
 _SHARED_ARENA: list[bool] = []
 
 
@@ -190,6 +196,7 @@ class Odometry:
         constant_velocity_prior: bool = True,
         points_l0: int | None = None,
         refinement: Refinement | None = Refinement(),
+        finest_level: int | Literal["auto"] = "auto",
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
         ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); "auto": the gate of
@@ -201,7 +208,13 @@ class Odometry:
         ``points_l0``: run the same graphs at another N0 (point counts are dynamic dims), the levels
         below scaled alike (N0 / 4, / 16, / 64): a speed / accuracy trade-off, timed by ``snowlo bench --points``.
         ``refinement``: point-to-plane iterations on each scan's own cloud after the network (refine.py),
-        in ``register`` and ``estimate``; None: the network's step as it is."""
+        in ``register`` and ``estimate``; None: the network's step as it is.
+        ``finest_level``: the finest level the coarse-to-fine network runs: 0 all four flow heads (the paper),
+        1 stops after level 1; "auto": 1 with the refinement, whose iterations on the scan's own cloud do
+        the last alignment (the same accuracy on the development drives, docs/accuracy.md), 0 without.
+        Level 0's head is the largest graph of a frame (8192 points x 16 neighbours: a fifth of a frame's
+        time, ``snowlo bench``). ``estimate_encoded``, which parity compares, runs all four by default."""
+        self.finest_level = _pyramid_level((1 if refinement is not None else 0) if finest_level == "auto" else finest_level)
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:
@@ -249,7 +262,7 @@ class Odometry:
         if self._previous is not None:
             t0 = time.perf_counter()
             planes = current.frame.ground_plane, self._previous.frame.ground_plane
-            raw = self.estimate_encoded(current, self._previous, prior).pose
+            raw = self.estimate_encoded(current, self._previous, prior, self.finest_level).pose
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
@@ -287,7 +300,7 @@ class Odometry:
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
         """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
         src, tgt = self.encode(self.prepare(source)), self.encode(self.prepare(target))
-        pose = self.estimate_encoded(src, tgt).pose
+        pose = self.estimate_encoded(src, tgt, finest_level=self.finest_level).pose
         if self.refinement is not None:  # as register's first pair: from the network's step and the identity
             pose = self._refine_best(src, tgt, self._starts(pose, None)).pose
         return self.postprocess.align(pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
@@ -335,19 +348,20 @@ class Odometry:
         with SINGLE_THREADED_BLAS:  # threads.py
             return refine_clouds(source.frame.refinement_cloud, target_cloud, start, self.refinement or Refinement())
 
-    def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None) -> PairResult:
+    def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None, finest_level: int = 0) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by
-        it before the coarsest level, and each level's solve refines it (paper III-C)."""
+        it before the coarsest level, and each level's solve refines it (paper III-C). By default the
+        whole network, as parity compares it; ``register`` and ``estimate`` stop at ``self.finest_level``."""
         with SINGLE_THREADED_BLAS:  # threads.py
-            return self._estimate_encoded(source, target, initial)
+            return self._estimate_encoded(source, target, initial, _pyramid_level(finest_level))
 
-    def _estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None) -> PairResult:
+    def _estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None, finest_level: int) -> PairResult:
         pose = np.eye(4) if initial is None else np.asarray(initial, dtype=np.float64).copy()
         level_poses: list[np.ndarray] = [np.eye(4)] * 4
         outputs: dict[str, np.ndarray] = {}
         neighbours: dict[int, np.ndarray] = {}
         coarse: dict[str, np.ndarray] = {}
-        for l in (3, 2, 1, 0):
+        for l in range(3, finest_level - 1, -1):
             warped = transform_points(pose, source.xyz[l].astype(np.float64))  # P_l^warp
             normals = source.normals[l].astype(np.float64) @ pose[:3, :3].T
             warped32 = warped.astype(np.float32)
@@ -369,13 +383,15 @@ class Odometry:
             delta = solve_point_to_plane(warped, pseudo_target, normals, source.weights[l][0])
             pose = delta @ pose
             rewarped = transform_points(delta, warped)
-            if l > 0:  # the flow the rigid residual did not explain, for the next finer level
+            if l > finest_level:  # the flow the rigid residual did not explain, for the next finer level
                 coarse = {
                     "up_idx": source.frame.pyramid.up_idx[l - 1][None],
                     "coarse_xyz": rewarped.astype(np.float32)[None],
                     "coarse_flow": (pseudo_target - rewarped).astype(np.float32)[None],
                     "coarse_features": out["flow_features"],
                 }
+            level_poses[l] = pose
+        for l in range(finest_level):  # levels not run leave the pose as it is
             level_poses[l] = pose
         return PairResult(pose, level_poses, outputs, neighbours)
 

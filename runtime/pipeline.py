@@ -22,6 +22,7 @@ from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from io import StringIO
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -113,6 +114,7 @@ def run_sequence(
     topic: str | None = None,
     prior: bool = True,
     refine: bool = True,
+    finest_level: int | Literal["auto"] = "auto",
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
     queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
@@ -125,6 +127,7 @@ def run_sequence(
     ends the run the same way: the frames before it are written, ``stopped_by`` says why.
 
     ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
+    ``finest_level``: the finest level the network runs (Odometry; "auto": 1 with the refinement, 0 without).
 
     ``topic``: the PointCloud2 topic of a recording with several. The motion guard's limits are
     scaled to the frame rate of the sequence's timestamps (10 Hz when it has none)."""
@@ -138,7 +141,10 @@ def run_sequence(
         limits = MotionLimits.for_frame_rate(sequence.frame_rate_hz) if guard else None
         alignment = "auto" if ground_alignment else None  # the gate that suits the refinement setting (Odometry)
         refinement = Refinement() if refine else None
-        odometry = Odometry(model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement)
+        odometry = Odometry(
+            model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement,
+            finest_level=finest_level,
+        )  # fmt: skip
     lidar_poses, timings, replaced, aligned = [], [], {}, 0
     t_start = time.perf_counter()
     t0 = time.perf_counter()
@@ -283,6 +289,7 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "stopped_by": r.stopped_by,
         "motion_prior": "constant velocity" if odometry.constant_velocity_prior else "identity",
         "refinement": dataclasses.asdict(odometry.refinement) if odometry.refinement else "off",
+        "network_finest_level": odometry.finest_level,
         "ground_alignment": dataclasses.asdict(post.ground_alignment) if post.ground_alignment else "off",
         "ground_aligned_steps": r.ground_aligned_steps,
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",

@@ -9,7 +9,8 @@ guard's replacements for "snowlo (runtime)" with the defaults and with ``Refinem
 the sequence's frame rate), one line per sequence. It is how the refinement's settings were chosen on
 development seeds (docs/paper-silent.md, rows on the refinement), e.g. ``--set coarse_distance_m=None``
 or ``--set map_scans=1``, and the guard's ``--guard confirmed_reference=never`` (docs/accuracy.md).
-``--time N`` also registers the first N scans of each sequence with both refinement settings, scan by scan
+``--finest-level 1`` runs the changed row's network to level 1 only (``Odometry(finest_level=1)``: no level-0 flow head).
+``--time N`` also registers the first N scans of each sequence with both settings, scan by scan
 in turn in one process (so the machine's drift hits both alike), and prints the median ms per frame of the
 refinement and of ``register``.
 """
@@ -20,6 +21,7 @@ import argparse
 import ast
 import statistics
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from snowlo.evaluation import compare
@@ -48,11 +50,12 @@ def main() -> None:
     parser.add_argument("sequences", type=Path, nargs="+")
     parser.add_argument("--set", dest="settings", action="append", default=[], type=setting_parser("--set", Refinement), metavar="FIELD=VALUE")
     parser.add_argument("--guard", action="append", default=[], type=setting_parser("--guard", MotionLimits), metavar="FIELD=VALUE")
+    parser.add_argument("--finest-level", type=int, default=0, choices=range(4), help="the changed row's network stops at this level (Odometry's finest_level)")
     parser.add_argument("--time", type=int, default=0, metavar="N", help="also time both on the first N scans, interleaved")
     args = parser.parse_args()
     changed = Refinement(**dict(args.settings))
-    rows = {"default": compare.Variant(), "changed": compare.Variant(refine=changed, guard_settings=tuple(args.guard))}
-    print(f"changed: {changed}" + (f", guard {dict(args.guard)}" if args.guard else ""))
+    rows = {"default": compare.Variant(), "changed": compare.Variant(refine=changed, guard_settings=tuple(args.guard), finest_level=args.finest_level)}
+    print(f"changed: {changed}" + (f", guard {dict(args.guard)}" if args.guard else "") + (f", finest level {args.finest_level}" if args.finest_level else ""))
     for seq in args.sequences:
         cells = []
         for label, variant in rows.items():
@@ -61,16 +64,19 @@ def main() -> None:
             cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d}")
         print(f"{seq.name:40s} " + " | ".join(cells), flush=True)
         if args.time:
-            print(" " * 41 + interleaved_timing(args.model_dir, seq, {"default": Refinement(), "changed": changed}, args.time), flush=True)
+            print(" " * 41 + interleaved_timing(args.model_dir, seq, rows, args.time), flush=True)
 
 
-def interleaved_timing(model_dir: Path, seq_dir: Path, settings: dict[str, Refinement], frames: int) -> str:
+def interleaved_timing(model_dir: Path, seq_dir: Path, variants: dict[str, compare.Variant], frames: int) -> str:
     from snowlo.runtime.odometry import Odometry
     from snowlo.runtime.sources import open_sequence
 
     seq = open_sequence(seq_dir)
     limits = MotionLimits.for_frame_rate(seq.frame_rate_hz)
-    runs = {label: Odometry(model_dir, refinement=r, motion_limits=limits) for label, r in settings.items()}
+    runs = {
+        label: Odometry(model_dir, refinement=v.refine, finest_level=v.finest_level, motion_limits=replace(limits, **dict(v.guard_settings)))
+        for label, v in variants.items()
+    }
     refine_ms, register_ms = {label: [] for label in runs}, {label: [] for label in runs}
     for i in range(min(frames, len(seq))):
         scan = seq.read(i)

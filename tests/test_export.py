@@ -14,6 +14,7 @@ import onnx
 import pytest
 import torch
 
+from snowlo.evaluation.bench import simulated_scans
 from snowlo.export import check_parity, export_model
 from snowlo.export.exporter import ExportError
 from snowlo.model import FrameInputs, ModelConfig, SnowLO, load_checkpoint, save_checkpoint
@@ -349,6 +350,51 @@ def test_the_constant_velocity_prior_starts_each_step_from_the_previous_one_as_t
         inputs = [FrameInputs.from_frames([f]) for f in frames]
         torch_pose = model(inputs[2], inputs[1], initial=torch.from_numpy(first)[None]).pose[0].numpy()
     np.testing.assert_allclose(from_prior, torch_pose, atol=1e-5)
+
+
+def graphs_run(odometry: Odometry) -> list[str]:
+    """The names of the graphs ``odometry`` runs from now on, in order."""
+    ran = []
+    for name, session in odometry.sessions.items():
+        session.on_run = lambda feeds, name=name: ran.append(name)
+    return ran
+
+
+def test_finest_level_stops_the_coarse_to_fine_estimate_at_that_level_without_running_the_finer_heads(small):
+    _, model_dir = small
+    cfg = load_checkpoint(small[0]).config
+    rng = np.random.default_rng(9)
+    xyz, n = scene_points(cfg.points_per_level[0], rng)
+    inv = np.linalg.inv(se3(rz=0.03, t=(0.6, 0.1, 0)))
+    frames = [prepare_frame(p, m, rng.uniform(0.1, 1, len(xyz)), cfg) for p, m in ((xyz, n), (xyz @ inv[:3, :3].T + inv[:3, 3], n @ inv[:3, :3].T))]
+    odo = Odometry(model_dir, threads=1)
+    source, target = odo.encode(frames[1]), odo.encode(frames[0])
+    ran = graphs_run(odo)
+    full = odo.estimate_encoded(source, target)  # the whole network by default, as parity compares it
+    assert ran == ["flow_head3", "flow_head2", "flow_head1", "flow_head0"]
+    for finest in (1, 2):
+        ran.clear()
+        short = odo.estimate_encoded(source, target, finest_level=finest)
+        assert ran == [f"flow_head{l}" for l in range(3, finest - 1, -1)]
+        # the levels it runs are the full estimate's, to the bit; the finer ones leave the pose as it is
+        np.testing.assert_array_equal(short.pose, full.level_poses[finest])
+        assert all(np.array_equal(short.level_poses[l], full.level_poses[finest]) for l in range(finest))
+        assert not np.allclose(short.pose, full.pose, atol=1e-9)  # level 0 still moved the full estimate
+    with pytest.raises(ValueError, match="finest_level must be a pyramid level 0..3"):
+        odo.estimate_encoded(source, target, finest_level=4)
+    with pytest.raises(ValueError, match="finest_level must be a pyramid level 0..3 or 'auto'"):
+        Odometry(model_dir, finest_level=-1)
+
+
+def test_streaming_stops_at_level_1_with_the_refinement_and_runs_every_head_without_it(small):
+    _, model_dir = small
+    scans = simulated_scans(2)
+    for refinement, finest, heads in ((Refinement(), "auto", [3, 2, 1]), (None, "auto", [3, 2, 1, 0]), (Refinement(), 0, [3, 2, 1, 0])):
+        odo = Odometry(model_dir, threads=1, refinement=refinement, finest_level=finest)
+        ran = graphs_run(odo)
+        odo.register(scans[0])
+        odo.register(scans[1])
+        assert ran == ["encoder", "encoder", *(f"flow_head{l}" for l in heads)], (refinement, finest)
 
 
 @pytest.mark.slow
