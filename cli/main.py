@@ -138,7 +138,7 @@ def _graph_cost_table(report):
     from snowlo.evaluation.graph_cost import gflops
 
     peak = report.gemm_peak_gflops
-    deployed = [g for g in report.graphs if g.get("deployed", True)]  # the graphs a streamed frame runs (Odometry.finest_level)
+    deployed = [g for g in report.graphs if g["deployed"]]  # the graphs a streamed frame runs (Odometry.finest_level)
     label = "per frame" if len(deployed) == len(report.graphs) else f"per frame ({', '.join(g['graph'] for g in deployed)})"
     per_frame = {"graph": f"[bold]{label}[/bold]", "ms": sum(g["ms"] for g in deployed), "macs": sum(g["macs"] for g in deployed), "top_ops": []}
     rows = []
@@ -282,14 +282,6 @@ def parity(
     raise typer.Exit(0 if report.ok else 1)
 
 
-def _finest_level(value: str) -> int | str:
-    if value == "auto":
-        return value
-    if value not in ("0", "1", "2", "3"):
-        raise typer.BadParameter(f"{value!r} is not a pyramid level 0..3 or 'auto'")
-    return int(value)
-
-
 @app.command()
 def run(
     model_dir: Path = typer.Argument(..., help="A model directory written by 'snowlo export'."),
@@ -309,13 +301,14 @@ def run(
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while the graphs of this one run (same poses)."),
     prior: bool = typer.Option(True, "--prior/--no-prior", help="Start each step's estimate from the previous step (constant velocity), not the identity."),
     refine: bool = typer.Option(
-        True, "--refine/--no-refine", help="Refine the network's step by point-to-plane iterations on its level-0 points and weights (runtime/refine.py)."
+        True, "--refine/--no-refine", help="Refine the network's step by point-to-plane iterations on the two scans' own clouds (runtime/refine.py)."
     ),
-    finest_level: str = typer.Option(
-        "auto",
+    finest_level: int = typer.Option(
+        0,
         "--finest-level",
-        help="The finest level the network runs: 0 (all four flow heads), 1, 2, 3, or auto (1 with the refinement, 0 without).",
-        callback=_finest_level,
+        min=0,
+        max=3,
+        help="The finest level the network runs: 0, all four flow heads (default); 1 skips the largest graph: faster, other poses (docs/accuracy.md).",
     ),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:

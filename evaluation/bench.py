@@ -115,9 +115,8 @@ def runtime_rows(
     for l in (3, 2, 1, 0):
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
-    if odo.finest_level > 0:  # what register runs: the refinement does the last alignment (Odometry's finest_level)
-        deployed = median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0], finest_level=odo.finest_level), repeat)
-        rows.append((f"pose estimator as deployed: flow heads 3..{odo.finest_level} + host kNN + solves", deployed))
+    to_level_1 = median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0], finest_level=1), repeat)
+    rows.append(("pose estimator to level 1 (snowlo run --finest-level 1): 3 flow heads + host kNN + solves", to_level_1))
     network_step = odo.estimate_encoded(encoded[1], encoded[0]).pose
     cloud = frames[0].refinement_cloud
     refine_cfg = odo.refinement

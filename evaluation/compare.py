@@ -26,7 +26,7 @@ class Variant(NamedTuple):
     refine: Refinement | None = Refinement()  # point-to-plane iterations after the network (runtime/refine.py)
     # MotionLimits fields set instead of their defaults at the sequence's frame rate, e.g. (("confirmed_reference", "never"),)
     guard_settings: tuple[tuple[str, object], ...] = ()
-    finest_level: int | str = "auto"  # the finest level the network runs (Odometry's finest_level; 0: all four)
+    finest_level: int = 0  # the finest level the network runs (Odometry's finest_level; 0: all four)
 
     @property
     def streamed(self) -> bool:

@@ -1,7 +1,7 @@
 """The deployed odometry: host geometry + onnxruntime graphs + float64 solve, no torch.
 
 Per frame:  preprocess -> pyramid, mask, Moran's I (host) -> encoder graph (features, weights)
-Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line; deployed, with the refinement, to l = 1):
+Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line; ``finest_level`` may stop it earlier):
     warp P_l by the current pose -> kNN of warped P_l in Q_l (host) -> flow-head graph l
     -> D_l = P_l + SF_l -> weighted point-to-plane solve (float64) -> T = dT_l T
 Then (deployment, not the network: ``estimate_encoded`` alone is what parity compares):
@@ -168,7 +168,7 @@ def session_options(threads: int | None) -> ort.SessionOptions:
 
 def _pyramid_level(level) -> int:
     if level not in (0, 1, 2, 3):
-        raise ValueError(f"finest_level must be a pyramid level 0..3 or 'auto', got {level!r}")
+        raise ValueError(f"finest_level must be a pyramid level 0..3, got {level!r}")
     return level
 
 
@@ -196,7 +196,7 @@ class Odometry:
         constant_velocity_prior: bool = True,
         points_l0: int | None = None,
         refinement: Refinement | None = Refinement(),
-        finest_level: int | Literal["auto"] = "auto",
+        finest_level: int = 0,
     ):
         """``use_mask=False`` feeds an all-ones intensity mask (the paper's mask ablation) without re-export.
         ``ground_alignment=None`` keeps the network's z, roll and pitch (ground.py); "auto": the gate of
@@ -209,12 +209,13 @@ class Odometry:
         below scaled alike (N0 / 4, / 16, / 64): a speed / accuracy trade-off, timed by ``snowlo bench --points``.
         ``refinement``: point-to-plane iterations on each scan's own cloud after the network (refine.py),
         in ``register`` and ``estimate``; None: the network's step as it is.
-        ``finest_level``: the finest level the coarse-to-fine network runs: 0 all four flow heads (the paper),
-        1 stops after level 1; "auto": 1 with the refinement, whose iterations on the scan's own cloud do
-        the last alignment (the same accuracy on the development drives, docs/accuracy.md), 0 without.
-        Level 0's head is the largest graph of a frame (8192 points x 16 neighbours: a fifth of a frame's
-        time, ``snowlo bench``). ``estimate_encoded``, which parity compares, runs all four by default."""
-        self.finest_level = _pyramid_level((1 if refinement is not None else 0) if finest_level == "auto" else finest_level)
+        ``finest_level``: the finest level ``register`` and ``estimate`` run the coarse-to-fine network to:
+        0 all four flow heads (the paper), 1 stops after level 1 and leaves the last alignment to the
+        refinement. Level 0's head is the largest graph of a frame (8192 points x 16 neighbours), so 1 is a
+        speed switch (pose estimator 85 -> 34 ms, ``snowlo bench``) that changes the poses: the same on
+        the development drives, worse on one held-out rural road (docs/accuracy.md), hence not the
+        default. ``estimate_encoded``, which parity compares, runs all four unless told."""
+        self.finest_level = _pyramid_level(finest_level)
         self.model_dir = open_model_dir(model_dir)  # verifies format and every sha256 first
         self.config = self.model_dir.config
         if use_mask is not None:

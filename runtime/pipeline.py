@@ -22,7 +22,6 @@ from contextlib import closing, contextmanager
 from dataclasses import dataclass, field
 from io import StringIO
 from pathlib import Path
-from typing import Literal
 
 import numpy as np
 
@@ -114,7 +113,7 @@ def run_sequence(
     topic: str | None = None,
     prior: bool = True,
     refine: bool = True,
-    finest_level: int | Literal["auto"] = "auto",
+    finest_level: int = 0,
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
     queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
@@ -127,7 +126,7 @@ def run_sequence(
     ends the run the same way: the frames before it are written, ``stopped_by`` says why.
 
     ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
-    ``finest_level``: the finest level the network runs (Odometry; "auto": 1 with the refinement, 0 without).
+    ``finest_level``: the finest level the network runs (Odometry; 0: all four, 1: a speed switch).
 
     ``topic``: the PointCloud2 topic of a recording with several. The motion guard's limits are
     scaled to the frame rate of the sequence's timestamps (10 Hz when it has none)."""

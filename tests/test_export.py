@@ -382,19 +382,19 @@ def test_finest_level_stops_the_coarse_to_fine_estimate_at_that_level_without_ru
         assert not np.allclose(short.pose, full.pose, atol=1e-9)  # level 0 still moved the full estimate
     with pytest.raises(ValueError, match="finest_level must be a pyramid level 0..3"):
         odo.estimate_encoded(source, target, finest_level=4)
-    with pytest.raises(ValueError, match="finest_level must be a pyramid level 0..3 or 'auto'"):
+    with pytest.raises(ValueError, match="finest_level must be a pyramid level 0..3"):
         Odometry(model_dir, finest_level=-1)
 
 
-def test_streaming_stops_at_level_1_with_the_refinement_and_runs_every_head_without_it(small):
+def test_streaming_runs_every_head_by_default_and_stops_at_the_finest_level_it_is_given(small):
     _, model_dir = small
     scans = simulated_scans(2)
-    for refinement, finest, heads in ((Refinement(), "auto", [3, 2, 1]), (None, "auto", [3, 2, 1, 0]), (Refinement(), 0, [3, 2, 1, 0])):
-        odo = Odometry(model_dir, threads=1, refinement=refinement, finest_level=finest)
+    for options, heads in (({}, [3, 2, 1, 0]), ({"finest_level": 1}, [3, 2, 1]), ({"finest_level": 2, "refinement": None}, [3, 2])):
+        odo = Odometry(model_dir, threads=1, **options)
         ran = graphs_run(odo)
         odo.register(scans[0])
         odo.register(scans[1])
-        assert ran == ["encoder", "encoder", *(f"flow_head{l}" for l in heads)], (refinement, finest)
+        assert ran == ["encoder", "encoder", *(f"flow_head{l}" for l in heads)], options
 
 
 @pytest.mark.slow
