@@ -152,7 +152,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
                     constant_velocity_prior=v.prior, refinement=v.refine, finest_level=v.finest_level,
                 )  # fmt: skip
                 steps, ms = _stream(odometry, scans)
-            else:  # the network's steps from the identity, run once per mask setting; this row's post-processing replayed
+            else:  # the network's steps from the identity, run once per mask and level setting; this row's post-processing replayed
                 if (v.mask, v.finest_level) not in network:
                     odometry = Odometry(
                         model_dir, threads=threads, use_mask=v.mask, motion_limits=None, ground_alignment=None,
