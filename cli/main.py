@@ -138,9 +138,7 @@ def _graph_cost_table(report):
     from snowlo.evaluation.graph_cost import gflops
 
     peak = report.gemm_peak_gflops
-    deployed = [g for g in report.graphs if g["deployed"]]  # the graphs a streamed frame runs (Odometry.finest_level)
-    label = "per frame" if len(deployed) == len(report.graphs) else f"per frame ({', '.join(g['graph'] for g in deployed)})"
-    per_frame = {"graph": f"[bold]{label}[/bold]", "ms": sum(g["ms"] for g in deployed), "macs": sum(g["macs"] for g in deployed), "top_ops": []}
+    per_frame = {"graph": "[bold]per frame[/bold]", "ms": sum(g["ms"] for g in report.graphs), "macs": sum(g["macs"] for g in report.graphs), "top_ops": []}
     rows = []
     for g in (*report.graphs, per_frame):
         rate = gflops(g["macs"], g["ms"])

@@ -150,7 +150,6 @@ def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | 
         out.append(
             {
                 "graph": name,
-                "deployed": name == "encoder" or int(name.removeprefix("flow_head")) >= odo.finest_level,
                 "ms": p.ms_per_run,
                 "macs": p.macs,
                 "top_ops": [{"op": op, "ms": ms, "share": share} for op, ms, share in p.top_ops()],
