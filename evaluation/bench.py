@@ -125,6 +125,7 @@ def runtime_rows(
          median_ms(lambda: refinement_cloud(scans[0].xyz, scans[0].intensity, refine_cfg, odo.config.mask_ratio if odo.config.use_mask else None), repeat))
     )  # fmt: skip
     rows.append(("refinement: point-to-plane iterations, one start (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat)))
+    rows += nearest_rows(frames[1].refinement_cloud.xyz, cloud, network_step, refine_cfg.max_distance_m, repeat)
     pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
     register = streaming_ms(odo.register, odo.reset, scans, repeat)
@@ -137,6 +138,22 @@ def runtime_rows(
     # profiled last: its sessions (and their thread pools) exist only after every timing above
     graphs = graph_profiles(odo, {"encoder": {k: v[None] for k, v in frames[0].arrays().items()}, **captured}, threads) if profile else []
     return rows, {"pair": pair, "register": register, "overlapped": overlapped}, graphs
+
+
+def nearest_rows(source: np.ndarray, target, step: np.ndarray, reach: float, repeat: int) -> list[tuple[str, float]]:
+    """One refinement iteration's search (each warped source voxel's nearest target voxel within reach):
+    the deployed grid (nearest.py) beside pykdtree, each on a structure built once, as refine.py uses it."""
+    from pykdtree.kdtree import KDTree
+
+    from ..runtime.solver import transform_points
+
+    warped = transform_points(step, source.astype(np.float64)).astype(np.float32)
+    tree = KDTree(target.xyz, leafsize=16)
+    what = f"nearest voxel within {reach:g} m, {len(warped)} in {len(target.xyz)}"
+    return [
+        (f"{what}: grid, reused (deployed; nearest.py)", median_ms(lambda: target.index.nearest(warped, reach), repeat)),
+        (f"{what}: pykdtree, reused", median_ms(lambda: tree.query(warped, k=1, distance_upper_bound=reach), repeat)),
+    ]
 
 
 def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | None) -> list[dict]:

@@ -1,4 +1,5 @@
-"""numba kernels of the host geometry: exact farthest point sampling and PCA normals.
+"""numba kernels of the host geometry: exact farthest point sampling, PCA normals, Moran's I and the
+k-nearest-neighbour search within a bound in a uniform grid (nearest.py).
 
 FPS. Why our own kernel: fpsample's fast QuickFPS (``bucket_fps_kdline_sampling``) is exact but ignores
 the requested start index (it starts from a point of its internal kd-order), so its start cannot be
@@ -231,3 +232,84 @@ def morans_i_kernel(xyz: np.ndarray, patches: np.ndarray, eps: float, flat: floa
                 num += w * (r[k] - mean) * (r[j] - mean)
         out[s] = (m / (2.0 * wsum)) * (2.0 * num) / den
     return out
+
+
+@njit(cache=True, nogil=True)
+def grid_knn_kernel(
+    query: np.ndarray, points: np.ndarray, cell_start: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray, k: int, max_distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest of ``points`` (float32, sorted by cell; cell c's points are cell_start[c]..cell_start[c + 1],
+    c = (x * ny + y) * nz + z) to each ``query`` point within ``max_distance`` (finite), nearest first:
+    (distance (Q, k), sorted position (Q, k)), (inf, -1) where there are fewer.
+
+    The 27 cells around the query's own are searched first, then shells of cells farther out (all cells at
+    Chebyshev distance r = 2, 3, ... from the query's), and the search stops once the k-th best distance is
+    no more than the query's distance to the outside of the cells searched (no unsearched point can be
+    nearer) or that distance reaches max_distance. The squared distances are float32 sums in x, y, z order,
+    as pykdtree computes them, so the distances and the neighbours found are pykdtree's (ties aside: the
+    first found comes first here).
+    """
+    count = query.shape[0]
+    distance = np.full((count, k), np.inf, np.float32)
+    nearest = np.full((count, k), -1, np.int64)
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    reach = int(np.ceil(max_distance / cell))  # shells to search at most (max_distance is finite)
+    bound2 = np.float32(max_distance * max_distance)
+    run_begin = np.empty(2 * min((2 * reach + 1) ** 2, nx * ny), cell_start.dtype)  # a shell's runs: two per column at most
+    run_end = np.empty_like(run_begin)
+    best = np.empty(k, np.float32)  # the squared distances found so far, ascending, and their positions
+    best_j = np.empty(k, np.int64)
+    for i in range(count):
+        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+        fx, fy, fz = (qx - origin[0]) / cell, (qy - origin[1]) / cell, (qz - origin[2]) / cell
+        # NaN, or farther than reach cells outside the grid: no cell to search
+        if not (-reach - 1 <= fx <= nx + reach and -reach - 1 <= fy <= ny + reach and -reach - 1 <= fz <= nz + reach):
+            continue
+        cx, cy, cz = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
+        # the shells that hold grid cells: from the grid's nearest cell to its farthest
+        first = max(1, -cx, cx - nx + 1, -cy, cy - ny + 1, -cz, cz - nz + 1)
+        last = min(reach, max(1, cx, nx - 1 - cx, cy, ny - 1 - cy, cz, nz - 1 - cz))
+        found = 0
+        worst = bound2  # what a point must beat: the bound, then the k-th best
+        for r in range(first, last + 1):
+            runs = 0  # the shell's new cells as runs of consecutive points: columns of cells along z
+            for ax in range(max(cx - r, 0), min(cx + r + 1, nx)):
+                for ay in range(max(cy - r, 0), min(cy + r + 1, ny)):
+                    base = (ax * ny + ay) * nz
+                    if r == first or abs(ax - cx) == r or abs(ay - cy) == r:  # the column's whole z run
+                        run_begin[runs], run_end[runs] = cell_start[base + max(cz - r, 0)], cell_start[base + min(cz + r + 1, nz)]
+                        runs += 1
+                    else:  # inside the cells searched before in x and y: only its two end cells are new
+                        for z in (cz - r, cz + r):
+                            if 0 <= z < nz:
+                                run_begin[runs], run_end[runs] = cell_start[base + z], cell_start[base + z + 1]
+                                runs += 1
+            for t in range(runs):
+                for j in range(run_begin[t], run_end[t]):
+                    dx = points[j, 0] - qx
+                    dy = points[j, 1] - qy
+                    dz = points[j, 2] - qz
+                    d = dx * dx + dy * dy + dz * dz
+                    if d < worst and k == 1:  # (the refinement's case, kept apart: 30 % faster)
+                        best[0] = worst = d
+                        best_j[0] = j
+                        found = 1
+                    elif d < worst:  # insert it in order (after any equal one), the k-th falls out
+                        m = min(found, k - 1)
+                        while m > 0 and best[m - 1] > d:
+                            best[m] = best[m - 1]
+                            best_j[m] = best_j[m - 1]
+                            m -= 1
+                        best[m] = d
+                        best_j[m] = j
+                        found = min(found + 1, k)
+                        if found == k:
+                            worst = best[k - 1]
+            # every point outside the cells searched lies at least this far from the query
+            outside = min(fx - (cx - r), cx + r + 1 - fx, fy - (cy - r), cy + r + 1 - fy, fz - (cz - r), cz + r + 1 - fz) * cell
+            if (found == k and best[k - 1] <= outside * outside) or outside >= max_distance:
+                break
+        for m in range(found):
+            distance[i, m] = np.sqrt(best[m])
+            nearest[i, m] = best_j[m]
+    return distance, nearest

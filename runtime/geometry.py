@@ -201,15 +201,18 @@ def compile_kernels() -> list[str]:
     so that each is compiled into numba's on-disk cache (beside the package, or the user's cache
     folder where that is read-only) now rather than in the first run: ``snowlo compile``, which
     scripts/setup.sh runs after installing. Returns the kernels' names."""
-    from ._kernels import _fps_kernel, morans_i_kernel, pca_normals, smallest_eigenvector
-    from .preprocess import estimate_normals_at
+    from ._kernels import _fps_kernel, grid_knn_kernel, morans_i_kernel, pca_normals, smallest_eigenvector
+    from .nearest import NearestIndex
+    from .preprocess import estimate_normals_at, normals_and_spread_at
 
     rng = np.random.default_rng(0)
     xyz = rng.normal(size=(64, 3)).astype(np.float32)
     farthest_point_sample(xyz, 8)
     spherical_morans_i(xyz, knn(xyz, xyz[:4], 8))
     estimate_normals_at(xyz, xyz[:8], 4.0, 16)
-    return [kernel.__name__ for kernel in (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel)]
+    normals_and_spread_at(xyz, xyz[:8], 1.0, 16, search="grid")  # pca_normals again, with the grid's int64 indices
+    NearestIndex(xyz, 1.0).nearest(xyz[:8], 1.0)
+    return [kernel.__name__ for kernel in (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_knn_kernel)]
 
 
 def _points(a: np.ndarray, name: str) -> np.ndarray:

@@ -18,8 +18,8 @@ from __future__ import annotations
 from collections import deque
 
 import numpy as np
-from pykdtree.kdtree import KDTree
 
+from .nearest import NearestIndex
 from .refine import RefinementCloud
 from .solver import transform_points
 from .voxels import cell_keys
@@ -28,8 +28,9 @@ from .voxels import cell_keys
 class LocalMap:
     """``add(cloud, world_pose, ground_plane)`` per registered scan; ``target()``: the map in the newest scan's frame."""
 
-    def __init__(self, scans: int, ground_band_m: float, voxel_m: float, range_m: float):
-        self.ground_band_m, self.voxel_m, self.range_m = ground_band_m, voxel_m, range_m
+    def __init__(self, scans: int, ground_band_m: float, voxel_m: float, range_m: float, reach_m: float):
+        """``reach_m``: the refinement's max_distance_m, the cell of the map's NearestIndex."""
+        self.ground_band_m, self.voxel_m, self.range_m, self.reach_m = ground_band_m, voxel_m, range_m, reach_m
         self._scans: deque[tuple[RefinementCloud, np.ndarray, tuple[np.ndarray, np.ndarray] | None]] = deque(maxlen=scans)
         self._target: RefinementCloud | None = None  # built on first use after each add
 
@@ -78,7 +79,7 @@ class LocalMap:
         older = np.sort(first[first >= len(newest.xyz)])  # voxels the newest scan leaves empty
         keep = np.concatenate([np.arange(len(newest.xyz)), older])  # every point of the newest scan, in its order
         points = np.ascontiguousarray(xyz[keep], dtype=np.float32)
-        return RefinementCloud(points, normals[keep].astype(np.float32), KDTree(points, leafsize=16))
+        return RefinementCloud(points, normals[keep].astype(np.float32), NearestIndex(points, self.reach_m))
 
 
 __all__ = ["LocalMap"]

@@ -236,7 +236,9 @@ class Odometry:
         self.refinement = refinement
         # streaming, the refinement's target: the previous scan and the ground of the ones before it (local_map.py)
         self.local_map = (
-            LocalMap(refinement.map_scans, refinement.map_ground_band_m, refinement.voxel_m, refinement.range_m) if refinement is not None else None
+            LocalMap(refinement.map_scans, refinement.map_ground_band_m, refinement.voxel_m, refinement.range_m, refinement.max_distance_m)
+            if refinement is not None
+            else None
         )
         self.reset()
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from pykdtree.kdtree import KDTree
@@ -23,6 +24,7 @@ from .errors import SnowloError
 from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
+from .nearest import NearestIndex
 from .voxels import voxel_downsample
 
 
@@ -167,12 +169,20 @@ def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max
     return normals_and_spread_at(cloud, query, radius, max_nn)[0]
 
 
-def normals_and_spread_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def normals_and_spread_at(
+    cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int, search: Literal["kdtree", "grid"] = "kdtree"
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``estimate_normals_at``, with each neighbourhood's spread (middle / largest eigenvalue: 0 a line,
-    1 a disc; _kernels.pca_normals) and its neighbour count."""
-    # pykdtree (OpenMP): faster than scipy's cKDTree for this build + 50-NN query (docs/paper-silent.md)
+    1 a disc; _kernels.pca_normals) and its neighbour count. ``search``: the neighbours from pykdtree
+    (OpenMP; faster than scipy's cKDTree for this build + 50-NN query) or from a grid of ``radius``
+    cells (nearest.py: twice as fast where a cell holds a few points, as in the refinement's 0.5 m
+    voxels, and slower in a dense raw cloud; docs/paper-silent.md). The same neighbours either way."""
     cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
-    dist, idx = KDTree(cloud32, leafsize=16).query(np.ascontiguousarray(query, dtype=np.float32), k=max_nn, distance_upper_bound=radius)
+    query32 = np.ascontiguousarray(query, dtype=np.float32)
+    if search == "grid":
+        dist, idx = NearestIndex(cloud32, radius).query(query32, max_nn, radius)
+    else:
+        dist, idx = KDTree(cloud32, leafsize=16).query(query32, k=max_nn, distance_upper_bound=radius)
     count = np.isfinite(dist).sum(axis=1)  # missing neighbours come back as inf, sorted last
     normals, spread = pca_normals(cloud32, idx, count)  # only the first count[i] (valid) neighbours are read
     to_sensor = -query / np.maximum(np.linalg.norm(query, axis=1, keepdims=True), 1e-9)

@@ -36,9 +36,9 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
-from pykdtree.kdtree import KDTree
 
 from .geometry import intensity_mask
+from .nearest import NearestIndex
 from .preprocess import normals_and_spread_at
 from .solver import rotation_angle, solve_point_to_plane, transform_points
 from .voxels import voxel_downsample
@@ -105,7 +105,7 @@ class RefinementCloud:
 
     xyz: np.ndarray  # (V, 3) float32 voxel means
     normals: np.ndarray  # (V, 3) float32, unit, facing the sensor
-    tree: KDTree | None  # over xyz (answers query(points, k=1)); None: no usable voxel
+    index: NearestIndex | None  # over xyz, cells of the refinement's reach (nearest.py); None: no usable voxel
 
 
 def refinement_cloud(xyz: np.ndarray, intensity: np.ndarray | None, config: Refinement = Refinement(), mask_ratio: float | None = None) -> RefinementCloud:
@@ -119,10 +119,10 @@ def refinement_cloud(xyz: np.ndarray, intensity: np.ndarray | None, config: Refi
     voxels, _ = voxel_downsample(xyz[keep], config.voxel_m)
     if len(voxels) < config.min_neighbours:  # nothing to register on: refine_clouds keeps the start
         return RefinementCloud(np.empty((0, 3), np.float32), np.empty((0, 3), np.float32), None)
-    normals, spread, count = normals_and_spread_at(voxels, voxels, config.normal_radius_m, config.normal_max_nn)
+    normals, spread, count = normals_and_spread_at(voxels, voxels, config.normal_radius_m, config.normal_max_nn, search="grid")
     usable = (count >= config.min_neighbours) & (spread >= config.min_spread)
     points = np.ascontiguousarray(voxels[usable], dtype=np.float32)
-    return RefinementCloud(points, normals[usable].astype(np.float32), KDTree(points, leafsize=16) if len(points) else None)
+    return RefinementCloud(points, normals[usable].astype(np.float32), NearestIndex(points, config.max_distance_m) if len(points) else None)
 
 
 @dataclass
@@ -138,13 +138,12 @@ def refine_step(
     source_weights: np.ndarray,
     target_xyz: np.ndarray,
     target_normals: np.ndarray,
-    target_tree,
+    target_index: NearestIndex,
     initial: np.ndarray,
     config: Refinement = Refinement(),
 ) -> RefinedStep:
     """Refine ``initial`` (source into target) on the points: ``source_weights`` (N,) per point (zero:
-    never used; refine_clouds gives every voxel 1); ``target_tree`` answers ``query(points, k=1) -> (distances, indices)``
-    over ``target_xyz`` (pykdtree, as geometry.KnnIndex keeps it)."""
+    never used; refine_clouds gives every voxel 1); ``target_index`` is a NearestIndex over ``target_xyz``."""
     src = np.asarray(source_xyz, dtype=np.float64)
     base = np.asarray(source_weights, dtype=np.float64).reshape(-1)
     if len(base) != len(src):
@@ -159,9 +158,9 @@ def refine_step(
 
     def correspond(pose):  # warped points, their neighbours and normals, the residuals, who has one
         warped = transform_points(pose, src)
-        distance, nearest = target_tree.query(warped.astype(np.float32), k=1)
-        nearest = np.asarray(nearest, dtype=np.int64).reshape(-1)
-        near = np.asarray(distance).reshape(-1) < config.max_distance_m
+        distance, nearest = target_index.nearest(warped, config.max_distance_m)
+        near = distance < config.max_distance_m
+        nearest = np.where(near, nearest, 0)  # none within reach: weight 0 and cost 1, whatever it points at
         n, q = normals[nearest], tgt[nearest]
         return warped, q, n, np.einsum("ij,ij->i", n, warped - q), near
 
@@ -191,12 +190,12 @@ def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.
     """One scan's cloud into the previous one's, every voxel weighted alike: the fine
     pass from ``initial``, and with ``coarse_distance_m`` the fine pass from the coarse pass's end where
     that ends elsewhere (beyond ``same_start_m``); the lower cost is kept, its iterations counting all passes."""
-    if target.tree is None or len(target.xyz) == 0 or len(source.xyz) == 0:
+    if target.index is None or len(target.xyz) == 0 or len(source.xyz) == 0:
         return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
     weights = np.ones(len(source.xyz))
 
     def run(start: np.ndarray, pass_config: Refinement) -> RefinedStep:
-        return refine_step(source.xyz, weights, target.xyz, target.normals, target.tree, start, pass_config)
+        return refine_step(source.xyz, weights, target.xyz, target.normals, target.index, start, pass_config)
 
     fine = run(initial, config)
     if config.coarse_distance_m is None:

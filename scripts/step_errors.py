@@ -31,7 +31,8 @@ from snowlo.runtime.sources import open_sequence
 def fit(source, target, pose: np.ndarray, config: Refinement) -> tuple[np.ndarray, np.ndarray]:
     """Point-to-plane residuals of the source cloud under ``pose`` and whether each has a neighbour within reach."""
     warped = transform_points(pose, source.xyz.astype(np.float64))
-    distance, nearest = target.tree.query(warped.astype(np.float32), k=1)
+    distance, nearest = target.index.nearest(warped, config.max_distance_m)
+    nearest = np.where(distance < config.max_distance_m, nearest, 0)  # the others are not used
     residual = np.einsum("ij,ij->i", target.normals[nearest].astype(np.float64), warped - target.xyz[nearest])
     return residual, distance < config.max_distance_m
 

@@ -44,7 +44,7 @@ def test_the_map_is_the_newest_scan_and_the_ground_of_the_older_ones_where_it_ha
     plane = np.array([0.0, 0.0, 1.0, 1.7])  # z = -1.7 in each scan's own frame
     poses = [np.eye(4), se3(rz=0.05, t=(1.5, 0.2, 0.0)), se3(rz=0.12, t=(3.1, 0.5, 0.05)), se3(rz=0.2, t=(4.4, 1.1, 0.1))]
     scans = [(cloud(rng, 3000), pose, plane if i != 1 else None) for i, pose in enumerate(poses)]  # scan 1: no ground plane
-    local = LocalMap(scans=3, ground_band_m=0.5, voxel_m=0.5, range_m=30.0)
+    local = LocalMap(scans=3, ground_band_m=0.5, voxel_m=0.5, range_m=30.0, reach_m=1.0)
     for c, pose, p in scans:
         local.add(c, pose, p)
     assert len(local) == 3  # the oldest scan has left the map
@@ -53,7 +53,7 @@ def test_the_map_is_the_newest_scan_and_the_ground_of_the_older_ones_where_it_ha
     assert len(expected_xyz) > len(scans[-1][0].xyz) + 100  # the older ground is there, and is what is tested
     np.testing.assert_allclose(target.xyz, expected_xyz, atol=1e-4)
     np.testing.assert_allclose(target.normals, expected_normals, atol=1e-5)
-    d, i = target.tree.query(target.xyz[::97], k=1)  # the kd-tree is over the map's points
+    d, i = target.index.nearest(target.xyz[::97], 0.1)  # the index is over the map's points
     assert np.all(d < 1e-6) and np.array_equal(i, np.arange(0, len(target.xyz), 97))
     # in the map's points, the newest scan's cloud comes first and whole
     np.testing.assert_array_equal(target.xyz[: len(scans[-1][0].xyz)], scans[-1][0].xyz)
@@ -62,7 +62,7 @@ def test_the_map_is_the_newest_scan_and_the_ground_of_the_older_ones_where_it_ha
 def test_one_scan_is_the_previous_cloud_itself_and_reset_empties_the_map():
     rng = np.random.default_rng(5)
     c = cloud(rng, 500)
-    local = LocalMap(scans=1, ground_band_m=0.5, voxel_m=0.5, range_m=60.0)
+    local = LocalMap(scans=1, ground_band_m=0.5, voxel_m=0.5, range_m=60.0, reach_m=1.0)
     local.add(cloud(rng, 500), np.eye(4), np.array([0.0, 0.0, 1.0, 1.7]))
     local.add(c, se3(t=(1.0, 0.0, 0.0)), np.array([0.0, 0.0, 1.0, 1.7]))
     assert len(local) == 1 and local.target() is c

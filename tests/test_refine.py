@@ -1,11 +1,11 @@
-"""runtime/refine.py: the point-to-plane refinement recovers a transform the test chose, on real kd-trees."""
+"""runtime/refine.py: the point-to-plane refinement recovers a transform the test chose, on its real nearest-neighbour index."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from snowlo.runtime.geometry import KnnIndex
+from snowlo.runtime.nearest import NearestIndex
 from snowlo.runtime.refine import Refinement, motion_at_10m, refine_clouds, refine_step, refinement_cloud
 from snowlo.runtime.solver import rotation_angle, transform_points
 
@@ -51,14 +51,14 @@ def test_refinement_recovers_the_chosen_transform_from_a_perturbed_start():
     source, target, normals = pair(true, rng)
     start = se3(rz=0.02, t=(0.25, 0.2, -0.1)) @ true  # 25-30 cm and ~1 degree off
     assert errors(start, true)[0] > 0.2
-    out = refine_step(source, np.ones(len(source)), target, normals, KnnIndex(target).tree, start, Refinement(max_iterations=30))
+    out = refine_step(source, np.ones(len(source)), target, normals, NearestIndex(target, 1.0), start, Refinement(max_iterations=30))
     dt, dr = errors(out.pose, true)
     assert dt < 2e-3 and dr < 2e-4, (dt, dr, out.iterations)
     assert 1 < out.iterations < 30 and out.inlier_fraction > 0.95
     # exact planes: at the true pose the source points beyond the target's extent cost 1 each, and
     # little else does (a few neighbours across a corner, on the other plane)
     assert 1.0 - out.inlier_fraction <= out.cost < 1.0 - out.inlier_fraction + 0.02
-    wrong = refine_step(source, np.ones(len(source)), target, normals, KnnIndex(target).tree, start, Refinement(max_iterations=1))
+    wrong = refine_step(source, np.ones(len(source)), target, normals, NearestIndex(target, 1.0), start, Refinement(max_iterations=1))
     assert wrong.cost > out.cost + 0.005, (wrong.cost, out.cost)  # one iteration from 30 cm off: what Odometry's choice of start compares
 
 
@@ -69,14 +69,14 @@ def test_the_kernel_keeps_outliers_from_pulling_and_zero_weights_are_never_used(
     # a third as many again of snow-like clutter near the surfaces, all with weight 1
     clutter = source[rng.integers(0, len(source), len(source) // 3)] + rng.normal(0, 0.4, (len(source) // 3, 3))
     cluttered = np.concatenate([source, clutter])
-    start, tree = se3(t=(0.1, -0.1, 0.0)) @ true, KnnIndex(target).tree
-    robust = refine_step(cluttered, np.ones(len(cluttered)), target, normals, tree, start, Refinement(max_iterations=30))
-    plain = refine_step(cluttered, np.ones(len(cluttered)), target, normals, tree, start, Refinement(max_iterations=30, kernel_m=1e3))
+    start, index = se3(t=(0.1, -0.1, 0.0)) @ true, NearestIndex(target, 1.0)
+    robust = refine_step(cluttered, np.ones(len(cluttered)), target, normals, index, start, Refinement(max_iterations=30))
+    plain = refine_step(cluttered, np.ones(len(cluttered)), target, normals, index, start, Refinement(max_iterations=30, kernel_m=1e3))
     assert errors(robust.pose, true)[0] < 5e-3
     assert errors(plain.pose, true)[0] > 2 * errors(robust.pose, true)[0]  # without the kernel the clutter pulls
     # the same clutter at weight 0 (what the intensity mask does to snow): as if it were not there
-    masked = refine_step(cluttered, np.r_[np.ones(len(source)), np.zeros(len(clutter))], target, normals, tree, start)
-    clean = refine_step(source, np.ones(len(source)), target, normals, tree, start)
+    masked = refine_step(cluttered, np.r_[np.ones(len(source)), np.zeros(len(clutter))], target, normals, index, start)
+    clean = refine_step(source, np.ones(len(source)), target, normals, index, start)
     np.testing.assert_allclose(masked.pose, clean.pose, atol=1e-10)
 
 
@@ -84,14 +84,14 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
     rng = np.random.default_rng(2)
     true = se3(rz=0.03, t=(0.5, 0.0, 0.0))
     source, target, normals = pair(true, rng, 4096)
-    tree, start = KnnIndex(target).tree, se3(t=(0.05, 0.0, 0.0)) @ true
+    index, start = NearestIndex(target, 1.0), se3(t=(0.05, 0.0, 0.0)) @ true
     w = rng.uniform(0.1, 1.0, len(source))
-    a = refine_step(source, w, target, normals, tree, start)
-    b = refine_step(source, w * 1e-6, target, normals, tree, start)  # a network whose weights all shrank
+    a = refine_step(source, w, target, normals, index, start)
+    b = refine_step(source, w * 1e-6, target, normals, index, start)  # a network whose weights all shrank
     np.testing.assert_allclose(a.pose, b.pose, atol=1e-9)
-    none = refine_step(source, np.zeros(len(source)), target, normals, tree, start)
+    none = refine_step(source, np.zeros(len(source)), target, normals, index, start)
     assert none.iterations == 0 and np.array_equal(none.pose, start)
-    far = refine_step(source, w, target, normals, tree, se3(t=(50.0, 0.0, 0.0)))  # no neighbour within 1 m
+    far = refine_step(source, w, target, normals, index, se3(t=(50.0, 0.0, 0.0)))  # no neighbour within 1 m
     np.testing.assert_array_equal(far.pose, se3(t=(50.0, 0.0, 0.0)))
     assert far.inlier_fraction == 0.0 and far.cost == 1.0
 
@@ -106,7 +106,7 @@ def test_bad_refinement_settings_are_refused(bad):
     with pytest.raises(ValueError, match="Refinement"):
         Refinement(**bad)
     with pytest.raises(ValueError, match="3 source points but 2 weights"):
-        refine_step(np.zeros((3, 3)), np.ones(2), np.zeros((3, 3)), np.zeros((3, 3)), KnnIndex(np.zeros((3, 3))).tree, np.eye(4))
+        refine_step(np.zeros((3, 3)), np.ones(2), np.zeros((3, 3)), np.zeros((3, 3)), NearestIndex(np.zeros((3, 3)), 1.0), np.eye(4))
 
 
 def test_refinement_cloud_keeps_planar_voxels_and_drops_lines_masked_far_and_nan_points():
@@ -129,7 +129,7 @@ def test_refinement_cloud_keeps_planar_voxels_and_drops_lines_masked_far_and_nan
     unmasked = refinement_cloud(xyz, intensity, Refinement(), mask_ratio=None)
     assert (unmasked.xyz[:, 0] < -1.5).sum() > 100  # the dim patch, kept without the mask
     empty = refinement_cloud(xyz[:3], None, Refinement())
-    assert len(empty.xyz) == 0 and empty.tree is None
+    assert len(empty.xyz) == 0 and empty.index is None
     start = se3(t=(1.0, 0.0, 0.0))
     kept = refine_clouds(empty, cloud, start)
     assert kept.iterations == 0 and np.array_equal(kept.pose, start)

@@ -1,0 +1,81 @@
+"""The refinement's neighbour searches: each warped voxel's nearest target voxel within a reach, and each
+voxel's neighbours for its normal.
+
+Every iteration of refine.py asks, for each of the source cloud's ~5-12k voxels, for its nearest point in
+the target cloud (a scan's 0.5 m voxel means, or the local map), and only within ``max_distance_m``
+(1 m; 2 m in the coarse pass) does the answer count; building a cloud asks for each voxel's 30
+neighbours within 1 m. A kd-tree (pykdtree, OpenMP) answers the first in 4.4-5.4 ms on a real WADS pair
+(12k voxels) and 1.6 ms on a simulated one, ~30 times per frame. A uniform grid of cells the size of the
+reach answers it by looking at the 27 cells around each point (``_kernels.grid_knn_kernel``): 1.9-2.2
+and 0.6 ms on one core, with the same neighbours and the same float32 distances (tests/test_nearest.py
+compares both with a brute-force search and with pykdtree on real scans; docs/paper-silent.md has the
+figures). Where a cell holds thousands of points (a raw scan near the sensor) the kd-tree is as fast,
+so the paper's raw-cloud normals stay on it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._kernels import grid_knn_kernel
+
+# at most this many cells per point (and 2^24 in all): a sparse cloud spread over a large box gets coarser
+# cells, which changes only the speed (the search looks at more points per cell), never the answer
+_MAX_CELLS_PER_POINT = 64
+_MAX_CELLS = 2**24
+
+
+class NearestIndex:
+    """``NearestIndex(points, cell_m)``; ``nearest(query, max_distance)``: each query point's nearest point."""
+
+    def __init__(self, points: np.ndarray, cell_m: float):
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        if points.ndim != 2 or points.shape[1] != 3:
+            raise ValueError(f"NearestIndex: points must be (N, 3), got shape {points.shape}")
+        if not cell_m > 0:
+            raise ValueError(f"NearestIndex: cell_m must be positive, got {cell_m}")
+        if not np.isfinite(points).all():
+            raise ValueError("NearestIndex: points have NaN or inf coordinates")
+        self.size = len(points)
+        low = points.min(axis=0).astype(np.float64) if len(points) else np.zeros(3)
+        extent = (points.max(axis=0).astype(np.float64) - low) if len(points) else np.zeros(3)
+        budget = min(_MAX_CELLS, _MAX_CELLS_PER_POINT * max(len(points), 1))
+        self.cell = max(float(cell_m), float(np.prod(extent) / budget) ** (1.0 / 3.0))
+        while np.prod(extent // self.cell + 1) > budget:  # a flat or thin box: the cube root was not enough
+            self.cell *= 1.25
+        self.origin = low
+        cell = np.floor((points - low) / self.cell).astype(np.int64)  # as the kernel places a query
+        self.dims = cell.max(axis=0) + 1 if len(points) else np.ones(3, np.int64)
+        key = (cell[:, 0] * self.dims[1] + cell[:, 1]) * self.dims[2] + cell[:, 2]
+        self.order = np.argsort(key, kind="stable")  # sorted position -> index into points
+        self.points = np.ascontiguousarray(points[self.order])
+        counts = np.bincount(key, minlength=int(np.prod(self.dims)))
+        self.cell_start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    def nearest(self, query: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(distance (Q,) float32, index (Q,) int64) of each query point's nearest point within
+        ``max_distance``; (inf, len(points)) where there is none, as pykdtree's ``distance_upper_bound``."""
+        distance, index = self.query(query, 1, max_distance)
+        return distance[:, 0], index[:, 0]
+
+    def query(self, query: np.ndarray, k: int, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
+        """(distance (Q, k) float32, index (Q, k) int64): each query point's ``k`` nearest points within
+        ``max_distance``, nearest first, padded with (inf, len(points)), as pykdtree's
+        ``query(query, k, distance_upper_bound=max_distance)``. The search looks at most
+        max_distance / cell shells of cells around each point: the bound is what makes it fast, so it
+        is required (and finite)."""
+        query = np.ascontiguousarray(query, dtype=np.float32)
+        if query.ndim != 2 or query.shape[1] != 3:
+            raise ValueError(f"NearestIndex.query: query must be (Q, 3), got shape {query.shape}")
+        if not 0 < max_distance < np.inf:
+            raise ValueError(f"NearestIndex.query: max_distance must be positive and finite, got {max_distance}")
+        if k < 1:
+            raise ValueError(f"NearestIndex.query: k must be >= 1, got {k}")
+        if self.size == 0:
+            return np.full((len(query), k), np.inf, np.float32), np.zeros((len(query), k), np.int64)
+        distance, position = grid_knn_kernel(query, self.points, self.cell_start, self.origin, self.cell, self.dims, int(k), float(max_distance))
+        found = position >= 0
+        return distance, np.where(found, self.order[np.where(found, position, 0)], self.size)
+
+
+__all__ = ["NearestIndex"]
