@@ -234,67 +234,127 @@ def morans_i_kernel(xyz: np.ndarray, patches: np.ndarray, eps: float, flat: floa
     return out
 
 
-@njit(cache=True, nogil=True)
-def grid_knn_kernel(
-    query: np.ndarray, points: np.ndarray, cell_start: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray, k: int, max_distance: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """The ``k`` nearest of ``points`` (float32, sorted by cell; cell c's points are cell_start[c]..cell_start[c + 1],
-    c = (x * ny + y) * nz + z) to each ``query`` point within ``max_distance`` (finite), nearest first:
-    (distance (Q, k), sorted position (Q, k)), (inf, -1) where there are fewer.
+# Grid search (nearest.py). ``points`` are float32 and sorted by cell; cell c = (x * ny + y) * nz + z holds
+# points cell_start[c]..cell_start[c + 1], so a column of cells along z is one run of points. For each query
+# the 27 cells around its own are searched first, then shells of cells farther out (all cells at Chebyshev
+# distance r = 2, 3, ... from its own), until no unsearched point can beat what was found: the query's
+# distance to the outside of the cells searched is at least the (k-th) best distance, or max_distance
+# (finite). Squared distances are float32 sums in x, y, z order, as pykdtree computes them, so the
+# distances and neighbours are pykdtree's (ties aside: the first found comes first here). The nearest
+# point alone (each refinement iteration) has a kernel of its own: keeping the best in two scalars
+# instead of the k-list makes it twice as fast.
 
-    The 27 cells around the query's own are searched first, then shells of cells farther out (all cells at
-    Chebyshev distance r = 2, 3, ... from the query's), and the search stops once the k-th best distance is
-    no more than the query's distance to the outside of the cells searched (no unsearched point can be
-    nearer) or that distance reaches max_distance. The squared distances are float32 sums in x, y, z order,
-    as pykdtree computes them, so the distances and the neighbours found are pykdtree's (ties aside: the
-    first found comes first here).
-    """
-    count = query.shape[0]
-    distance = np.full((count, k), np.inf, np.float32)
-    nearest = np.full((count, k), -1, np.int64)
+
+@njit(cache=True, nogil=True, inline="always")
+def _grid_cell(query, i, origin, cell, dims, reach):
+    """(the query's position in cells, its cell, the first and last shell that hold grid cells); first > last:
+    nothing to search (NaN, or farther than reach cells outside the grid)."""
     nx, ny, nz = dims[0], dims[1], dims[2]
-    reach = int(np.ceil(max_distance / cell))  # shells to search at most (max_distance is finite)
+    fx, fy, fz = (query[i, 0] - origin[0]) / cell, (query[i, 1] - origin[1]) / cell, (query[i, 2] - origin[2]) / cell
+    if not (-reach - 1 <= fx <= nx + reach and -reach - 1 <= fy <= ny + reach and -reach - 1 <= fz <= nz + reach):
+        return fx, fy, fz, 0, 0, 0, 1, 0
+    cx, cy, cz = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
+    first = max(1, -cx, cx - nx + 1, -cy, cy - ny + 1, -cz, cz - nz + 1)
+    last = min(reach, max(1, cx, nx - 1 - cx, cy, ny - 1 - cy, cz, nz - 1 - cz))
+    return fx, fy, fz, cx, cy, cz, first, last
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end):
+    """Fill run_begin / run_end with the runs of points in shell r's cells that were not searched before; their count."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    runs = 0
+    for ax in range(max(cx - r, 0), min(cx + r + 1, nx)):
+        for ay in range(max(cy - r, 0), min(cy + r + 1, ny)):
+            base = (ax * ny + ay) * nz
+            if r == first or abs(ax - cx) == r or abs(ay - cy) == r:  # the column's whole z run
+                run_begin[runs], run_end[runs] = cell_start[base + max(cz - r, 0)], cell_start[base + min(cz + r + 1, nz)]
+                runs += 1
+            else:  # inside the cells searched before in x and y: only its two end cells are new
+                for z in (cz - r, cz + r):
+                    if 0 <= z < nz:
+                        run_begin[runs], run_end[runs] = cell_start[base + z], cell_start[base + z + 1]
+                        runs += 1
+    return runs
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _outside(fx, fy, fz, cx, cy, cz, r, cell):
+    """The query's distance to the outside of the cells within shell r: no unsearched point is nearer."""
+    return min(fx - (cx - r), cx + r + 1 - fx, fy - (cy - r), cy + r + 1 - fy, fz - (cz - r), cz + r + 1 - fz) * cell
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _run_buffers(cell_start, dims, reach):
+    """Room for one shell's runs: two per column of the shell, or of the grid where that is smaller."""
+    size = 2 * min((2 * reach + 1) ** 2, dims[0] * dims[1])
+    return np.empty(size, cell_start.dtype), np.empty(size, cell_start.dtype)
+
+
+@njit(cache=True, nogil=True)
+def grid_nearest_kernel(
+    query: np.ndarray, points: np.ndarray, cell_start: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray, max_distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each query point's nearest point within max_distance: (distance (Q,), sorted position (Q,)), (inf, -1) for none."""
+    count = query.shape[0]
+    distance = np.full(count, np.inf, np.float32)
+    nearest = np.full(count, -1, np.int64)
+    reach = int(np.ceil(max_distance / cell))
+    run_begin, run_end = _run_buffers(cell_start, dims, reach)
     bound2 = np.float32(max_distance * max_distance)
-    run_begin = np.empty(2 * min((2 * reach + 1) ** 2, nx * ny), cell_start.dtype)  # a shell's runs: two per column at most
-    run_end = np.empty_like(run_begin)
-    best = np.empty(k, np.float32)  # the squared distances found so far, ascending, and their positions
-    best_j = np.empty(k, np.int64)
     for i in range(count):
         qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
-        fx, fy, fz = (qx - origin[0]) / cell, (qy - origin[1]) / cell, (qz - origin[2]) / cell
-        # NaN, or farther than reach cells outside the grid: no cell to search
-        if not (-reach - 1 <= fx <= nx + reach and -reach - 1 <= fy <= ny + reach and -reach - 1 <= fz <= nz + reach):
-            continue
-        cx, cy, cz = int(np.floor(fx)), int(np.floor(fy)), int(np.floor(fz))
-        # the shells that hold grid cells: from the grid's nearest cell to its farthest
-        first = max(1, -cx, cx - nx + 1, -cy, cy - ny + 1, -cz, cz - nz + 1)
-        last = min(reach, max(1, cx, nx - 1 - cx, cy, ny - 1 - cy, cz, nz - 1 - cz))
-        found = 0
-        worst = bound2  # what a point must beat: the bound, then the k-th best
+        fx, fy, fz, cx, cy, cz, first, last = _grid_cell(query, i, origin, cell, dims, reach)
+        best = bound2  # what a point must beat: the bound, then the best so far
+        best_j = -1
         for r in range(first, last + 1):
-            runs = 0  # the shell's new cells as runs of consecutive points: columns of cells along z
-            for ax in range(max(cx - r, 0), min(cx + r + 1, nx)):
-                for ay in range(max(cy - r, 0), min(cy + r + 1, ny)):
-                    base = (ax * ny + ay) * nz
-                    if r == first or abs(ax - cx) == r or abs(ay - cy) == r:  # the column's whole z run
-                        run_begin[runs], run_end[runs] = cell_start[base + max(cz - r, 0)], cell_start[base + min(cz + r + 1, nz)]
-                        runs += 1
-                    else:  # inside the cells searched before in x and y: only its two end cells are new
-                        for z in (cz - r, cz + r):
-                            if 0 <= z < nz:
-                                run_begin[runs], run_end[runs] = cell_start[base + z], cell_start[base + z + 1]
-                                runs += 1
+            runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
             for t in range(runs):
                 for j in range(run_begin[t], run_end[t]):
                     dx = points[j, 0] - qx
                     dy = points[j, 1] - qy
                     dz = points[j, 2] - qz
                     d = dx * dx + dy * dy + dz * dz
-                    if d < worst and k == 1:  # (the refinement's case, kept apart: 30 % faster)
-                        best[0] = worst = d
-                        best_j[0] = j
-                        found = 1
-                    elif d < worst:  # insert it in order (after any equal one), the k-th falls out
+                    if d < best:
+                        best = d
+                        best_j = j
+            outside = _outside(fx, fy, fz, cx, cy, cz, r, cell)
+            if (best_j >= 0 and best <= outside * outside) or outside >= max_distance:
+                break
+        if best_j >= 0:
+            distance[i] = np.sqrt(best)
+            nearest[i] = best_j
+    return distance, nearest
+
+
+@njit(cache=True, nogil=True)
+def grid_knn_kernel(
+    query: np.ndarray, points: np.ndarray, cell_start: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray, k: int, max_distance: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Each query point's k nearest points within max_distance, nearest first: (distance (Q, k), sorted
+    position (Q, k)), padded with (inf, -1)."""
+    count = query.shape[0]
+    distance = np.full((count, k), np.inf, np.float32)
+    nearest = np.full((count, k), -1, np.int64)
+    reach = int(np.ceil(max_distance / cell))
+    run_begin, run_end = _run_buffers(cell_start, dims, reach)
+    bound2 = np.float32(max_distance * max_distance)
+    best = np.empty(k, np.float32)  # the squared distances found so far, ascending, and their positions
+    best_j = np.empty(k, np.int64)
+    for i in range(count):
+        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+        fx, fy, fz, cx, cy, cz, first, last = _grid_cell(query, i, origin, cell, dims, reach)
+        found = 0
+        worst = bound2  # what a point must beat: the bound, then the k-th best
+        for r in range(first, last + 1):
+            runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
+            for t in range(runs):
+                for j in range(run_begin[t], run_end[t]):
+                    dx = points[j, 0] - qx
+                    dy = points[j, 1] - qy
+                    dz = points[j, 2] - qz
+                    d = dx * dx + dy * dy + dz * dz
+                    if d < worst:  # insert it in order (after any equal one); the k-th falls out
                         m = min(found, k - 1)
                         while m > 0 and best[m - 1] > d:
                             best[m] = best[m - 1]
@@ -305,8 +365,7 @@ def grid_knn_kernel(
                         found = min(found + 1, k)
                         if found == k:
                             worst = best[k - 1]
-            # every point outside the cells searched lies at least this far from the query
-            outside = min(fx - (cx - r), cx + r + 1 - fx, fy - (cy - r), cy + r + 1 - fy, fz - (cz - r), cz + r + 1 - fz) * cell
+            outside = _outside(fx, fy, fz, cx, cy, cz, r, cell)
             if (found == k and best[k - 1] <= outside * outside) or outside >= max_distance:
                 break
         for m in range(found):

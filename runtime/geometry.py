@@ -201,7 +201,7 @@ def compile_kernels() -> list[str]:
     so that each is compiled into numba's on-disk cache (beside the package, or the user's cache
     folder where that is read-only) now rather than in the first run: ``snowlo compile``, which
     scripts/setup.sh runs after installing. Returns the kernels' names."""
-    from ._kernels import _fps_kernel, grid_knn_kernel, morans_i_kernel, pca_normals, smallest_eigenvector
+    from ._kernels import _fps_kernel, grid_knn_kernel, grid_nearest_kernel, morans_i_kernel, pca_normals, smallest_eigenvector
     from .nearest import NearestIndex
     from .preprocess import estimate_normals_at, normals_and_spread_at
 
@@ -212,7 +212,7 @@ def compile_kernels() -> list[str]:
     estimate_normals_at(xyz, xyz[:8], 4.0, 16)
     normals_and_spread_at(xyz, xyz[:8], 1.0, 16, search="grid")  # pca_normals again, with the grid's int64 indices
     NearestIndex(xyz, 1.0).nearest(xyz[:8], 1.0)
-    return [kernel.__name__ for kernel in (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_knn_kernel)]
+    return [kernel.__name__ for kernel in (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel)]
 
 
 def _points(a: np.ndarray, name: str) -> np.ndarray:

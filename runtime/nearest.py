@@ -4,20 +4,20 @@ voxel's neighbours for its normal.
 Every iteration of refine.py asks, for each of the source cloud's ~5-12k voxels, for its nearest point in
 the target cloud (a scan's 0.5 m voxel means, or the local map), and only within ``max_distance_m``
 (1 m; 2 m in the coarse pass) does the answer count; building a cloud asks for each voxel's 30
-neighbours within 1 m. A kd-tree (pykdtree, OpenMP) answers the first in 4.4-5.4 ms on a real WADS pair
-(12k voxels) and 1.6 ms on a simulated one, ~30 times per frame. A uniform grid of cells the size of the
-reach answers it by looking at the 27 cells around each point (``_kernels.grid_knn_kernel``): 1.9-2.2
-and 0.6 ms on one core, with the same neighbours and the same float32 distances (tests/test_nearest.py
-compares both with a brute-force search and with pykdtree on real scans; docs/paper-silent.md has the
-figures). Where a cell holds thousands of points (a raw scan near the sensor) the kd-tree is as fast,
-so the paper's raw-cloud normals stay on it.
+neighbours within 1 m. A kd-tree (pykdtree, OpenMP) answers the first in 4.6-5.0 ms on a real WADS pair
+(12k voxels) and 1.5 ms on a simulated one, ~30 times per frame. A uniform grid of cells the size of the
+reach answers it by looking at the 27 cells around each point (``_kernels.grid_nearest_kernel``;
+``grid_knn_kernel`` for k of them): 1.5-2.4 and 0.7 ms on one thread, with the same neighbours and the
+same float32 distances (tests/test_nearest.py compares both with a brute-force search and with pykdtree
+on real scans; docs/paper-silent.md has the figures). Where a cell holds thousands of points (a raw scan
+near the sensor) the kd-tree is as fast, so the paper's raw-cloud normals stay on it.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from ._kernels import grid_knn_kernel
+from ._kernels import grid_knn_kernel, grid_nearest_kernel
 
 # at most this many cells per point (and 2^24 in all): a sparse cloud spread over a large box gets coarser
 # cells, which changes only the speed (the search looks at more points per cell), never the answer
@@ -55,8 +55,11 @@ class NearestIndex:
     def nearest(self, query: np.ndarray, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
         """(distance (Q,) float32, index (Q,) int64) of each query point's nearest point within
         ``max_distance``; (inf, len(points)) where there is none, as pykdtree's ``distance_upper_bound``."""
-        distance, index = self.query(query, 1, max_distance)
-        return distance[:, 0], index[:, 0]
+        query = self._checked(query, max_distance)
+        if self.size == 0:
+            return np.full(len(query), np.inf, np.float32), np.zeros(len(query), np.int64)
+        distance, position = grid_nearest_kernel(query, self.points, self.cell_start, self.origin, self.cell, self.dims, float(max_distance))
+        return distance, self._indices(position)
 
     def query(self, query: np.ndarray, k: int, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
         """(distance (Q, k) float32, index (Q, k) int64): each query point's ``k`` nearest points within
@@ -64,18 +67,26 @@ class NearestIndex:
         ``query(query, k, distance_upper_bound=max_distance)``. The search looks at most
         max_distance / cell shells of cells around each point: the bound is what makes it fast, so it
         is required (and finite)."""
-        query = np.ascontiguousarray(query, dtype=np.float32)
-        if query.ndim != 2 or query.shape[1] != 3:
-            raise ValueError(f"NearestIndex.query: query must be (Q, 3), got shape {query.shape}")
-        if not 0 < max_distance < np.inf:
-            raise ValueError(f"NearestIndex.query: max_distance must be positive and finite, got {max_distance}")
+        query = self._checked(query, max_distance)
         if k < 1:
             raise ValueError(f"NearestIndex.query: k must be >= 1, got {k}")
         if self.size == 0:
             return np.full((len(query), k), np.inf, np.float32), np.zeros((len(query), k), np.int64)
         distance, position = grid_knn_kernel(query, self.points, self.cell_start, self.origin, self.cell, self.dims, int(k), float(max_distance))
+        return distance, self._indices(position)
+
+    def _checked(self, query: np.ndarray, max_distance: float) -> np.ndarray:
+        query = np.ascontiguousarray(query, dtype=np.float32)
+        if query.ndim != 2 or query.shape[1] != 3:
+            raise ValueError(f"NearestIndex: query must be (Q, 3), got shape {query.shape}")
+        if not 0 < max_distance < np.inf:
+            raise ValueError(f"NearestIndex: max_distance must be positive and finite, got {max_distance}")
+        return query
+
+    def _indices(self, position: np.ndarray) -> np.ndarray:
+        """Sorted positions -> indices into the points; none found (-1) -> len(points)."""
         found = position >= 0
-        return distance, np.where(found, self.order[np.where(found, position, 0)], self.size)
+        return np.where(found, self.order[np.where(found, position, 0)], self.size)
 
 
 __all__ = ["NearestIndex"]
