@@ -285,6 +285,15 @@ def _outside(fx, fy, fz, cx, cy, cz, r, cell):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _squared_distance(points, j, qx, qy, qz):
+    """float32, summed in x, y, z order (pykdtree's)."""
+    dx = points[j, 0] - qx
+    dy = points[j, 1] - qy
+    dz = points[j, 2] - qz
+    return dx * dx + dy * dy + dz * dz
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _run_buffers(cell_start, dims, reach):
     """Room for one shell's runs: two per column of the shell, or of the grid where that is smaller."""
     size = 2 * min((2 * reach + 1) ** 2, dims[0] * dims[1])
@@ -311,10 +320,7 @@ def grid_nearest_kernel(
             runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
             for t in range(runs):
                 for j in range(run_begin[t], run_end[t]):
-                    dx = points[j, 0] - qx
-                    dy = points[j, 1] - qy
-                    dz = points[j, 2] - qz
-                    d = dx * dx + dy * dy + dz * dz
+                    d = _squared_distance(points, j, qx, qy, qz)
                     if d < best:
                         best = d
                         best_j = j
@@ -350,10 +356,7 @@ def grid_knn_kernel(
             runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
             for t in range(runs):
                 for j in range(run_begin[t], run_end[t]):
-                    dx = points[j, 0] - qx
-                    dy = points[j, 1] - qy
-                    dz = points[j, 2] - qz
-                    d = dx * dx + dy * dy + dz * dz
+                    d = _squared_distance(points, j, qx, qy, qz)
                     if d < worst:  # insert it in order (after any equal one); the k-th falls out
                         m = min(found, k - 1)
                         while m > 0 and best[m - 1] > d:
