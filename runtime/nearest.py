@@ -10,7 +10,7 @@ reach answers it by looking at the 27 cells around each point (``_kernels.grid_n
 ``grid_knn_kernel`` for k of them): 1.5-2.4 and 0.7 ms on one thread, with the same neighbours and the
 same float32 distances (tests/test_nearest.py compares both with a brute-force search and with pykdtree
 on real scans; docs/paper-silent.md has the figures). Where a cell holds thousands of points (a raw scan
-near the sensor) the kd-tree is as fast, so the paper's raw-cloud normals stay on it.
+near the sensor) the kd-tree is faster, so the paper's raw-cloud normals stay on it.
 """
 
 from __future__ import annotations

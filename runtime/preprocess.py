@@ -176,13 +176,15 @@ def normals_and_spread_at(
     1 a disc; _kernels.pca_normals) and its neighbour count. ``search``: the neighbours from pykdtree
     (OpenMP; faster than scipy's cKDTree for this build + 50-NN query) or from a grid of ``radius``
     cells (nearest.py: twice as fast where a cell holds a few points, as in the refinement's 0.5 m
-    voxels, and slower in a dense raw cloud; docs/paper-silent.md). The same neighbours either way."""
+    voxels; slower in a dense raw cloud; docs/paper-silent.md). The same neighbours either way (ties aside)."""
     cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
     query32 = np.ascontiguousarray(query, dtype=np.float32)
     if search == "grid":
         dist, idx = NearestIndex(cloud32, radius).query(query32, max_nn, radius)
-    else:
+    elif search == "kdtree":
         dist, idx = KDTree(cloud32, leafsize=16).query(query32, k=max_nn, distance_upper_bound=radius)
+    else:
+        raise ValueError(f"normals_and_spread_at: search must be 'kdtree' or 'grid', got {search!r}")
     count = np.isfinite(dist).sum(axis=1)  # missing neighbours come back as inf, sorted last
     normals, spread = pca_normals(cloud32, idx, count)  # only the first count[i] (valid) neighbours are read
     to_sensor = -query / np.maximum(np.linalg.norm(query, axis=1, keepdims=True), 1e-9)

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from pykdtree.kdtree import KDTree
 
 from snowlo.runtime.nearest import NearestIndex
+from snowlo.runtime.preprocess import normals_and_spread_at
 
 
 def brute_force(points: np.ndarray, query: np.ndarray, k: int, max_distance: float) -> tuple[np.ndarray, np.ndarray]:
@@ -91,9 +92,30 @@ def test_empty_and_bad_input():
         NearestIndex(np.zeros((2, 3)), 1.0).nearest(np.zeros((2, 3)), np.inf)
     with pytest.raises(ValueError, match="k must be >= 1"):
         NearestIndex(np.zeros((2, 3)), 1.0).query(np.zeros((2, 3)), 0, 1.0)
+    with pytest.raises(ValueError, match="search must be 'kdtree' or 'grid'"):
+        normals_and_spread_at(np.zeros((4, 3)), np.zeros((1, 3)), 1.0, 3, search="octree")
     # a query with a NaN coordinate has no neighbour
     distance, index = NearestIndex(np.zeros((2, 3)), 1.0).nearest(np.array([[np.nan, 0.0, 0.0], [0.0, 0.0, 0.5]]), 1.0)
     assert np.isinf(distance[0]) and index[0] == 2 and distance[1] == np.float32(0.5)
+
+
+def test_the_refinement_s_normals_and_nearest_voxels_are_pykdtree_s_on_a_simulated_scan():
+    """As on the WADS scans below, on the simulator's street (runs wherever the tests run)."""
+    from snowlo.evaluation.bench import simulated_scans
+    from snowlo.runtime.voxels import voxel_downsample
+
+    scans = simulated_scans(2)
+    voxels = [voxel_downsample(s.xyz[np.linalg.norm(s.xyz, axis=1) <= 60], 0.5)[0].astype(np.float32) for s in scans]
+    for grid, tree in zip(normals_and_spread_at(voxels[0], voxels[0], 1.0, 30, "grid"), normals_and_spread_at(voxels[0], voxels[0], 1.0, 30, "kdtree")):
+        np.testing.assert_array_equal(grid, tree)  # normals, spreads and counts, to the bit
+    warped = voxels[1] + np.float32([0.6, 0.02, 0.0])
+    tree_distance, tree_index = KDTree(voxels[0], leafsize=16).query(warped, k=1)
+    distance, index = NearestIndex(voxels[0], 1.0).nearest(warped, 1.0)
+    near = tree_distance < 1.0
+    assert near.mean() > 0.8
+    np.testing.assert_array_equal(np.isfinite(distance), near)
+    np.testing.assert_array_equal(index[near], tree_index[near])
+    np.testing.assert_array_equal(distance[near], tree_distance[near])
 
 
 WADS = Path(__file__).resolve().parents[2] / "shared" / "data" / "wads-10"
