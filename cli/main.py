@@ -342,6 +342,13 @@ def run(
         console.print(
             f"[yellow]motion guard:[/yellow] replaced {len(replaced)} implausible steps by the previous one: frames {shown} (metadata.json lists all)"
         )
+    skipped = result.skipped_scans
+    if skipped:
+        shown = ", ".join(list(map(str, skipped))[:5]) + (f" and {len(skipped) - 5} more" if len(skipped) > 5 else "")
+        console.print(
+            f"[yellow]unusable scans:[/yellow] {len(skipped)} had too little to register ({next(iter(skipped.values()))}); "
+            f"their steps are the previous one: frames {shown} (metadata.json lists all)"
+        )
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")

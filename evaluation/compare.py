@@ -160,8 +160,7 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
                     )  # fmt: skip
                     network[v.mask, v.finest_level] = _stream(odometry, scans)
                 records, ms = network[v.mask, v.finest_level]
-                post = StepPostprocess(alignment, limits)
-                steps = [post(r.raw, *r.planes) for r in records]
+                steps = _replayed(StepPostprocess(alignment, limits), records)
             results[name] = MethodResult(
                 compose_steps([s.step for s in steps]), ms,
                 replaced=sum(s.replaced is not None for s in steps) if v.guard else None,
@@ -171,6 +170,23 @@ def compare_methods(model_dir: Path, seq_dir: Path, threads: int | None = None, 
         m = evaluate_trajectory(gt, r.poses)
         r.t_rel, r.r_rel, r.ate = m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
     return gt, results, segments_label(fitting_lengths(gt))
+
+
+def _replayed(post, records: list) -> list:
+    """``post`` (a StepPostprocess) applied to a network-only stream's records, as that row's own stream
+    would have: a scan the stream coasted over takes this row's previous step (Odometry.coast)."""
+    from snowlo.runtime.odometry import StepRecord
+
+    steps, coasted = [], None
+    for r in records:
+        if r.skipped is None:
+            steps.append(post(r.raw, *r.planes, coasted=coasted))
+            coasted = None
+        else:
+            step = steps[-1].step if steps else np.eye(4)
+            coasted = step if coasted is None else coasted @ step
+            steps.append(StepRecord(step=step, skipped=r.skipped))
+    return steps
 
 
 def _stream(odometry, scans) -> tuple[list, float]:

@@ -7,6 +7,8 @@ Per pair, coarse to fine l = 3..0 (mirrors SnowLO.estimate line by line; ``fines
 Then (deployment, not the network: ``estimate_encoded`` alone is what parity compares):
     nearest-neighbour point-to-plane refinement on level 0 (refine.py) -> z, roll, pitch from the two
     ground planes (ground.py) -> streaming: plausibility guard (motion_guard.py)
+Streaming, a scan with too little in it to register (preprocess.UnusableScan) is coasted over
+(``Odometry.coast``): its step is the previous one, and the next scan pairs with the last usable one.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from .io import Scan
 from .local_map import LocalMap
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionGuard, MotionLimits
-from .preprocess import PreprocessConfig, frame_from_scan, preprocess
+from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, preprocess
 from .refine import Refinement, RefinementCloud, motion_at_10m, refine_clouds, refinement_cloud
 from .solver import solve_point_to_plane, transform_points
 from .threads import SINGLE_THREADED_BLAS
@@ -112,6 +114,10 @@ class StepRecord:
     replaced: str | None = None  # why the motion guard replaced the step, or None
     refined: np.ndarray | None = None  # after refine.py (None: refinement off), before the ground alignment
     refine_iterations: int = 0
+    skipped: str | None = None  # why the scan had no frame (Odometry.coast): its step is the previous step used
+    # the steps coasted over between this pair's target and source (their product; None: adjacent scans). raw,
+    # refined and planes are the pair's, across them; step is from the last coasted scan's pose
+    coasted: np.ndarray | None = None
 
 
 class StepPostprocess:
@@ -131,16 +137,23 @@ class StepPostprocess:
             return raw, False
         return align_to_ground(raw, source_plane, target_plane, self.ground_alignment)
 
-    def plausible(self, raw: np.ndarray, source_plane, target_plane) -> bool:
+    def plausible(self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None) -> bool:
         """Would the guard accept ``raw`` now (after the ground alignment)? Changes no state."""
-        return self.guard is None or self.guard.violation(self.align(raw, source_plane, target_plane)[0]) is None
+        return self.guard is None or self.guard.violation(self._one_step(self.align(raw, source_plane, target_plane)[0], coasted)) is None
 
-    def __call__(self, raw: np.ndarray, source_plane, target_plane) -> StepRecord:
+    def __call__(self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None) -> StepRecord:
+        """``coasted``: the steps of scans coasted over since the target (StepRecord.coasted): the guard
+        judges, and the record keeps, the one step from the last of them."""
         step, aligned = self.align(raw, source_plane, target_plane)
+        step = self._one_step(step, coasted)
         replaced = None
         if self.guard is not None:  # an implausible step becomes the previous one
             step, replaced = self.guard.check(step)
-        return StepRecord(raw, step, (source_plane, target_plane), aligned, replaced)
+        return StepRecord(raw, step, (source_plane, target_plane), aligned, replaced, coasted=coasted)
+
+    @staticmethod
+    def _one_step(pair_step: np.ndarray, coasted: np.ndarray | None) -> np.ndarray:
+        return pair_step if coasted is None else np.linalg.inv(coasted) @ pair_step
 
 
 def session_options(threads: int | None) -> ort.SessionOptions:
@@ -246,14 +259,37 @@ class Odometry:
     def reset(self) -> None:
         self._previous: EncodedFrame | None = None
         self._world = np.eye(4)
+        self._coasted: np.ndarray | None = None  # the steps coasted over since the previous frame (coast)
         self.last = StepRecord()
         self.postprocess.reset()
         if self.local_map is not None:
             self.local_map.reset()
 
     def register(self, scan: Scan) -> np.ndarray:
-        """Add the next scan; returns its world pose (the first scan's sensor frame is the world)."""
-        return self.register_frame(self.prepare(scan))
+        """Add the next scan; returns its world pose (the first scan's sensor frame is the world). A scan
+        with too little in it to register is coasted over (``coast``; ``last.skipped`` says why), except
+        the first: with no usable first scan there is no world frame, so that UnusableScan is raised."""
+        try:
+            frame = self.prepare(scan)
+        except UnusableScan as unusable:
+            if self._previous is None:
+                raise
+            return self.coast(str(unusable))
+        return self.register_frame(frame)
+
+    def coast(self, reason: str) -> np.ndarray:
+        """The world pose of a scan that has no frame (``reason``: why, e.g. an UnusableScan's message):
+        the previous pose moved by the previous step used (constant velocity), as the motion guard
+        replaces a step. Nothing is measured, so the guard and the local map are left as they are, and
+        the next scan is registered against the last scan that had a frame, its start the coasted steps
+        and the prior composed (StepRecord.coasted)."""
+        if self._previous is None:
+            raise ValueError(f"coast: no scan registered yet, so there is no pose to coast from ({reason})")
+        step = np.eye(4) if self.last.step is None else self.last.step.copy()
+        self._coasted = step if self._coasted is None else self._coasted @ step
+        self._world = self._world @ step
+        self.last = StepRecord(step=step, skipped=reason)
+        return self._world.copy()
 
     def register_frame(self, frame: Frame) -> np.ndarray:
         """``register`` for a scan already through ``prepare`` (which may run ahead, in another thread)."""
@@ -261,6 +297,9 @@ class Odometry:
             raise ValueError("register_frame: the frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         current = self.encode(frame)
         prior = self.last.step if self.constant_velocity_prior else None  # the previous step used (None at first)
+        coasted, self._coasted = self._coasted, None
+        if prior is not None and coasted is not None:  # the pair spans the coasted scans too
+            prior = coasted @ prior
         self.last = StepRecord()
         if self._previous is not None:
             t0 = time.perf_counter()
@@ -269,9 +308,9 @@ class Odometry:
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
-                refined = self._refine_best(current, self.local_map.target(), self._starts(raw, prior, planes))
+                refined = self._refine_best(current, self.local_map.target(), self._starts(raw, prior, planes, coasted))
             t2 = time.perf_counter()
-            record = self.postprocess(raw if refined is None else refined.pose, *planes)
+            record = self.postprocess(raw if refined is None else refined.pose, *planes, coasted=coasted)
             if refined is not None:
                 record = dataclasses.replace(record, raw=raw, refined=refined.pose, refine_iterations=refined.iterations)
             self.last = record
@@ -283,13 +322,13 @@ class Odometry:
             self.local_map.add(current.frame.refinement_cloud, self._world, current.frame.ground_plane)
         return self._world.copy()
 
-    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None) -> list[np.ndarray]:
+    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None, coasted: np.ndarray | None = None) -> list[np.ndarray]:
         """Where the refinement starts: the network's step, the prior (the identity without one), or both
         (the network's alone where the two lie within ``Refinement.same_start_m``); with ``planes``
         (streaming) a step the motion guard rejects is no start."""
         prior = np.eye(4) if prior is None else prior
         how = self.refinement.starts
-        if how == "prior" or (planes is not None and not self.postprocess.plausible(raw, *planes)):
+        if how == "prior" or (planes is not None and not self.postprocess.plausible(raw, *planes, coasted)):
             return [prior]
         if how == "network" or motion_at_10m(np.linalg.inv(prior) @ raw) < self.refinement.same_start_m:
             return [raw]
@@ -411,5 +450,6 @@ __all__ = [
     "Refinement",
     "StepPostprocess",
     "StepRecord",
+    "UnusableScan",
     "session_options",
 ]

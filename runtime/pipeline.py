@@ -33,6 +33,7 @@ from .io import Scan, ScanError
 from .metrics import evaluate_trajectory
 from .odometry import MotionLimits, Odometry, Refinement
 from .poses import format_kitti, format_tum
+from .preprocess import PreprocessError, UnusableScan
 from .sources import ScanSequence, open_sequence
 from .threads import SINGLE_THREADED_BLAS
 
@@ -47,6 +48,7 @@ class RunResult:
     poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
     timings_ms: list[dict[str, float]] = field(default_factory=list)
     replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
+    skipped_scans: dict[int, str] = field(default_factory=dict)  # frame -> why it had nothing to register (coasted over)
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
     metrics: dict | None = None  # TrajectoryMetrics.to_dict()
     wall_s: float = 0.0
@@ -69,6 +71,7 @@ class RunResult:
             "peak_rss_mb": peak_rss_mb(),
             "ground_aligned_steps": self.ground_aligned_steps,
             "replaced_steps": {str(k): v for k, v in self.replaced_steps.items()},
+            "skipped_scans": {str(k): v for k, v in self.skipped_scans.items()},
             "metrics": self.metrics,
         }
 
@@ -123,7 +126,11 @@ def run_sequence(
     ``latest`` is left where it was. A second signal stops at once, writing nothing.
 
     A scan that cannot be read after the first (a damaged file, a recording cut short mid-message)
-    ends the run the same way: the frames before it are written, ``stopped_by`` says why.
+    ends the run the same way, as does a malformed one (negative intensities): the frames before it are
+    written, ``stopped_by`` says why. A scan that
+    is read but has too little in it to register (preprocess.UnusableScan: a blocked sensor, a dropped
+    packet) is coasted over at constant velocity (Odometry.coast) and listed in ``skipped_scans``;
+    only the first scan must be usable (it defines the world frame).
 
     ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
     ``finest_level``: the finest level the network runs (Odometry; 0: all four, 1: a speed switch).
@@ -144,7 +151,7 @@ def run_sequence(
             model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement,
             finest_level=finest_level,
         )  # fmt: skip
-    lidar_poses, timings, replaced, aligned = [], [], {}, 0
+    lidar_poses, timings, replaced, skipped, aligned = [], [], {}, {}, 0
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     scans = prepared_frames(odometry, frames, sequence.read, overlap)
@@ -152,7 +159,7 @@ def run_sequence(
     with stop_requests() as signals, closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
         try:
             for i, (index, frame, prepared_ms) in enumerate(scans):
-                lidar_poses.append(_register(odometry, frame, index, replaced, timings, prepared_ms, t0))
+                lidar_poses.append(_register(odometry, frame, index, replaced, skipped, timings, prepared_ms, t0))
                 aligned += odometry.last.ground_aligned
                 t0 = time.perf_counter()
                 if on_frame:
@@ -160,7 +167,7 @@ def run_sequence(
                 if signals.requested:
                     stopped_by = "signal"
                     break
-        except ScanError as damage:
+        except (ScanError, PreprocessError) as damage:  # unreadable, or malformed (UnusableScan is coasted over)
             if not lidar_poses:
                 raise
             stopped_by = str(damage)
@@ -168,20 +175,28 @@ def run_sequence(
     interrupted = len(lidar_poses) < len(frames)
     frames = frames[: len(lidar_poses)]
     poses = sequence.to_gt_frame(np.stack(lidar_poses))
-    result = RunResult(Path(), sequence, frames, poses, timings, replaced, aligned, wall_s=wall, interrupted=interrupted, stopped_by=stopped_by)
+    result = RunResult(Path(), sequence, frames, poses, timings, replaced, skipped, aligned, wall_s=wall, interrupted=interrupted, stopped_by=stopped_by)
     if sequence.gt_poses is not None:
         result.metrics = evaluate_trajectory(sequence.gt_poses[frames], poses).to_dict()
     result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry)
     return result
 
 
-def _register(odometry: Odometry, frame, index: int, replaced: dict, timings: list, prepared_ms: dict, t0: float) -> np.ndarray:
-    """One frame of the run loop: its world pose; the guard's replacement and the timings row recorded."""
+def _register(odometry: Odometry, frame, index: int, replaced: dict, skipped: dict, timings: list, prepared_ms: dict, t0: float) -> np.ndarray:
+    """One frame of the run loop: its world pose; the guard's replacement or the coasting (``frame`` an
+    UnusableScan, as prepared_frames gives it) and the timings row recorded."""
     odometry.timings_ms.clear()
-    pose = odometry.register_frame(frame)
+    if isinstance(frame, UnusableScan):
+        if not timings:  # the first scan: no world frame to coast in
+            raise frame
+        pose = odometry.coast(str(frame))
+        skipped[int(index)] = odometry.last.skipped
+    else:
+        pose = odometry.register_frame(frame)
     if odometry.last.replaced:
         replaced[int(index)] = odometry.last.replaced
-    row = {"frame": int(index), **prepared_ms, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose", "refine")}}
+    stages = {k: prepared_ms.get(k, 0.0) for k in TIMING_COLUMNS[:4]}  # a skipped scan was read, not prepared
+    row = {"frame": int(index), **stages, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose", "refine")}}
     row["total"] = (time.perf_counter() - t0) * 1e3  # wall time per frame (with overlap, less than the stages' sum)
     row["rss_mb"] = resident_mb()
     timings.append(row)
@@ -220,13 +235,17 @@ def stop_requests():
 def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object], Scan], overlap: bool = True):
     """(item, prepared frame, {read, preprocess, pyramid} ms) for each item in order, the scan being
     ``read(item)``; with ``overlap`` the next one is read and prepared in a worker thread while the
-    caller registers the current one (a queue of one)."""
+    caller registers the current one (a queue of one). A scan with too little in it to register gives
+    its UnusableScan in place of the frame (the caller coasts over it)."""
 
     def prepare(item):
         t0 = time.perf_counter()
         scan = read(item)
         read_ms = (time.perf_counter() - t0) * 1e3
-        frame, timings = odometry.prepare_timed(scan)
+        try:
+            frame, timings = odometry.prepare_timed(scan)
+        except UnusableScan as unusable:
+            return item, unusable, {"read": read_ms}
         return item, frame, {"read": read_ms, **timings}
 
     if not overlap:
@@ -293,5 +312,6 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "ground_aligned_steps": r.ground_aligned_steps,
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",
         "replaced_steps": {str(k): v for k, v in r.replaced_steps.items()},
+        "skipped_scans": {str(k): v for k, v in r.skipped_scans.items()},
         "metrics": r.metrics,
     }

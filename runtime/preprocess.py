@@ -29,7 +29,13 @@ from .voxels import voxel_downsample
 
 
 class PreprocessError(SnowloError, ValueError):
-    """A scan that yields no usable frame; the message names the frame."""
+    """A scan that cannot be preprocessed; the message names the frame."""
+
+
+class UnusableScan(PreprocessError):
+    """A well-formed scan with too little in it to register (no finite points, too few voxels: a blocked
+    sensor, a dropped packet). Streaming, ``Odometry.register`` coasts over it; any other PreprocessError
+    (negative intensities) is the data's format and ends the run."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +93,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     if scan.intensity is not None:
         finite &= np.isfinite(scan.intensity)
     if not finite.any():
-        raise PreprocessError(f"{scan.name}: the scan has no finite points (empty or all NaN)")
+        raise UnusableScan(f"{scan.name}: the scan has no finite points (empty or all NaN)")
     every = finite.all()  # the common case: no copy
     raw = xyz if every else xyz[finite]
     intensity = (scan.intensity if every else scan.intensity[finite]) if scan.intensity is not None else None
@@ -113,7 +119,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         ground_kept = True
     if len(vox) < cfg.min_points:
         where = f"within {cfg.max_range:g} m" + (", ground included" if ground_kept else "")
-        raise PreprocessError(f"{scan.name}: only {len(vox)} voxels {where} (need >= {cfg.min_points} to register)")
+        raise UnusableScan(f"{scan.name}: only {len(vox)} voxels {where} (need >= {cfg.min_points} to register)")
     kept = raw[keep]
     # sample / pad to exactly num_points, deterministically
     rng = np.random.default_rng(cfg.seed)

@@ -265,3 +265,77 @@ def test_every_row_of_the_accuracy_report_runs_and_the_replayed_rows_match_their
     poses = np.stack([streamed.register(seq.read(i)) for i in range(len(seq))])
     np.testing.assert_allclose(results["network + ground alignment"].poses, poses, atol=1e-9)
     assert MotionLimits.for_frame_rate(seq.frame_rate_hz) == MotionLimits()  # 10 Hz: the replay's guard is the default
+
+
+def _with_scan_cut(sequence, folder, index: int, points: int):
+    """A copy of the sequence whose scan ``index`` keeps only its first ``points`` points (a dropped packet)."""
+    shutil.copytree(sequence, folder)
+    scan = folder / "velodyne" / f"{index:06d}.bin"
+    scan.write_bytes(np.fromfile(scan, np.float32).reshape(-1, 4)[:points].tobytes())
+    return folder
+
+
+def test_a_scan_with_too_little_to_register_is_coasted_over(sequence, exported_small, tmp_path):
+    # a blocked sensor or a dropped packet mid-drive: its pose is the previous step again, the next scan
+    # pairs with the last usable one, and the rest of the drive is as accurate as without the gap
+    from snowlo.runtime.motion_guard import MotionLimits
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.sources import open_sequence
+
+    _, model_dir = exported_small
+    cut = _with_scan_cut(sequence, tmp_path / "cut", 3, 50)
+    whole = run_sequence(model_dir, sequence, tmp_path / "whole")
+    result = run_sequence(model_dir, cut, tmp_path / "runs")
+    assert len(result.poses) == 6 and not result.interrupted
+    assert list(result.skipped_scans) == [3] and "000003.bin: only" in result.skipped_scans[3] and "need >= 256" in result.skipped_scans[3]
+    assert result.replaced_steps == whole.replaced_steps == {}
+    # the step after the gap is judged as one step from the coasted pose, not as the two it spans
+    tight = Odometry(model_dir, motion_limits=MotionLimits(max_translation_change_m=0.3))
+    assert run_sequence(model_dir, cut, tmp_path / "tight", odometry=tight).replaced_steps == {}
+    p = result.poses
+    np.testing.assert_allclose(p[3], p[2] @ np.linalg.inv(p[1]) @ p[2], atol=1e-9)  # constant velocity
+    np.testing.assert_array_equal(p[:3], whole.poses[:3])
+    gt = open_sequence(sequence).gt_poses
+    gt = np.linalg.inv(gt[0]) @ gt
+    for poses in (whole.poses, p):  # after the gap, scan 4 against scan 2, then on as before
+        across = np.linalg.inv(poses[2]) @ poses[4]
+        assert np.linalg.norm(across[:3, 3] - (np.linalg.inv(gt[2]) @ gt[4])[:3, 3]) < 0.05
+    assert np.abs(p[4:, :3, 3] - gt[4:, :3, 3]).max() < np.abs(whole.poses[4:, :3, 3] - gt[4:, :3, 3]).max() + 0.05
+    meta = json.loads((result.run_dir / "metadata.json").read_text())
+    assert meta["skipped_scans"] == {"3": result.skipped_scans[3]}
+    row = next(r for r in result.timings_ms if r["frame"] == 3)
+    assert row["encoder"] == row["preprocess"] == 0.0  # read, not prepared
+    shown = run("run", str(model_dir), str(cut), "--out", str(tmp_path / "cli"))
+    assert shown.returncode == 0 and "unusable scans: 1 had too little to register" in shown.stdout
+    # the accuracy report's replayed rows coast as their own stream would
+    from snowlo.evaluation.compare import compare_methods
+
+    _, replayed, _ = compare_methods(model_dir, cut, threads=1, methods=("network + ground alignment",))
+    streamed = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=None)
+    seq = open_sequence(cut)
+    np.testing.assert_allclose(replayed["network + ground alignment"].poses, np.stack([streamed.register(seq.read(i)) for i in range(6)]), atol=1e-9)
+
+
+def test_an_unusable_first_scan_or_a_malformed_one_ends_the_run_by_name(sequence, exported_small, tmp_path):
+    # the first scan defines the world frame (no pose to coast from), and a scan with negative intensities
+    # is the data's format, not a gap: both end the run with the file named; frames done before are kept
+    from snowlo.runtime.odometry import Odometry, UnusableScan
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.sources import open_sequence
+
+    _, model_dir = exported_small
+    first = _with_scan_cut(sequence, tmp_path / "first", 0, 50)
+    out = run("run", str(model_dir), str(first), "--out", str(tmp_path / "runs"))
+    assert out.returncode == 2 and "000000.bin: only" in out.stderr and "Traceback" not in out.stderr
+    with pytest.raises(UnusableScan, match="000000.bin: only"):
+        Odometry(model_dir, threads=1).register(open_sequence(first).read(0))
+    negative = tmp_path / "negative"
+    shutil.copytree(sequence, negative)
+    scan = negative / "velodyne" / "000004.bin"
+    points = np.fromfile(scan, np.float32).reshape(-1, 4)
+    points[:, 3] -= 1.0
+    scan.write_bytes(points.tobytes())
+    result = run_sequence(model_dir, negative, tmp_path / "runs")
+    assert result.interrupted and len(result.poses) == 4 and "000004.bin: intensity has negative values" in result.stopped_by
+    assert json.loads((result.run_dir / "metadata.json").read_text())["frames"] == [0, 3]
