@@ -1,6 +1,6 @@
 """The paper's preprocessing (section IV-A; DESIGN section 2), deterministic.
 
-    crop at 30 m -> remove ground (points within 0.5 m of the fitted ground plane)
+    drop points within 1 m of the sensor -> crop at 30 m -> remove ground (points within 0.5 m of the fitted ground plane)
     -> 0.2 m voxels -> sample to N0 (or fill up with raw points) -> normals at the kept points from raw-cloud
        neighbourhoods (hybrid radius 4 m, max_nn 50, oriented to the sensor)
 
@@ -41,6 +41,10 @@ class UnusableScan(PreprocessError):
 @dataclass(frozen=True)
 class PreprocessConfig:
     max_range: float = 30.0  # m, crop radius (paper IV-A)
+    # m, nearer points are dropped with the non-finite ones: no-return markers at (0, 0, 0) (organised clouds,
+    # e.g. Ouster's) and returns from the vehicle itself (nuScenes' roof), which move with the sensor and pull
+    # a step towards zero motion; LiDARs measure nothing this close (docs/paper-silent.md)
+    min_range: float = 1.0
     ground_band: float = 0.5  # m, points this close to the ground plane are removed
     voxel_size: float = 0.2  # m
     normal_radius: float = 4.0  # m, hybrid search radius
@@ -87,23 +91,21 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         t0 = now
 
     xyz = scan.xyz
-    # a row sum is finite iff its three coordinates are (NaN and inf propagate), and a product with
-    # ones runs as one BLAS pass where isfinite(...).all(axis=1) is a slow short-axis reduction
-    finite = np.isfinite(xyz @ np.ones(3, xyz.dtype))
+    range2 = np.einsum("ij,ij->i", xyz, xyz)  # NaN or inf where a coordinate is
+    usable = np.isfinite(range2) & (range2 >= cfg.min_range**2)
     if scan.intensity is not None:
-        finite &= np.isfinite(scan.intensity)
-    if not finite.any():
-        raise UnusableScan(f"{scan.name}: the scan has no finite points (empty or all NaN)")
-    every = finite.all()  # the common case: no copy
-    raw = xyz if every else xyz[finite]
-    intensity = (scan.intensity if every else scan.intensity[finite]) if scan.intensity is not None else None
+        usable &= np.isfinite(scan.intensity)
+    if not usable.any():
+        raise UnusableScan(f"{scan.name}: the scan has no finite points beyond {cfg.min_range:g} m (empty, all NaN, or all at the sensor)")
+    every = usable.all()
+    raw, range2 = (xyz, range2) if every else (xyz[usable], range2[usable])  # the common case: no copy
+    intensity = (scan.intensity if every else scan.intensity[usable]) if scan.intensity is not None else None
     if intensity is not None and intensity.min() < 0:  # the mask's ratio rule and MPWP's I / max(I) need I >= 0
         raise PreprocessError(
             f"{scan.name}: intensity has negative values (min {intensity.min():g}); snowlo expects returns >= 0 "
             "(KITTI 0..1, Velodyne 0..255): rescale the field, or drop it to run without the mask"
         )
     # crop at max_range
-    range2 = np.einsum("ij,ij->i", raw, raw)
     in_range = range2 <= cfg.max_range**2
     lap("crop")
     # ground removal

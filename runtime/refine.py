@@ -72,6 +72,7 @@ class Refinement:
     # the cloud of each scan (RefinementCloud): ICP-po2pl's crop and normals (evaluation/baselines.py),
     # coarser voxels (a third of the points for the same accuracy on the held-out sets)
     range_m: float = 60.0
+    min_range_m: float = 1.0  # nearer points are no-return markers or the vehicle itself (PreprocessConfig.min_range)
     voxel_m: float = 0.5
     normal_radius_m: float = 1.0
     normal_max_nn: int = 30
@@ -90,11 +91,12 @@ class Refinement:
             or self.map_scans < 1
             or not all(v > 0 for v in positive)
             or not self.min_update_m >= 0
+            or not 0 <= self.min_range_m < self.range_m
             or not self.same_start_m >= 0
             or self.normal_max_nn < 3
             or not 0 <= self.min_spread <= 1
         ):
-            needs = "max_iterations, coarse_iterations and map_scans >= 1, positive distances, min_update_m and same_start_m >= 0, "
+            needs = "max_iterations, coarse_iterations and map_scans >= 1, positive distances, 0 <= min_range_m < range_m, min_update_m and same_start_m >= 0, "
             needs += "normal_max_nn >= 3 and 0 <= min_spread <= 1"
             raise ValueError(f"Refinement: needs {needs}, got {self}")
 
@@ -109,11 +111,12 @@ class RefinementCloud:
 
 
 def refinement_cloud(xyz: np.ndarray, intensity: np.ndarray | None, config: Refinement = Refinement(), mask_ratio: float | None = None) -> RefinementCloud:
-    """The scan's finite points within ``range_m`` that pass the intensity mask (``mask_ratio``, paper
+    """The scan's finite points from ``min_range_m`` to ``range_m`` that pass the intensity mask (``mask_ratio``, paper
     eq. mask; None or no intensity: all), as ``voxel_m`` voxel means with a defined normal."""
     xyz = np.asarray(xyz)
-    with np.errstate(invalid="ignore", over="ignore"):  # NaN or inf coordinates: a range never <= range_m
-        keep = np.einsum("ij,ij->i", xyz, xyz) <= config.range_m**2
+    with np.errstate(invalid="ignore", over="ignore"):  # NaN or inf coordinates: a range never within the crop
+        range2 = np.einsum("ij,ij->i", xyz, xyz)
+        keep = (range2 <= config.range_m**2) & (range2 >= config.min_range_m**2)
     if mask_ratio is not None and intensity is not None and keep.any():
         keep &= intensity_mask(np.nan_to_num(np.asarray(intensity)), mask_ratio)
     voxels, _ = voxel_downsample(xyz[keep], config.voxel_m)

@@ -175,6 +175,28 @@ def test_preprocess_fills_up_small_scans_and_rejects_empty_ones(rng):
         preprocess(Scan(xyz[::80], i[::80], name="tiny"), 8192, PreprocessConfig())
 
 
+def test_no_return_markers_and_the_vehicle_itself_change_nothing(rng):
+    # organised clouds mark a missing return as (0, 0, 0), and a roof-mounted sensor sees the roof within
+    # ~1 m: both move with the sensor; the network's frame and the refinement cloud are as without them
+    from snowlo.runtime.refine import Refinement, refinement_cloud
+
+    xyz, i = _cloud(rng)
+    angle = rng.uniform(0, 2 * np.pi, 3000)
+    roof = np.c_[0.9 * np.cos(angle), 0.9 * np.sin(angle), np.full(3000, -0.3)].astype(np.float32)
+    clutter = np.r_[xyz, np.zeros((20000, 3), np.float32), roof]
+    for intensity, clutter_i in ((i, np.r_[i, np.full(20000, 3.0, np.float32), np.full(3000, 40.0, np.float32)]), (None, None)):
+        clean, cluttered = preprocess(Scan(xyz, intensity), 8192), preprocess(Scan(clutter, clutter_i), 8192)
+        for field in ("xyz", "normals", "intensity", "ground_plane"):
+            np.testing.assert_array_equal(getattr(clean, field), getattr(cluttered, field))
+        a, b = refinement_cloud(xyz, intensity, Refinement(), 0.01), refinement_cloud(clutter, clutter_i, Refinement(), 0.01)
+        np.testing.assert_array_equal(a.xyz, b.xyz)
+        np.testing.assert_array_equal(a.normals, b.normals)
+    kept = preprocess(Scan(clutter, None), 8192, PreprocessConfig(min_range=0.0))  # the crop off: they take places
+    assert (np.linalg.norm(kept.xyz, axis=1) < 1.0).sum() > 0
+    with pytest.raises(PreprocessError, match="zeros: the scan has no finite points beyond 1 m"):
+        preprocess(Scan(np.zeros((100, 3), np.float32), None, name="zeros"), 8192)
+
+
 def test_pose_files_are_strict_kitti_and_tum(tmp_path, rng):
     poses = np.stack([se3(rz=0.1 * k, t=(k, 2 * k, 0.1)) for k in range(5)])
     (tmp_path / "k.txt").write_text(format_kitti(poses))
