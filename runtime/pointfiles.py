@@ -6,7 +6,7 @@ pulls in), and a header is checked against the file's size before anything is al
 
 Supported: PCD v0.7 ``DATA ascii`` and ``DATA binary`` (``binary_compressed`` is refused with a
 message: re-save it uncompressed), PLY ``ascii``, ``binary_little_endian`` and ``binary_big_endian``
-whose vertex element comes first. Fields: x, y, z and the first of INTENSITY_FIELDS present.
+whose vertex element comes first. Fields: x, y, z and the intensity (``intensity_field``: the first of INTENSITY_FIELDS present).
 """
 
 from __future__ import annotations
@@ -17,7 +17,10 @@ import numpy as np
 
 from .errors import SnowloError
 
-INTENSITY_FIELDS = ("intensity", "intensities", "reflectance", "reflectivity", "scalar_intensity", "signal")
+# the intensity field, by priority: a calibrated reflectivity first, where a driver publishes it beside a raw return
+# strength (ouster_ros: "intensity" is the signal photon count, which falls with range squared, so 1 % of its
+# brightest return, the paper's mask, drops most far points; "reflectivity" is calibrated, as the mask assumes)
+INTENSITY_FIELDS = ("reflectivity", "reflectance", "intensity", "intensities", "scalar_intensity", "signal")
 MAX_HEADER_BYTES = 1 << 16
 
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8",
@@ -31,6 +34,12 @@ class PointFileError(SnowloError, ValueError):
     """A PCD / PLY file that cannot be read; the message names the file and the problem."""
 
 
+def intensity_field(names) -> str | None:
+    """The field of ``names`` that holds the intensity: the first of INTENSITY_FIELDS present (any case), or None."""
+    by_name = {n.lower(): n for n in reversed(list(names))}  # the first of names that differ only in case
+    return next((by_name[f] for f in INTENSITY_FIELDS if f in by_name), None)
+
+
 def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """(N, 3) float32 points and (N,) float32 intensity (None without such a field)."""
     raw = path.read_bytes()
@@ -41,7 +50,7 @@ def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise PointFileError(f"{path}: no {', '.join(missing)} field (fields: {', '.join(names)})")
     if len(records) == 0:
         raise PointFileError(f"{path}: holds no points")
-    field = next((f for f in names if f.lower() in INTENSITY_FIELDS), None)
+    field = intensity_field(names)
     for name in ("x", "y", "z", field):
         if name is not None and records.dtype[name].shape:
             raise PointFileError(f"{path}: field {name!r} has {records.dtype[name].shape} values per point; it must have one")

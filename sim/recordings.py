@@ -30,12 +30,21 @@ class FieldLayout:
     padding: int = 0
     intensity_scale: float = 1.0  # the stored value is intensity * scale (Ouster reflectivity: 0..255 integers)
     nan_rows: int = 0  # every nan_rows-th point is NaN (is_dense false), 0 for none
+    # a raw return strength published beside the calibrated intensity (ouster_ros: "intensity" is the signal
+    # photon count, falling with range squared), written as intensity x 1e4 / range^2; readers must not take it
+    raw_strength: str | None = None
 
 
 FIELD_LAYOUTS = {
     "velodyne": FieldLayout((("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("ring", "u2")), padding=2),
     "float64": FieldLayout((("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "f8"))),
-    "ouster": FieldLayout((("x", "f4"), ("y", "f4"), ("z", "f4"), ("t", "u4"), ("reflectivity", "u2")), padding=4, intensity_scale=255.0, nan_rows=7),
+    "ouster": FieldLayout(
+        (("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("t", "u4"), ("reflectivity", "u2"), ("ring", "u2")),
+        padding=4,
+        intensity_scale=255.0,
+        nan_rows=7,
+        raw_strength="intensity",
+    ),
     "no-intensity": FieldLayout((("x", "f4"), ("y", "f4"), ("z", "f4")), padding=4, nan_rows=5),
 }
 
@@ -85,9 +94,11 @@ def pointcloud2_message(typestore, scan: Scan, stamp_s: float, layout: FieldLayo
         xyz[:: layout.nan_rows] = np.nan
     for axis, name in enumerate("xyz"):
         records[name] = xyz[:, axis]
-    intensity_name = next((n for n in dtype.names if n not in ("x", "y", "z", "ring", "t")), None)
+    intensity_name = next((n for n in dtype.names if n not in ("x", "y", "z", "ring", "t", layout.raw_strength)), None)
     if intensity_name is not None and scan.intensity is not None:
         records[intensity_name] = np.round(scan.intensity * layout.intensity_scale) if dtype[intensity_name].kind in "iu" else scan.intensity
+        if layout.raw_strength is not None:
+            records[layout.raw_strength] = scan.intensity * 1e4 / np.maximum(np.einsum("ij,ij->i", scan.xyz, scan.xyz), 1.0)
     fields = [types["sensor_msgs/msg/PointField"](name=n, offset=dtype.fields[n][1], datatype=_DATATYPE[dtype[n].str[1:]], count=1) for n in dtype.names]
     sec, nanosec = divmod(_ns(stamp_s), 1_000_000_000)
     header_type = types["std_msgs/msg/Header"]

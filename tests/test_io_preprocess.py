@@ -59,6 +59,16 @@ def test_npy_pcd_ply_with_and_without_intensity(tmp_path, rng):
         np.testing.assert_allclose(scan.intensity, i, rtol=1e-5)
 
 
+def test_a_calibrated_reflectivity_is_taken_before_a_raw_intensity(tmp_path):
+    # ouster_ros publishes "intensity" (photon counts, falling with range^2) beside "reflectivity" (calibrated)
+    rows = "\n".join(f"{x} 0 0 {1e4 / x**2} {r} 3" for x, r in ((2.0, 40), (20.0, 50)))
+    header = "FIELDS x y z intensity Reflectivity ambient\nSIZE 4 4 4 4 2 2\nTYPE F F F F U U\nCOUNT 1 1 1 1 1 1\nPOINTS 2\nDATA ascii\n"
+    (tmp_path / "ouster.pcd").write_text(header + rows + "\n")
+    np.testing.assert_array_equal(read_scan(tmp_path / "ouster.pcd").intensity, [40, 50])
+    (tmp_path / "plain.pcd").write_text(header.replace(" Reflectivity", " ring") + rows + "\n")
+    np.testing.assert_allclose(read_scan(tmp_path / "plain.pcd").intensity, [2500, 25])  # the only one there
+
+
 def test_point_file_headers_are_checked_against_the_file_size(tmp_path):
     # a 230-byte PLY claiming 1e8 vertices, and a PCD claiming more points than it holds: at once, named
     bomb = tmp_path / "bomb.ply"

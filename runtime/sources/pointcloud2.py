@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io import Scan, ScanError
-from ..pointfiles import INTENSITY_FIELDS
+from ..pointfiles import intensity_field
 
 # sensor_msgs/PointField datatypes
 POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -24,7 +24,7 @@ def pointcloud2_scan(msg, name: str) -> Scan:
     missing = [axis for axis in "xyz" if axis not in fields]
     if missing:
         raise ScanError(f"{name}: PointCloud2 has no {', '.join(missing)} field (fields: {', '.join(fields) or 'none'})")
-    intensity = next((n for n in fields if n.lower() in INTENSITY_FIELDS), None)
+    intensity = intensity_field(fields)
     used = ["x", "y", "z"] + ([intensity] if intensity else [])
     order = ">" if msg.is_bigendian else "<"
     formats = []
