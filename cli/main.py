@@ -349,6 +349,13 @@ def run(
             f"[yellow]unusable scans:[/yellow] {len(skipped)} had too little to register ({next(iter(skipped.values()))}); "
             f"their steps are the previous one: frames {shown} (metadata.json lists all)"
         )
+    missing = result.missing_scans
+    if missing:
+        shown = ", ".join(f"{k} ({v} missing)" for k, v in list(missing.items())[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        console.print(
+            f"[yellow]gaps in the timestamps:[/yellow] {sum(missing.values())} scans missing before {len(missing)} frames, "
+            f"coasted over at constant velocity: frames {shown} (metadata.json lists all)"
+        )
     if result.metrics:
         console.print(_metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")

@@ -49,6 +49,7 @@ class RunResult:
     timings_ms: list[dict[str, float]] = field(default_factory=list)
     replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
     skipped_scans: dict[int, str] = field(default_factory=dict)  # frame -> why it had nothing to register (coasted over)
+    missing_scans: dict[int, int] = field(default_factory=dict)  # frame -> scans missing before it by the timestamps (bridged)
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
     metrics: dict | None = None  # TrajectoryMetrics.to_dict()
     wall_s: float = 0.0
@@ -72,6 +73,7 @@ class RunResult:
             "ground_aligned_steps": self.ground_aligned_steps,
             "replaced_steps": {str(k): v for k, v in self.replaced_steps.items()},
             "skipped_scans": {str(k): v for k, v in self.skipped_scans.items()},
+            "missing_scans": {str(k): v for k, v in self.missing_scans.items()},
             "metrics": self.metrics,
         }
 
@@ -130,7 +132,10 @@ def run_sequence(
     written, ``stopped_by`` says why. A scan that
     is read but has too little in it to register (preprocess.UnusableScan: a blocked sensor, a dropped
     packet) is coasted over at constant velocity (Odometry.coast) and listed in ``skipped_scans``;
-    only the first scan must be usable (it defines the world frame).
+    only the first scan must be usable (it defines the world frame). Scans missing by the timestamps (a
+    recording that dropped messages: ScanSequence.missing_scans) are coasted over alike, without a pose of
+    their own, so that the step after the gap starts from the motion of the whole gap and the motion guard
+    judges it as one step (``missing_scans``).
 
     ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
     ``finest_level``: the finest level the network runs (Odometry; 0: all four, 1: a speed switch).
@@ -151,7 +156,9 @@ def run_sequence(
             model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement,
             finest_level=finest_level,
         )  # fmt: skip
-    lidar_poses, timings, replaced, skipped, aligned = [], [], {}, {}, 0
+    result = RunResult(Path(), sequence, frames, np.empty((0, 4, 4)))  # filled in frame by frame (_register)
+    missing = sequence.missing_scans(frames)
+    lidar_poses = []
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     scans = prepared_frames(odometry, frames, sequence.read, overlap)
@@ -159,8 +166,7 @@ def run_sequence(
     with stop_requests() as signals, closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
         try:
             for i, (index, frame, prepared_ms) in enumerate(scans):
-                lidar_poses.append(_register(odometry, frame, index, replaced, skipped, timings, prepared_ms, t0))
-                aligned += odometry.last.ground_aligned
+                lidar_poses.append(_register(odometry, frame, index, int(missing[i]), prepared_ms, t0, result))
                 t0 = time.perf_counter()
                 if on_frame:
                     on_frame(i + 1, len(frames))
@@ -171,35 +177,40 @@ def run_sequence(
             if not lidar_poses:
                 raise
             stopped_by = str(damage)
-    wall = time.perf_counter() - t_start
-    interrupted = len(lidar_poses) < len(frames)
-    frames = frames[: len(lidar_poses)]
-    poses = sequence.to_gt_frame(np.stack(lidar_poses))
-    result = RunResult(Path(), sequence, frames, poses, timings, replaced, skipped, aligned, wall_s=wall, interrupted=interrupted, stopped_by=stopped_by)
+    result.wall_s = time.perf_counter() - t_start
+    result.interrupted, result.stopped_by = len(lidar_poses) < len(frames), stopped_by
+    result.frames = frames = frames[: len(lidar_poses)]
+    result.poses = poses = sequence.to_gt_frame(np.stack(lidar_poses))
     if sequence.gt_poses is not None:
         result.metrics = evaluate_trajectory(sequence.gt_poses[frames], poses).to_dict()
     result.run_dir = _write_run(Path(out_root), result, model_dir, threads, odometry)
     return result
 
 
-def _register(odometry: Odometry, frame, index: int, replaced: dict, skipped: dict, timings: list, prepared_ms: dict, t0: float) -> np.ndarray:
-    """One frame of the run loop: its world pose; the guard's replacement or the coasting (``frame`` an
-    UnusableScan, as prepared_frames gives it) and the timings row recorded."""
+def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: dict, t0: float, result: RunResult) -> np.ndarray:
+    """One frame of the run loop: its world pose; into ``result``: the scans ``missing`` before it (coasted
+    over), its own coasting (``frame`` an UnusableScan, as prepared_frames gives it) or the guard's
+    replacement, and its timings row."""
     odometry.timings_ms.clear()
+    for _ in range(missing):  # dropped by the recording: coasted over, no pose of their own
+        odometry.coast(f"{missing} scans missing before frame {index} by the timestamps")
+    if missing:
+        result.missing_scans[int(index)] = missing
     if isinstance(frame, UnusableScan):
-        if not timings:  # the first scan: no world frame to coast in
+        if not result.timings_ms:  # the first scan: no world frame to coast in
             raise frame
         pose = odometry.coast(str(frame))
-        skipped[int(index)] = odometry.last.skipped
+        result.skipped_scans[int(index)] = odometry.last.skipped
     else:
         pose = odometry.register_frame(frame)
     if odometry.last.replaced:
-        replaced[int(index)] = odometry.last.replaced
+        result.replaced_steps[int(index)] = odometry.last.replaced
+    result.ground_aligned_steps += odometry.last.ground_aligned
     stages = {k: prepared_ms.get(k, 0.0) for k in TIMING_COLUMNS[:4]}  # a skipped scan was read, not prepared
     row = {"frame": int(index), **stages, **{k: odometry.timings_ms.get(k, 0.0) for k in ("encoder", "pose", "refine")}}
     row["total"] = (time.perf_counter() - t0) * 1e3  # wall time per frame (with overlap, less than the stages' sum)
     row["rss_mb"] = resident_mb()
-    timings.append(row)
+    result.timings_ms.append(row)
     return pose
 
 
@@ -313,5 +324,6 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",
         "replaced_steps": {str(k): v for k, v in r.replaced_steps.items()},
         "skipped_scans": {str(k): v for k, v in r.skipped_scans.items()},
+        "missing_scans": {str(k): v for k, v in r.missing_scans.items()},
         "metrics": r.metrics,
     }

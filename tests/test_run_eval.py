@@ -317,6 +317,40 @@ def test_a_scan_with_too_little_to_register_is_coasted_over(sequence, exported_s
     np.testing.assert_allclose(replayed["network + ground alignment"].poses, np.stack([streamed.register(seq.read(i)) for i in range(6)]), atol=1e-9)
 
 
+def test_scans_missing_by_the_timestamps_are_coasted_over(exported_small, tmp_path):
+    # a recording that dropped two scans: the step across the gap starts from the motion of the whole gap, and
+    # the guard judges the one step after it (a tight change limit would replace a triple step), with the poses
+    # of the scans there as accurate as those of the drive without the gap
+    from snowlo.runtime.motion_guard import MotionLimits
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.sources import open_sequence
+
+    _, model_dir = exported_small
+    whole = write_sequence(tmp_path / "whole", SimConfig(frames=9, snow="none", seed=22))
+    kept = [0, 1, 2, 3, 6, 7, 8]
+    dropped = tmp_path / "dropped"
+    (dropped / "velodyne").mkdir(parents=True)
+    for new, old in enumerate(kept):
+        shutil.copy(whole / "velodyne" / f"{old:06d}.bin", dropped / "velodyne" / f"{new:06d}.bin")
+    for name in ("times.txt", "poses.txt"):
+        lines = (whole / name).read_text().splitlines()
+        (dropped / name).write_text("\n".join(lines[i] for i in kept) + "\n")
+    seq = open_sequence(dropped)
+    assert seq.frame_rate_hz == pytest.approx(10.0) and list(seq.missing_scans(np.arange(7))) == [0, 0, 0, 0, 2, 0, 0]
+    assert list(seq.missing_scans(np.arange(4, 7))) == [0, 0, 0]  # a run that starts after the gap has none
+    tight = MotionLimits(max_translation_change_m=0.3)
+    result = run_sequence(model_dir, dropped, tmp_path / "runs", odometry=Odometry(model_dir, motion_limits=tight))
+    assert result.missing_scans == {4: 2} and result.replaced_steps == {} and result.skipped_scans == {}
+    assert len(result.poses) == 7
+    gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
+    assert np.abs(result.poses[:, :3, 3] - gt[:, :3, 3]).max() < 0.05
+    meta = json.loads((result.run_dir / "metadata.json").read_text())
+    assert meta["missing_scans"] == {"4": 2}
+    shown = run("run", str(model_dir), str(dropped), "--out", str(tmp_path / "cli"))
+    assert shown.returncode == 0 and "2 scans missing before 1 frames" in shown.stdout
+
+
 def test_an_unusable_first_scan_or_a_malformed_one_ends_the_run_by_name(sequence, exported_small, tmp_path):
     # the first scan defines the world frame (no pose to coast from), and a scan with negative intensities
     # is the data's format, not a gap: both end the run with the file named; frames done before are kept

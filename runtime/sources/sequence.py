@@ -19,6 +19,10 @@ from ..io import Scan
 from ..poses import read_poses
 
 ASSUMED_FRAME_RATE_HZ = 10.0  # KITTI's, used when a sequence has no timestamps
+# a time between two scans of more than this many frame intervals (from the median) means scans are missing
+# (a recording that dropped messages); gaps of up to MAX_MISSING_SCANS are bridged (missing_scans)
+GAP_INTERVALS = 1.5
+MAX_MISSING_SCANS = 10
 
 
 class DatasetError(SnowloError, ValueError):
@@ -72,6 +76,20 @@ class ScanSequence:
             return None
         dt = float(np.median(np.diff(self.times)))
         return 1.0 / dt if dt > 0 else None
+
+    def missing_scans(self, indices: np.ndarray) -> np.ndarray:
+        """For each of ``indices`` (the frames of a run, in order), how many scans are missing between it and
+        the frame before it, by the timestamps: round(dt x frame rate) - 1 where dt exceeds GAP_INTERVALS
+        frame intervals, 0 otherwise, without timestamps, and for gaps of more than MAX_MISSING_SCANS (a
+        pause, not dropped scans: nothing to bridge it with)."""
+        missing = np.zeros(len(indices), np.int64)
+        rate = self.frame_rate_hz
+        if rate is None or len(indices) < 2:
+            return missing
+        intervals = np.diff(self.times[np.asarray(indices)]) * rate
+        gaps = np.rint(intervals).astype(np.int64) - 1
+        missing[1:] = np.where((intervals > GAP_INTERVALS) & (gaps <= MAX_MISSING_SCANS), gaps, 0)
+        return missing
 
     def stamps(self, indices: np.ndarray) -> np.ndarray:
         return self.times[indices] if self.times is not None else indices / ASSUMED_FRAME_RATE_HZ
