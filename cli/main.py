@@ -298,6 +298,9 @@ def run(
     ),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while the graphs of this one run (same poses)."),
     prior: bool = typer.Option(True, "--prior/--no-prior", help="Start each step's estimate from the previous step (constant velocity), not the identity."),
+    mask: bool = typer.Option(
+        True, "--mask/--no-mask", help="The intensity mask (paper eq. mask: I >= 0.01 max I); off for an intensity field with outliers or without meaning."
+    ),
     refine: bool = typer.Option(
         True, "--refine/--no-refine", help="Refine the network's step by point-to-plane iterations on the two scans' own clouds (runtime/refine.py)."
     ),
@@ -326,7 +329,7 @@ def run(
             progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
         options = dict(threads=threads, start=start, max_frames=max_frames, guard=guard, ground_alignment=ground_alignment, overlap=overlap)
-        options.update(topic=topic, prior=prior, refine=refine, finest_level=finest_level)
+        options.update(topic=topic, prior=prior, refine=refine, finest_level=finest_level, mask=mask)
         result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
     if result.sequence.times is None:

@@ -119,6 +119,7 @@ def run_sequence(
     prior: bool = True,
     refine: bool = True,
     finest_level: int = 0,
+    mask: bool = True,
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
     queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
@@ -139,6 +140,7 @@ def run_sequence(
 
     ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
     ``finest_level``: the finest level the network runs (Odometry; 0: all four, 1: a speed switch).
+    ``mask=False``: the intensity mask off (Odometry's ``use_mask``), for an intensity field it misjudges.
 
     ``topic``: the PointCloud2 topic of a recording with several. The motion guard's limits are
     scaled to the frame rate of the sequence's timestamps (10 Hz when it has none)."""
@@ -154,7 +156,7 @@ def run_sequence(
         refinement = Refinement() if refine else None
         odometry = Odometry(
             model_dir, threads=threads, motion_limits=limits, ground_alignment=alignment, constant_velocity_prior=prior, refinement=refinement,
-            finest_level=finest_level,
+            finest_level=finest_level, use_mask=None if mask else False,
         )  # fmt: skip
     result = RunResult(Path(), sequence, frames, np.empty((0, 4, 4)))  # filled in frame by frame (_register)
     missing = sequence.missing_scans(frames)
@@ -316,6 +318,7 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "peak_rss_mb": peak_rss_mb(),
         "interrupted": r.interrupted,
         "stopped_by": r.stopped_by,
+        "intensity_mask": f"I >= {odometry.config.mask_ratio:g} max(I)" if odometry.config.use_mask else "off",
         "motion_prior": "constant velocity" if odometry.constant_velocity_prior else "identity",
         "refinement": dataclasses.asdict(odometry.refinement) if odometry.refinement else "off",
         "network_finest_level": odometry.finest_level,

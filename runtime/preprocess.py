@@ -121,7 +121,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         ground_kept = True
     if len(vox) < cfg.min_points:
         where = f"within {cfg.max_range:g} m" + (", ground included" if ground_kept else "")
-        raise UnusableScan(f"{scan.name}: only {len(vox)} voxels {where} (need >= {cfg.min_points} to register)")
+        raise UnusableScan(f"{scan.name}: only {len(vox)} voxels {where} (need >= {cfg.min_points} to register){_mask_hint(intensity, in_range, cfg)}")
     kept = raw[keep]
     # sample / pad to exactly num_points, deterministically
     rng = np.random.default_rng(cfg.seed)
@@ -169,6 +169,21 @@ def _surface_voxels(raw, intensity, keep, cfg: PreprocessConfig, lap) -> tuple[n
         vox, vox_i = vox[connected], (vox_i[connected] if vox_i is not None else None)
     lap("isolated")
     return keep, vox, vox_i
+
+
+def _mask_hint(intensity, in_range, cfg: PreprocessConfig) -> str:
+    """Where the mask took most of the cropped scan, say so: 1 % of one outlier's intensity is its threshold."""
+    if cfg.drop_below_mask is None or intensity is None or not in_range.any():
+        return ""
+    inside = intensity[in_range]
+    brightest = float(inside.max())
+    dropped = float(np.mean(inside < cfg.drop_below_mask * brightest))
+    if dropped < 0.5:
+        return ""
+    return (
+        f"; the intensity mask dropped {dropped:.0%} of the points within {cfg.max_range:g} m (below {cfg.drop_below_mask:g} x the "
+        f"brightest return, {brightest:g}): if that return is an outlier, run without the mask (snowlo run --no-mask)"
+    )
 
 
 def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> np.ndarray:

@@ -351,6 +351,25 @@ def test_scans_missing_by_the_timestamps_are_coasted_over(exported_small, tmp_pa
     assert shown.returncode == 0 and "2 scans missing before 1 frames" in shown.stdout
 
 
+def test_an_intensity_outlier_that_empties_the_mask_is_named_and_no_mask_runs(sequence, exported_small, tmp_path):
+    # one return a million times brighter than the rest: 1 % of it is above every other point, the first scan is
+    # unusable, and the error says why and what to do; --no-mask then runs the drive
+    _, model_dir = exported_small
+    bright = tmp_path / "bright"
+    shutil.copytree(sequence, bright)
+    scan = bright / "velodyne" / "000000.bin"
+    points = np.fromfile(scan, np.float32).reshape(-1, 4)
+    points[np.argmin(np.linalg.norm(points[:, :3] - [5, 0, 0], axis=1)), 3] = 1e6
+    scan.write_bytes(points.tobytes())
+    out = run("run", str(model_dir), str(bright), "--out", str(tmp_path / "runs"))
+    assert out.returncode == 2 and "000000.bin: only" in out.stderr
+    assert "the intensity mask dropped 100% of the points within 30 m" in " ".join(out.stderr.split()) and "--no-mask" in out.stderr
+    off = run("run", str(model_dir), str(bright), "--out", str(tmp_path / "runs"), "--no-mask", "--json")
+    assert off.returncode == 0, off.stderr
+    meta = json.loads((tmp_path / "runs" / json.loads(off.stdout)["run_dir"].split("/")[-1] / "metadata.json").read_text())
+    assert meta["intensity_mask"] == "off" and meta["skipped_scans"] == {}
+
+
 def test_an_unusable_first_scan_or_a_malformed_one_ends_the_run_by_name(sequence, exported_small, tmp_path):
     # the first scan defines the world frame (no pose to coast from), and a scan with negative intensities
     # is the data's format, not a gap: both end the run with the file named; frames done before are kept
