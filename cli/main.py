@@ -341,20 +341,20 @@ def run(
     console.print(_table(title, ("stage", "median ms / frame"), ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()), right=(1,)))
     replaced = result.replaced_steps
     if replaced:
-        shown = ", ".join(f"{k} ({v})" for k, v in list(replaced.items())[:5]) + (f" and {len(replaced) - 5} more" if len(replaced) > 5 else "")
+        shown = _first_five([f"{k} ({v})" for k, v in replaced.items()])
         console.print(
             f"[yellow]motion guard:[/yellow] replaced {len(replaced)} implausible steps by the previous one: frames {shown} (metadata.json lists all)"
         )
     skipped = result.skipped_scans
     if skipped:
-        shown = ", ".join(list(map(str, skipped))[:5]) + (f" and {len(skipped) - 5} more" if len(skipped) > 5 else "")
+        shown = _first_five([str(k) for k in skipped])
         console.print(
             f"[yellow]unusable scans:[/yellow] {len(skipped)} had too little to register ({next(iter(skipped.values()))}); "
             f"their steps are the previous one: frames {shown} (metadata.json lists all)"
         )
     missing = result.missing_scans
     if missing:
-        shown = ", ".join(f"{k} ({v} missing)" for k, v in list(missing.items())[:5]) + (f" and {len(missing) - 5} more" if len(missing) > 5 else "")
+        shown = _first_five([f"{k} ({v} missing)" for k, v in missing.items()])
         console.print(
             f"[yellow]gaps in the timestamps:[/yellow] {sum(missing.values())} scans missing before {len(missing)} frames, "
             f"coasted over at constant velocity: frames {shown} (metadata.json lists all)"
@@ -369,6 +369,11 @@ def run(
     if result.interrupted:
         err_console.print(f"[yellow]interrupted:[/yellow] stopped after {len(result.frames)} frames; their results are in {result.run_dir} (latest not moved)")
         raise typer.Exit(130)
+
+
+def _first_five(items: list[str]) -> str:
+    """A run's flagged frames for its summary line: the first five, and how many more (metadata.json lists all)."""
+    return ", ".join(items[:5]) + (f" and {len(items) - 5} more" if len(items) > 5 else "")
 
 
 @app.command("eval")
