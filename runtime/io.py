@@ -1,4 +1,4 @@
-"""Scans in: KITTI .bin, .pcd, .ply, .npy, folders of them in natural order (DESIGN section 7)."""
+"""Scans in: KITTI .bin, nuScenes .pcd.bin, .pcd, .ply, .npy, folders of them in natural order (DESIGN section 7)."""
 
 from __future__ import annotations
 
@@ -45,11 +45,9 @@ def read_scan(path: str | Path, warn_no_intensity: bool = True) -> Scan:
         raise ScanError(f"{path}: no such scan file")
     suffix = path.suffix.lower()
     if suffix == ".bin":
-        size = path.stat().st_size
-        if size % 16:
-            raise ScanError(f"{path}: size {size} bytes is not a multiple of 16 (KITTI .bin is float32 x, y, z, intensity)")
-        data = np.fromfile(path, dtype=np.float32).reshape(-1, 4)
-        _check_sensor_range(path, data)
+        columns = check_bin_size(path)
+        data = np.fromfile(path, dtype=np.float32).reshape(-1, columns)
+        _check_sensor_range(path, data[:, :4])
         return Scan(data[:, :3], data[:, 3], name=str(path))
     if suffix == ".npy":
         _check_npy_header(path)
@@ -65,6 +63,21 @@ def read_scan(path: str | Path, warn_no_intensity: bool = True) -> Scan:
     if suffix in (".pcd", ".ply"):
         return _read_point_file(path, warn_no_intensity)
     raise ScanError(f"{path}: unsupported scan format {suffix!r} (supported: {', '.join(SCAN_SUFFIXES)})")
+
+
+def check_bin_size(path: Path) -> int:
+    """The float32 columns of a .bin scan, its size checked against them: nuScenes' ``*.pcd.bin`` has five
+    (x, y, z, intensity, ring), KITTI's four. Only the name tells them apart: 4 rows of 5 are 5 rows of 4."""
+    columns, layout = (
+        (5, "a nuScenes .pcd.bin is float32 x, y, z, intensity, ring")
+        if path.name.lower().endswith(".pcd.bin")
+        else (4, "KITTI .bin is float32 x, y, z, intensity")
+    )
+    size = path.stat().st_size
+    if size % (4 * columns):
+        renamed = " (a nuScenes scan of 5 columns must keep its .pcd.bin name)" if columns == 4 and size % 20 == 0 else ""
+        raise ScanError(f"{path}: size {size} bytes is not a multiple of {4 * columns} ({layout}){renamed}")
+    return columns
 
 
 MAX_SENSOR_RANGE = 1e4  # m: no LiDAR return is farther; values beyond it mean a wrong file layout

@@ -31,6 +31,23 @@ def test_kitti_bin_round_trip_and_bad_size(tmp_path, rng):
         read_scan(tmp_path / "bad.bin")
 
 
+def test_nuscenes_pcd_bin_has_five_columns(tmp_path, rng):
+    # x, y, z, intensity, ring: 400 points fill a multiple of 16 bytes too, so only the name can tell
+    xyz, i = _cloud(rng, 400)
+    rows = np.c_[xyz, i, rng.integers(0, 32, 400)].astype(np.float32)
+    rows.tofile(tmp_path / "n015-2018__LIDAR_TOP__1.pcd.bin")
+    scan = read_scan(tmp_path / "n015-2018__LIDAR_TOP__1.pcd.bin")
+    np.testing.assert_array_equal(scan.xyz, rows[:, :3])
+    np.testing.assert_array_equal(scan.intensity, rows[:, 3])
+    rows[:3].tofile(tmp_path / "renamed.bin")  # 60 bytes: not KITTI's 16-byte rows
+    with pytest.raises(ScanError, match=r"renamed\.bin: size 60 bytes is not a multiple of 16 .* must keep its \.pcd\.bin name"):
+        read_scan(tmp_path / "renamed.bin")
+    (tmp_path / "cut.pcd.bin").write_bytes(rows.tobytes()[:-4])
+    with pytest.raises(ScanError, match=r"cut\.pcd\.bin: size 7996 bytes is not a multiple of 20"):
+        read_scan(tmp_path / "cut.pcd.bin")
+    assert [p.name for p in list_scans(tmp_path)] == ["cut.pcd.bin", "n015-2018__LIDAR_TOP__1.pcd.bin", "renamed.bin"]
+
+
 def test_npy_pcd_ply_with_and_without_intensity(tmp_path, rng):
     xyz, i = _cloud(rng, 500)
     np.save(tmp_path / "a.npy", np.c_[xyz, i])

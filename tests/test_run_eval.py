@@ -370,6 +370,31 @@ def test_an_intensity_outlier_that_empties_the_mask_is_named_and_no_mask_runs(se
     assert meta["intensity_mask"] == "off" and meta["skipped_scans"] == {}
 
 
+def test_scans_named_by_their_unix_time_give_the_timestamps(sequence, exported_small, tmp_path):
+    # nuScenes-style names (..._<microseconds>.pcd.bin, five columns) and no times.txt: the stamps, the frame rate
+    # and the poses are those of the same scans as a KITTI folder with times.txt
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.sources import open_sequence
+
+    _, model_dir = exported_small
+    reference = open_sequence(sequence)
+    stamps_us = np.rint((1_532_402_927.0 + reference.times) * 1e6).astype(np.int64)
+    named = tmp_path / "LIDAR_TOP"
+    named.mkdir()
+    for i, us in enumerate(stamps_us):
+        scan = reference.read(i)
+        rows = np.c_[scan.xyz, scan.intensity, np.zeros(len(scan.xyz))].astype(np.float32)
+        rows.tofile(named / f"n015-2018-07-24-11-22-45+0800__LIDAR_TOP__{us}.pcd.bin")
+    seq = open_sequence(named)
+    assert seq.timestamp_source == "file names (us)" and seq.frame_rate_hz == pytest.approx(reference.frame_rate_hz, rel=1e-6)
+    np.testing.assert_allclose(seq.times - seq.times[0], reference.times - reference.times[0], atol=2e-6)
+    ours, theirs = run_sequence(model_dir, named, tmp_path / "runs"), run_sequence(model_dir, sequence, tmp_path / "ref")
+    np.testing.assert_allclose(ours.poses, theirs.poses, atol=1e-9)
+    assert json.loads((ours.run_dir / "metadata.json").read_text())["timestamps"] == "file names (us)"
+    (named / next(iter(sorted(p.name for p in named.iterdir())))).rename(named / "000000.pcd.bin")  # one name of another kind
+    assert open_sequence(named).times is None
+
+
 def test_an_unusable_first_scan_or_a_malformed_one_ends_the_run_by_name(sequence, exported_small, tmp_path):
     # the first scan defines the world frame (no pose to coast from), and a scan with negative intensities
     # is the data's format, not a gap: both end the run with the file named; frames done before are kept
