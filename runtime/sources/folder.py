@@ -74,7 +74,7 @@ def stamps_from_names(paths: list[Path]) -> tuple[np.ndarray, str] | None:
 
 
 def _check_bin_sizes(scans: list[Path]) -> None:
-    """Catch truncated KITTI .bin files before a long run starts, not halfway through it."""
+    """Catch truncated .bin files (KITTI, nuScenes) before a long run starts, not halfway through it."""
     for p in scans:
         if p.suffix.lower() == ".bin":
             check_bin_size(p)
