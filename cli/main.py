@@ -298,6 +298,9 @@ def run(
     ),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while the graphs of this one run (same poses)."),
     prior: bool = typer.Option(True, "--prior/--no-prior", help="Start each step's estimate from the previous step (constant velocity), not the identity."),
+    rate: float = typer.Option(
+        None, "--rate", help="Frame rate (Hz) of data without timestamps (default 10, KITTI's): the motion guard's limits and the TUM stamps."
+    ),
     mask: bool = typer.Option(
         True, "--mask/--no-mask", help="The intensity mask (paper eq. mask: I >= 0.01 max I); off for an intensity field with outliers or without meaning."
     ),
@@ -329,11 +332,14 @@ def run(
             progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
         options = dict(threads=threads, start=start, max_frames=max_frames, guard=guard, ground_alignment=ground_alignment, overlap=overlap)
-        options.update(topic=topic, prior=prior, refine=refine, finest_level=finest_level, mask=mask)
+        options.update(topic=topic, prior=prior, refine=refine, finest_level=finest_level, mask=mask, rate_hz=rate)
         result = run_sequence(model_dir, data, out, on_frame=on_frame, **options)
     summary = result.summary()
     if result.sequence.times is None:
-        err_console.print(f"[yellow]note:[/yellow] {data} has no timestamps: TUM stamps are frame index / 10 Hz, and the motion guard's limits assume 10 Hz")
+        err_console.print(
+            f"[yellow]note:[/yellow] {data} has no timestamps: TUM stamps are frame index / 10 Hz, and the motion guard's limits assume 10 Hz "
+            "(--rate HZ for another rate)"
+        )
     if as_json:
         print(json.dumps(summary, indent=2))
         raise typer.Exit(2 if result.stopped_by not in (None, "signal") else 130 if result.interrupted else 0)

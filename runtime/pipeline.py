@@ -120,6 +120,7 @@ def run_sequence(
     refine: bool = True,
     finest_level: int = 0,
     mask: bool = True,
+    rate_hz: float | None = None,
 ) -> RunResult:
     """``overlap``: read and prepare scan t + 1 in a second thread while the graphs of scan t run (a
     queue of one; the same poses as without it, ~20 % less time per frame on 2 cores).
@@ -141,10 +142,17 @@ def run_sequence(
     ``refine=False``: the network's steps without the point-to-plane refinement (refine.py).
     ``finest_level``: the finest level the network runs (Odometry; 0: all four, 1: a speed switch).
     ``mask=False``: the intensity mask off (Odometry's ``use_mask``), for an intensity field it misjudges.
+    ``rate_hz``: the frame rate of data without timestamps (instead of 10 Hz); data with them refuses it.
 
     ``topic``: the PointCloud2 topic of a recording with several. The motion guard's limits are
     scaled to the frame rate of the sequence's timestamps (10 Hz when it has none)."""
     sequence = open_sequence(data, topic)
+    if rate_hz is not None:
+        if sequence.times is not None:
+            raise UsageError(f"--rate: {data} has timestamps ({sequence.timestamp_source}, {sequence.frame_rate_hz:.3g} Hz); --rate is for data without them")
+        if not 0 < rate_hz <= 1000:
+            raise UsageError(f"--rate {rate_hz:g}: a frame rate in Hz, above 0 and at most 1000")
+        sequence.times, sequence.times_from = np.arange(len(sequence)) / rate_hz, f"frame index / {rate_hz:g} Hz (--rate)"
     count = len(sequence)
     if not 0 <= start < count:
         raise UsageError(f"--start {start} is outside the {count} scans of {data}")

@@ -91,6 +91,14 @@ def test_run_without_times_txt_uses_10_hz_and_says_so(sequence, exported_small, 
     assert meta["motion_guard"]["max_translation_m"] == 5.0  # the 10 Hz limits, as the notice says
     assert "no timestamps" in result.stderr and "motion guard's limits assume 10 Hz" in result.stderr
     assert json.loads(result.stdout)["metrics"] is None
+    # --rate says what the data does not: key-frames at 2 Hz move five times as far per scan
+    result = run("run", str(model_dir), str(data), "--out", str(tmp_path / "runs2"), "--max-frames", "3", "--rate", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    meta = json.loads((tmp_path / "runs2" / "latest" / "metadata.json").read_text())
+    assert meta["timestamps"] == "frame index / 2 Hz (--rate)" and meta["frame_rate_hz"] == pytest.approx(2.0)
+    assert meta["motion_guard"]["max_translation_m"] == pytest.approx(25.0) and "no timestamps" not in result.stderr
+    refused = run("run", str(model_dir), str(sequence), "--out", str(tmp_path / "runs3"), "--rate", "2")
+    assert refused.returncode == 2 and "--rate is for data without them" in refused.stderr and "Traceback" not in refused.stderr
 
 
 def test_run_bad_inputs_exit_2(exported_small, tmp_path, sequence):
