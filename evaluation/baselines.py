@@ -63,11 +63,11 @@ def constant_velocity(gt_poses: np.ndarray) -> np.ndarray:
 
 class KissIcp:
     """KISS-ICP (PRBonn/kiss-icp, ``pip install kiss-icp``), the peer robotics users already run:
-    its defaults for a 100 m sensor (voxels of max_range / 100, adaptive threshold, local map),
-    deskewing off (the simulated scans are instantaneous)."""
+    its defaults for a 100 m sensor (voxels of max_range / 100, adaptive threshold, local map); ``deskew``
+    (off: the simulated scans are instantaneous unless simulated skewed) with each point's time scaled to 0..1."""
 
-    def __init__(self, max_range: float = 100.0):
-        self.max_range = max_range
+    def __init__(self, max_range: float = 100.0, deskew: bool = False):
+        self.max_range, self.deskew = max_range, deskew
         self.reset()
 
     def reset(self) -> None:
@@ -75,11 +75,16 @@ class KissIcp:
         from kiss_icp.kiss_icp import KissICP
 
         config = load_config(None)
-        config.data.max_range, config.data.deskew = self.max_range, False
+        config.data.max_range, config.data.deskew = self.max_range, self.deskew
         config.mapping.voxel_size = self.max_range / 100.0
         self._odometry = KissICP(config)
 
     def register(self, scan: Scan) -> np.ndarray:
-        xyz = scan.xyz[np.isfinite(scan.xyz).all(1)].astype(np.float64)
-        self._odometry.register_frame(xyz, np.zeros(len(xyz)))
+        finite = np.isfinite(scan.xyz).all(1)
+        xyz = scan.xyz[finite].astype(np.float64)
+        times = np.zeros(len(xyz))
+        if self.deskew and scan.time is not None and np.ptp(scan.time[finite]) > 0:
+            t = scan.time[finite]
+            times = (t - t.min()) / np.ptp(t)
+        self._odometry.register_frame(xyz, times)
         return self._odometry.last_pose.copy()

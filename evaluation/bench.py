@@ -3,6 +3,7 @@ model on the same scans, in one process; ratios are of figures measured in that 
 
 from __future__ import annotations
 
+import importlib.util
 import statistics
 import subprocess
 import sys
@@ -17,8 +18,8 @@ from ..runtime.config import ModelConfig
 from ..runtime.errors import UsageError
 from ..runtime.geometry import KnnIndex, build_pyramid, farthest_point_sample, spherical_morans_i
 from ..runtime.io import Scan
-from ..runtime.pipeline import peak_rss_mb
 from ..runtime.preprocess import PreprocessConfig, frame_from_scan, preprocess
+from ..runtime.process import peak_rss_mb
 from ..runtime.threads import SINGLE_THREADED_BLAS
 
 
@@ -69,6 +70,24 @@ def folder_scans(data: Path, count: int) -> list[Scan]:
     if len(sequence) < 2:
         raise UsageError(f"{data}: bench needs at least 2 scans, found {len(sequence)}")
     return [sequence.read(i) for i in range(min(count, len(sequence)))]
+
+
+def deskew_row(scan: Scan, repeat: int) -> tuple[str, float]:
+    """Reading the scan's point times and moving every point to its reference instant (deskew.py), by a 2 m step;
+    a scan without a time field gets each point's time from its azimuth (a 10 Hz spin)."""
+    from ..runtime.deskew import deskewed, point_times
+
+    if scan.time is None:
+        azimuth = np.arctan2(scan.xyz[:, 1], scan.xyz[:, 0])
+        scan = Scan(scan.xyz, scan.intensity, name=scan.name, time=(azimuth + np.pi) / (2 * np.pi) * 0.1, time_field="t")
+    step = np.eye(4)
+    step[:3, 3] = (2.0, 0.0, 0.0)
+
+    def once():
+        seconds, _ = point_times(scan, 0.1)
+        return deskewed(scan, seconds, step, 0.1)
+
+    return (f"deskew: point times and every point moved ({len(scan.xyz) // 1000}k points; deskew.py)", median_ms(once, repeat))
 
 
 def host_rows(scans: list[Scan], cfg: ModelConfig, repeat: int) -> list[tuple[str, float]]:
@@ -124,6 +143,7 @@ def runtime_rows(
         (f"refinement cloud: {refine_cfg.voxel_m:g} m voxels within {refine_cfg.range_m:g} m, normals ({len(cloud.xyz)} points; refine.py)",
          median_ms(lambda: refinement_cloud(scans[0].xyz, scans[0].intensity, refine_cfg, odo.config.mask_ratio if odo.config.use_mask else None), repeat))
     )  # fmt: skip
+    rows += refinement_cloud_rows(scans[0], refine_cfg, odo.config.mask_ratio if odo.config.use_mask else None, repeat)
     rows.append(("refinement: point-to-plane iterations, one start (refine.py)", median_ms(lambda: odo.refine(encoded[1], encoded[0], network_step), repeat)))
     rows += nearest_rows(frames[1].refinement_cloud.xyz, cloud, network_step, refine_cfg.max_distance_m, repeat)
     pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
@@ -138,6 +158,29 @@ def runtime_rows(
     # profiled last: its sessions (and their thread pools) exist only after every timing above
     graphs = graph_profiles(odo, {"encoder": {k: v[None] for k, v in frames[0].arrays().items()}, **captured}, threads) if profile else []
     return rows, {"pair": pair, "register": register, "overlapped": overlapped}, graphs
+
+
+def refinement_cloud_rows(scan: Scan, config, mask_ratio: float | None, repeat: int) -> list[tuple[str, float]]:
+    """The refinement cloud's stages: the crop and mask with the voxels, the normals, the grid index."""
+    from ..runtime.geometry import intensity_mask
+    from ..runtime.nearest import NearestIndex
+    from ..runtime.normals import normals_and_spread_at
+    from ..runtime.voxels import voxel_downsample
+
+    range2 = np.einsum("ij,ij->i", scan.xyz, scan.xyz)
+    keep = (range2 <= config.range_m**2) & (range2 >= config.min_range_m**2)
+    if mask_ratio is not None and scan.intensity is not None:
+        keep &= intensity_mask(scan.intensity, mask_ratio)
+    voxels = voxel_downsample(scan.xyz[keep], config.voxel_m)[0]
+    normals_ms = median_ms(lambda: normals_and_spread_at(voxels, voxels, config.normal_radius_m, config.normal_max_nn, search="grid"), repeat)
+    return [
+        (
+            f"  its {config.voxel_m:g} m voxels ({keep.sum() // 1000}k points in, {len(voxels)} out)",
+            median_ms(lambda: voxel_downsample(scan.xyz[keep], config.voxel_m), repeat),
+        ),
+        (f"  its normals ({config.normal_max_nn} nearest within {config.normal_radius_m:g} m, grid)", normals_ms),
+        ("  its grid index (nearest.py)", median_ms(lambda: NearestIndex(voxels.astype(np.float32), config.max_distance_m), repeat)),
+    ]
 
 
 def nearest_rows(source: np.ndarray, target, step: np.ndarray, reach: float, repeat: int) -> list[tuple[str, float]]:
@@ -158,7 +201,7 @@ def nearest_rows(source: np.ndarray, target, step: np.ndarray, reach: float, rep
 
 def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | None) -> list[dict]:
     """Per graph (encoder once, each flow head once per frame): ms per run, MACs, top op types and nodes."""
-    from ..runtime.odometry import session_options
+    from ..runtime.sessions import session_options
     from .graph_cost import profile_graph
 
     out = []
@@ -246,9 +289,12 @@ def run_bench(
 ) -> BenchReport:
     """``icp=False`` leaves out the ICP-po2pl row (Open3D not installed); ``profile`` adds each graph's
     top ops and MACs, against this machine's GEMM peak."""
-    cfg = ModelConfig()
+    from ..runtime.manifest import open_model_dir
+
+    cfg = open_model_dir(model_dir).config if model_dir is not None else ModelConfig()  # the host side of the model timed
     report = BenchReport(source, int(np.median([len(s.xyz) for s in scans])))
     report.rows += host_rows(scans, cfg, repeat)
+    report.rows.append(deskew_row(scans[0], repeat))
     icp_ms = None
     if icp:
         from .baselines import IcpPointToPlane
@@ -256,6 +302,11 @@ def run_bench(
         baseline = IcpPointToPlane(max_range=30.0)
         icp_ms = streaming_ms(baseline.register, baseline.reset, scans, repeat)
         report.rows.append(("ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame", icp_ms))
+    if importlib.util.find_spec("kiss_icp") is not None:
+        from .baselines import KissIcp
+
+        peer = KissIcp()
+        report.rows.append(("KISS-ICP (its defaults for a 100 m sensor), per frame", streaming_ms(peer.register, peer.reset, scans, repeat)))
     if model_dir is not None:
         rows, figures, report.graphs = runtime_rows(model_dir, scans, repeat, threads, profile)
         report.rows += rows
@@ -306,7 +357,7 @@ _SCALING_CHILD = """
 import json, sys
 from pathlib import Path
 from snowlo.evaluation.bench import overlapped_ms, streaming_ms
-from snowlo.runtime.pipeline import peak_rss_mb
+from snowlo.runtime.process import peak_rss_mb
 from snowlo.runtime.odometry import Odometry
 from snowlo.runtime.sources import open_sequence
 model_dir, data, points, repeat, threads = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5]
@@ -333,3 +384,31 @@ def point_scaling_rows(model_dir: Path, scans: list[Scan], counts: list[int], wo
             raise RuntimeError(f"timing N0 = {count} failed:\n{done.stderr[-2000:]}")
         rows.append((count, json.loads(done.stdout.strip().splitlines()[-1])))
     return rows
+
+
+def fleet_against_sequential(model_dir: Path, root: Path, drives: int, frames: int, workers: int) -> dict:
+    """Frames per second of the drives run one after another (all cores each), and as a fleet of ``workers`` tasks of
+    one core each, on the same simulated drives and model; the ratio of the two (Ray's start-up included)."""
+    import time
+
+    from ..runtime.pipeline import RunOptions, run_sequence
+    from ..sim.simulator import SimConfig, write_sequence
+    from .fleet import FleetOptions, discover_logs, run_fleet
+
+    for seed in range(drives):
+        write_sequence(root / "drives" / f"drive{seed:02d}", SimConfig(frames=frames, snow="light", seed=700 + seed))
+    logs = discover_logs([str(root / "drives")])
+    t0 = time.perf_counter()
+    for log in logs:
+        run_sequence(model_dir, log, root / "sequential", options=RunOptions())
+    sequential = time.perf_counter() - t0
+    fleet = run_fleet(model_dir, logs, root / "fleet", FleetOptions(threads=1, cpus=workers))
+    total = drives * frames
+    return {
+        "frames": total,
+        "sequential_s": sequential,
+        "sequential_fps": total / sequential,
+        "fleet_s": fleet.wall_s,
+        "fleet_fps": fleet.frames / fleet.wall_s,
+        "fleet / sequential": (fleet.frames / fleet.wall_s) / (total / sequential),
+    }

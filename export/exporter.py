@@ -33,7 +33,7 @@ from ..runtime.errors import SnowloError
 from ..runtime.files import atomic_directory
 from ..runtime.graphs import ENCODER_INPUTS, GraphSpec, graph_specs
 from ..runtime.manifest import DEFAULT_TOLERANCES, MANIFEST_FORMAT, MANIFEST_NAME, sha256_file
-from ..runtime.odometry import session_options
+from ..runtime.sessions import session_options
 from ..sim.synthetic import synthetic_frames
 from .validate import compare_outputs, failures
 
@@ -135,7 +135,7 @@ def export_graph(module: torch.nn.Module, args: tuple[torch.Tensor, ...], spec: 
 
 
 def export_model(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike, *, overwrite: bool = False, seed: int = 0, attention: str = "fused") -> Path:
-    """Export a checkpoint to a model directory (DESIGN section 5). Returns the directory.
+    """Export a checkpoint to a model directory (docs/design.md, "Model directory"). Returns the directory.
     ``attention``: one of ATTENTION_KERNELS (how the softmax attentions are written)."""
     checkpoint_path, out_dir = Path(checkpoint_path), Path(out_dir)
     if attention not in ATTENTION_KERNELS:

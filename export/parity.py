@@ -91,9 +91,10 @@ def check_parity(
     exported_from = odometry.model_dir.manifest.get("checkpoint", {})
     if exported_from.get("sha256") and exported_from["sha256"] != sha256_file(Path(checkpoint_path)):
         report.notes.append(f"{model_dir} was exported from a different checkpoint file ({exported_from.get('file')})")
-    if model.config != odometry.config:
-        report.problems.append(f"model config of {checkpoint_path} differs from the config in {model_dir}/manifest.json")
-        return report
+    if model.config != odometry.config:  # unusable input (exit 2), not a numeric failure
+        differ = sorted(k for k, v in model.config.to_dict().items() if odometry.config.to_dict()[k] != v)
+        manifest = Path(model_dir) / "manifest.json"
+        raise UsageError(f"{checkpoint_path}: its model config differs from {manifest}'s ({', '.join(differ)}): not the checkpoint it was exported from")
     if test_frames is None and data is not None:
         test_frames = frames_from_scans(data, model.config, frames, topic)
     if test_frames is None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime
+import json
 import os
 from pathlib import Path
 
@@ -103,3 +104,26 @@ def _plain(value):
     if isinstance(value, (list, tuple)):
         return [_plain(v) for v in value]
     return value
+
+
+def ship_checkpoint(source: Path, out: Path, recipe: str, selected_by: str, overwrite: bool = False) -> dict:
+    """The checkpoint that ships from one epoch of a training run: its weights bit for bit, the run's per-epoch
+    history, data, ``--init`` and placement, its training time, how it was trained (``recipe``) and why this
+    epoch (``selected_by``); no optimiser or scheduler state (what ``--resume`` needs, not a user). Returns the meta."""
+    source, out = Path(source), Path(out)
+    training = read_checkpoint(source)["meta"].get("training")
+    if not isinstance(training, dict) or "history" not in training:
+        raise CheckpointError(f"{source}: not a training checkpoint (no meta.training.history; is it shipped already?)")
+    if out.exists() and not overwrite:
+        raise CheckpointError(f"{out}: already exists; pass --overwrite to replace it")
+    history = json.loads(training["history"])
+    meta = {
+        "recipe": recipe,
+        "selected_by": selected_by,
+        "epochs": len(history),  # of this run; what its --init had before is in the recipe
+        "train_wall_s": round(sum(row["seconds"] for row in history), 1),
+        "source": f"{source.parent.name}/{source.name}",
+        **{key: training[key] for key in ("history", "train_config", "data", "init", "placement")},
+    }
+    save_checkpoint(load_checkpoint(source), out, extra_meta=meta)
+    return meta

@@ -45,12 +45,10 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, fuse_on_export:
     """softmax(Q K^T / sqrt(d_k)) V over the second-to-last axis (paper eqs. A_2, A).
 
     Written out rather than F.scaled_dot_product_attention: on CPU that falls back to a math path
-    with extra masking passes over the score matrix (a third of the l0 non-local block's time).
-    ``fuse_on_export``: inside ``fused_attention_export()`` the same map is traced as one
-    ``snowlo::attention`` node, which the exporter writes as onnxruntime's fused (flash)
-    MultiHeadAttention (export/exporter.py). Worth it for the l0 non-local block (its N0 x N0 scores
-    never materialise: 52 -> 40 ms, 2 x 268 MB less); the 128 x 128 patch attentions run ~25 %
-    faster as plain MatMul + Softmax, so they stay plain.
+    with extra masking passes over the score matrix. ``fuse_on_export``: inside ``fused_attention_export()``
+    the same map is traced as one ``snowlo::attention`` node, which the exporter writes as onnxruntime's
+    fused (flash) MultiHeadAttention (export/exporter.py): worth it for the l0 non-local block, whose scores
+    then never materialise; the small patch attentions are faster as plain MatMul + Softmax.
     """
     scale = q.shape[-1] ** -0.5
     if fuse_on_export and _FUSED_EXPORT:

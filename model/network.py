@@ -1,16 +1,13 @@
 """SnowLO: the snowy-weather unsupervised LiDAR odometry network (paper section III), module by module.
 
-    Encoder (per frame, exported as one graph)
-      FeaturePyramid   normals -> input conv -> non-local block at l0 -> PointConv down to l1..l3 (III-A)
-      PSM              Moran's I per patch -> MLP -> [0, 1], repeated to the patch's points (eq. sp)
-      MPWP             self-attention in patch, cross-attention with [F_pf, I, R], PrePool, PostPool (eq. weight)
-      PPWP             intensity mask M and MPWP; W = SP * M * W_pp at l0, carried to l1..l3 by FPS (eq. gf2)
-    Pose estimator (per pair, coarse to fine l = 3..0)
-      FlowHead         cost volume between warped P_l and Q_l, scene flow SF_l (exported per level)
-      solve            D_l = P_l + SF_l; weighted point-to-plane (eqs. warpflow, svd); T = dT_l T (eq. svd2)
-
-Host indices (FPS chains, groupings, patches) come in through ``FrameInputs``; the kNN of warped P_l
-in Q_l depends on the current estimate and is computed here by a pluggable neighbour search.
+Encoder (per frame, exported as one graph)
+  FeaturePyramid   normals -> input conv -> non-local block at l0 -> PointConv down to l1..l3 (III-A)
+  PSM              Moran's I per patch -> MLP -> [0, 1], repeated to the patch's points (eq. sp)
+  MPWP             self-attention in patch, cross-attention with [F_pf, I, R], PrePool, PostPool (eq. weight)
+  PPWP             intensity mask M and MPWP; W = SP * M * W_pp at l0, carried to l1..l3 by FPS (eq. gf2)
+Pose estimator (per pair, coarse to fine l = 3..0)
+  FlowHead         cost volume between warped P_l and Q_l, scene flow SF_l (exported per level)
+  solve            D_l = P_l + SF_l; weighted point-to-plane (eqs. warpflow, svd); T = dT_l T (eq. svd2)
 """
 
 from __future__ import annotations
@@ -190,7 +187,7 @@ class CostVolume(nn.Module):
     its three parts, so it is applied to F_p once per source point and to F_q once per target point
     before the gather (its weight split by columns), and its part for q_k - p splits the same way
     into one term per point: the same map, without the (B, N, k, 2C + 3) concatenation, a matrix
-    product over it, or a (B, N, k, C) pass for each part (flow_head0 36 -> 33 ms).
+    product over it, or a (B, N, k, C) pass for each part.
     """
 
     def __init__(self, channels: int, slope: float):

@@ -1,4 +1,4 @@
-"""Differentiable torch twin of ``snowlo.runtime.solver`` (weighted point-to-plane, DESIGN section 3).
+"""Differentiable torch twin of ``snowlo.runtime.solver`` (weighted point-to-plane, docs/design.md, "Formulas").
 
 Same formula, same order, float64, batched; a test holds it equal to the numpy solver.
 """

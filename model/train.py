@@ -1,16 +1,11 @@
-"""Unsupervised training with the point-to-plane loss (paper III-D, IV-B; DESIGN sections 3, 4).
+"""Training (paper III-D, IV-B; docs/design.md): the point-to-plane loss, plus the supervised pose loss where
+weighted, on pairs that start as deployed (model/pairs.py), from any source (folders, KITTI, recordings).
 
-Pairs of consecutive frames (plus frame skips as augmentation) from any source (folders, KITTI,
-recordings); host indices are computed in data-loader workers by the same runtime geometry the
-deployment uses, and copied to the training device (``--device``, pinned memory on CUDA). Under
-``torchrun`` the run is data-parallel (DDP; ``model/distributed.py``).
-AdamW (lr 1e-3, betas (0.9, 0.99), decoupled weight decay 1e-5) with a step decay every 20 epochs:
-Adam's coupled L2 decay (the paper's Adam) adds lambda * w to each gradient and then normalises, so a
-parameter whose loss gradient is tiny moves by ~lr per step towards 0 and decays to denormals (what
-killed MPWP's attention in the first shipped checkpoint); decoupled decay shrinks every weight by the
-same small factor instead. ``optimiser = "adam"`` keeps the coupled form (runs started before AdamW).
-A checkpoint is written atomically after every epoch; ``resume`` continues exactly: the shuffling
-of epoch e depends only on (seed, e), and the model, optimiser and scheduler states are restored.
+AdamW with a step decay; decoupled weight decay, because Adam's coupled L2 decay drives a weight whose loss
+gradient is tiny to denormals (what killed MPWP's attention in the first checkpoint; ``optimiser = "adam"``
+keeps it for older runs). A checkpoint is written atomically after every epoch, and ``resume`` continues
+exactly: each epoch's order and each pair's start depend only on (seed, epoch), and the model, optimiser and
+scheduler states are restored. Under ``torchrun`` the run is data-parallel (model/distributed.py).
 """
 
 from __future__ import annotations
@@ -28,24 +23,23 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
-from ..runtime.config import ModelConfig, config_from_dict
+from ..runtime.config import ModelConfig, check_ranges, check_types, config_from_dict, read_config_file
 from ..runtime.errors import MissingFileError, SnowloError, UsageError
-from ..runtime.files import OutputExistsError, atomic_write_text
-from ..runtime.geometry import Frame
+from ..runtime.files import OutputExistsError, atomic_write_text, writable_folder
 from ..runtime.ground import align_to_ground
 from ..runtime.metrics import evaluate_trajectory
 from ..runtime.poses import compose_steps
-from ..runtime.preprocess import PreprocessConfig, frame_from_scan
 from ..runtime.sources import ScanSequence, open_sequences
 from . import distributed
 from .checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from .distributed import Placement
 from .inputs import FrameInputs
-from .loss import point_to_plane_loss
+from .loss import point_to_plane_loss, pose_loss
 from .neighbours import HostKnn, TorchKnn
 from .network import SnowLO
+from .pairs import PairBatch, PairDataset, StartPolicy, collate
 
 
 @dataclass(frozen=True)
@@ -70,63 +64,43 @@ class TrainConfig:
     # a step whose loss or gradient is not finite is skipped (no update); this many in a row stop the run
     # with TrainingDiverged, the last epoch's checkpoint intact
     max_skipped_steps: int = 10
+    # where a pair's estimate starts (model/pairs.py): this share from the previous step at the same skip,
+    # perturbed per axis by these standard deviations, the rest from the identity; 0 trains from the identity only
+    prior_share: float = 0.75
+    prior_noise_m: float = 0.05
+    prior_noise_deg: float = 0.5
+    # weight of the supervised pose loss (model/loss.pose_loss) on pairs with ground truth; 0: the paper's loss alone
+    supervised_weight: float = 0.0
+
+    def __post_init__(self) -> None:
+        check_types(self)
+        positive = ("epochs", "batch_size", "lr_step_epochs", "frame_skips", "pairs_per_epoch", "max_skipped_steps")
+        check_ranges(self, {name: (1, None) for name in positive})
+        check_ranges(self, {"lr": (0.0, 10.0), "betas": (0.0, 0.999999), "weight_decay": (0.0, 1.0), "lr_gamma": (1e-6, 1.0), "max_pair_motion_m": (0.0, None)})
+        check_ranges(self, {"workers": (0, 64), "grad_clip": (1e-9, None), "prior_share": (0.0, 1.0), "prior_noise_m": (0.0, 10.0)})
+        check_ranges(self, {"prior_noise_deg": (0.0, 90.0), "supervised_weight": (0.0, 1e6), "seed": (0, None)})
+        if self.optimiser not in ("adamw", "adam"):
+            raise UsageError(f"TrainConfig.optimiser = {self.optimiser!r}: expected 'adamw' or 'adam'")
+
+    def start_policy(self) -> StartPolicy:
+        return StartPolicy(self.prior_share, self.prior_noise_m, self.prior_noise_deg, self.max_pair_motion_m)
 
     @classmethod
     def from_dict(cls, data: dict) -> TrainConfig:
         return config_from_dict(cls, data)
 
 
-class PairDataset(Dataset):
-    """(source = newer frame t + s, target = older frame t) pairs from one or more sequences."""
-
-    def __init__(
-        self,
-        sequences: Sequence[ScanSequence],
-        model_config: ModelConfig,
-        skips: Sequence[int] = (1,),
-        preprocess_config: PreprocessConfig | None = None,
-        max_motion_m: float | None = None,
-    ):
-        self.sequences = list(sequences)
-        self.cfg = model_config
-        self.pre = preprocess_config or PreprocessConfig.for_model(model_config)
-        candidates = [(q, t + s, t) for q, seq in enumerate(self.sequences) for s in skips for t in range(len(seq) - s)]
-        self.pairs = [pair for pair in candidates if max_motion_m is None or self.motion_m(pair) <= max_motion_m]
-        self.left_out = len(candidates) - len(self.pairs)
-        if not self.pairs:
-            limit = f" within max_pair_motion_m = {max_motion_m} m" if candidates else ""
-            raise UsageError(f"no frame pairs{limit}: every sequence needs at least 2 scans")
-
-    def motion_m(self, pair: tuple[int, int, int]) -> float:
-        """Ground-truth distance between a pair's two scans (0 where the sequence has no poses)."""
-        seq, src, tgt = pair
-        poses = self.sequences[seq].gt_poses  # one per scan where present (ScanSequence checks the count)
-        if poses is None:
-            return 0.0
-        return float(np.linalg.norm(poses[src][:3, 3] - poses[tgt][:3, 3]))
-
-    def __len__(self) -> int:
-        return len(self.pairs)
-
-    def frame(self, seq: int, index: int) -> Frame:
-        return frame_from_scan(self.sequences[seq].read(index), self.cfg, self.pre)
-
-    def __getitem__(self, i: int) -> tuple[Frame, Frame]:
-        seq, src, tgt = self.pairs[i]
-        return self.frame(seq, src), self.frame(seq, tgt)
-
-
-def training_pairs(sequences: Sequence[ScanSequence], run: RunState) -> PairDataset:
+def training_pairs(sequences: Sequence[ScanSequence], run: RunState, cache_dir: Path | None = None) -> PairDataset:
     cfg = run.config
-    pairs = PairDataset(sequences, run.model.config, cfg.frame_skips, max_motion_m=cfg.max_pair_motion_m)
+    pairs = PairDataset(sequences, run.model.config, cfg.frame_skips, starts=cfg.start_policy(), seed=cfg.seed, cache_dir=cache_dir)
     if pairs.left_out and run.place.is_main:
         total = pairs.left_out + len(pairs)
-        warnings.warn(f"{pairs.left_out} of {total} pairs left out: their scans are over max_pair_motion_m = {cfg.max_pair_motion_m} m apart", stacklevel=2)
+        warnings.warn(
+            f"{pairs.left_out} of {total} pairs left out: their scans are over max_pair_motion_m = {cfg.max_pair_motion_m} m apart, "
+            "with no prior to start from",
+            stacklevel=2,
+        )
     return pairs
-
-
-def collate(batch: list[tuple[Frame, Frame]]) -> tuple[FrameInputs, FrameInputs]:
-    return FrameInputs.from_frames([b[0] for b in batch]), FrameInputs.from_frames([b[1] for b in batch])
 
 
 @dataclass
@@ -142,6 +116,14 @@ class EpochLog:
     val_aligned_t_rel: float = float("nan")
     val_aligned_r_rel: float = float("nan")
     val_aligned_ate: float = float("nan")
+    # from the constant-velocity prior (each step from the one before), as deployed without the refinement
+    val_prior_t_rel: float = float("nan")
+    val_prior_r_rel: float = float("nan")
+    val_prior_ate: float = float("nan")
+    # over every validation sequence (real scans without ground truth too): the unsupervised loss at l0 of the
+    # steps from the prior, and their mean translation error against the sequences' (estimated) poses
+    val_loss: float = float("nan")
+    val_step_m: float = float("nan")
     step_losses: list[float] = field(default_factory=list)
     skipped_steps: int = 0  # steps with a non-finite loss or gradient, left without an update
 
@@ -161,12 +143,19 @@ class RunState:
     scaler: torch.amp.GradScaler | None = None
 
 
+def config_tables(path: str | Path) -> tuple[ModelConfig | None, TrainConfig | None]:
+    """The 'model' and 'train' tables of a JSON / TOML config file (``--config``); a table left out is None."""
+    tables = read_config_file(path)
+    model = ModelConfig.from_dict(tables["model"]) if "model" in tables else None
+    return model, TrainConfig.from_dict(tables.get("train", {}))
+
+
 def train(
     data: Sequence[str | Path],
     out_dir: str | Path,
     model_config: ModelConfig | None = None,
     train_config: TrainConfig | None = None,
-    val_data: str | Path | None = None,
+    val_data: str | Path | Sequence[str | Path] | None = None,
     resume: bool = False,
     epochs: int | None = None,
     init: str | Path | None = None,
@@ -175,8 +164,11 @@ def train(
     topic: str | None = None,
     device: str = "auto",
     amp: str = "off",
+    cache_dir: str | Path | None = None,
+    epoch_dir: str | Path | None = None,
 ) -> list[EpochLog]:
-    """Train (or resume) into ``out_dir``: last.pt (every epoch), epoch_NNN.pt, train_log.csv.
+    """Train (or resume) into ``out_dir``: last.pt (every epoch), train_log.csv, and epoch_NNN.pt (into
+    ``epoch_dir``, default ``out_dir``: a run kept in a tracked folder keeps only last.pt and the log there).
 
     ``resume`` continues from ``out_dir/last.pt`` with the stored training config; ``epochs``
     (also when not resuming) sets the total number of epochs, e.g. to extend a finished run.
@@ -186,15 +178,19 @@ def train(
     Started by torchrun, every process calls this; rank 0 writes and validates.
     """
     out_dir = Path(out_dir)
+    for folder in (out_dir, epoch_dir):
+        if folder is not None:
+            writable_folder(folder, "--out" if folder is out_dir else "--epoch-dir")  # before any work: no epoch is lost to it
     place = distributed.start(device, amp)
     try:
         sequences = open_sequences(data, topic)
-        val_seq = open_sequences([val_data], topic)[0] if val_data else None
+        val_paths = [val_data] if isinstance(val_data, (str, Path)) else list(val_data or [])
+        val_seqs = open_sequences(val_paths, topic)
         if resume:
             run = resume_run(out_dir / "last.pt", model_config, train_config, epochs, place)
         else:
             run = start_run(out_dir / "last.pt", model_config, train_config, epochs, init, place)
-        loader = pair_loader(training_pairs(sequences, run), run.config, place)
+        loader = pair_loader(training_pairs(sequences, run, Path(cache_dir) if cache_dir else None), run.config, place)
         created = not out_dir.exists()
         if place.is_main:
             out_dir.mkdir(parents=True, exist_ok=True)
@@ -206,14 +202,12 @@ def train(
                     out_dir.rmdir()
                 raise _from_worker(exc) from None
             if place.is_main:
-                if val_seq is not None:
-                    network, aligned = validate(run.model, val_seq)
-                    log.val_t_rel, log.val_r_rel, log.val_ate = network
-                    log.val_aligned_t_rel, log.val_aligned_r_rel, log.val_aligned_ate = aligned
+                if val_seqs:
+                    record_validation(log, [validate(run.model, seq, cache_dir=Path(cache_dir) if cache_dir else None) for seq in val_seqs])
                     run.model.train()
             run.history.append(log)
             if place.is_main:
-                save_epoch(run, out_dir, epoch, data, init)
+                save_epoch(run, out_dir, epoch, data, init, Path(epoch_dir) if epoch_dir else out_dir)
                 if on_epoch:
                     on_epoch(log)
             place.barrier()  # the others wait while rank 0 validates and writes
@@ -242,17 +236,17 @@ def measure_throughput(
         for step in range(steps + 1):
             t0 = time.perf_counter()
             try:
-                source, target = next(batches)
+                batch = next(batches)
             except StopIteration:
                 loader.sampler.epoch += 1
                 batches = iter(loader)
-                source, target = next(batches)
+                batch = next(batches)
             waited = time.perf_counter() - t0
             if step == 1:  # the clock starts after the warm-up step
                 started = time.perf_counter()
             if step >= 1:
                 timing["wait"] += waited
-            _optimisation_step(run, source, target)
+            _optimisation_step(run, batch)
         _synchronise(place)
         seconds = time.perf_counter() - started
         pairs = steps * run.config.batch_size * place.world
@@ -326,8 +320,9 @@ def resume_run(
         raise CheckpointError(f"{last}: not a resumable training checkpoint (no optimiser state); start a new run with --init {last}")
     if model_config is not None and model_config != model.config:
         raise UsageError(f"{last}: was trained with a different model config than the one given")
-    # runs from before a field existed resume as they ran: Adam before AdamW, every pair before max_pair_motion_m
-    stored = TrainConfig.from_dict({"optimiser": "adam", "max_pair_motion_m": None, **json.loads(state["train_config"])})
+    # runs from before a field existed resume as they ran: Adam before AdamW, every pair before max_pair_motion_m,
+    # identity starts before prior_share
+    stored = TrainConfig.from_dict({"optimiser": "adam", "max_pair_motion_m": None, "prior_share": 0.0, **json.loads(state["train_config"])})
     if train_config is not None and dataclasses.replace(train_config, epochs=stored.epochs) != stored:
         raise UsageError(f"{last}: was trained with a different training config; resume it with its own (only --epochs may change)")
     if epochs is not None:
@@ -365,7 +360,7 @@ class EpochOrder(torch.utils.data.Sampler):
         return order[: len(order) // self.world * self.world][self.rank :: self.world].tolist()  # equal shards: DDP steps in lockstep
 
     def __iter__(self):
-        return iter(self.order())
+        return iter([(self.epoch, i) for i in self.order()])  # the epoch seeds each pair's start (PairDataset)
 
     def __len__(self) -> int:
         return min(self.pairs, self.cfg.pairs_per_epoch or self.pairs) // self.world
@@ -400,8 +395,8 @@ def train_epoch(run: RunState, loader: DataLoader, epoch: int, on_step: Callable
     loader.sampler.epoch = epoch
     torch.manual_seed(cfg.seed * 1000 + epoch)
     losses, in_a_row = [], 0
-    for step, (source, target) in enumerate(loader):
-        losses.append(_optimisation_step(run, source, target))
+    for step, batch in enumerate(loader):
+        losses.append(_optimisation_step(run, batch))
         in_a_row = 0 if np.isfinite(losses[-1]) else in_a_row + 1
         if in_a_row >= cfg.max_skipped_steps:
             raise TrainingDiverged(
@@ -418,18 +413,22 @@ def train_epoch(run: RunState, loader: DataLoader, epoch: int, on_step: Callable
     return EpochLog(epoch + 1, mean, lr, time.perf_counter() - t0, step_losses=losses, skipped_steps=len(losses) - len(finite))
 
 
-def _optimisation_step(run: RunState, source: FrameInputs, target: FrameInputs) -> float:
-    """Forward (through DDP when distributed), the point-to-plane loss, backward, clip, step; the loss."""
+def _optimisation_step(run: RunState, batch: PairBatch) -> float:
+    """Forward from each pair's start (through DDP when distributed), the point-to-plane loss (plus the
+    supervised pose loss where weighted), backward, clip, step; the loss."""
     device, model = run.place.device, run.model
-    source, target = source.to(device, non_blocking=True), target.to(device, non_blocking=True)
+    batch = batch.to(device, non_blocking=True)
+    source, target = batch.source, batch.target
     run.optimiser.zero_grad(set_to_none=True)
     try:
-        out = run.network(source, target)
+        out = run.network(source, target, batch.initial)
     except torch.linalg.LinAlgError:  # the solve's SVD on non-finite input: a diverged forward
         if run.place.world > 1:  # the other processes wait in the backward's all-reduce: stop them all
             raise TrainingDiverged("a forward gave a non-finite solve (the run has diverged); under torchrun no step can be skipped alone") from None
         return float("nan")
     loss = point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search)
+    if run.config.supervised_weight:
+        loss = loss + run.config.supervised_weight * pose_loss(out.level_poses, batch.truth, source.xyz)
     run.scaler.scale(loss).backward()
     run.scaler.unscale_(run.optimiser)
     norm = torch.nn.utils.clip_grad_norm_(model.parameters(), run.config.grad_clip)  # after the all-reduce: alike in every process
@@ -440,7 +439,7 @@ def _optimisation_step(run: RunState, source: FrameInputs, target: FrameInputs) 
     return run.place.mean(loss.item())  # of all processes' pairs: the loss the equivalent single process sees
 
 
-def save_epoch(run: RunState, out_dir: Path, epoch: int, data, init) -> None:
+def save_epoch(run: RunState, out_dir: Path, epoch: int, data, init, epoch_dir: Path) -> None:
     """epoch_NNN.pt and last.pt (atomic, with everything resume needs) and the CSV log."""
     meta = {
         "training": {
@@ -453,34 +452,59 @@ def save_epoch(run: RunState, out_dir: Path, epoch: int, data, init) -> None:
             "placement": json.dumps({"device": str(run.place.device), "processes": run.place.world, "amp": str(run.place.amp)}),
         }
     }
-    save_checkpoint(run.model, out_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)
+    epoch_dir.mkdir(parents=True, exist_ok=True)
+    save_checkpoint(run.model, epoch_dir / f"epoch_{epoch + 1:03d}.pt", extra_meta=meta)
     save_checkpoint(run.model, out_dir / "last.pt", extra_meta=meta)
     _write_log(out_dir / "train_log.csv", run.history)
 
 
 @torch.no_grad()
-def validate(model: SnowLO, sequence: ScanSequence, max_frames: int | None = None) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
-    """(t_rel %, r_rel deg/100 m, ATE m) of the torch model over a sequence with ground truth: the
-    network's poses, and the same with the runtime's ground alignment of z, roll and pitch."""
-    if sequence.gt_poses is None:
-        raise UsageError(f"{sequence.folder}: validation needs ground truth (poses.txt)")
+def validate(model: SnowLO, sequence: ScanSequence, max_frames: int | None = None, cache_dir: Path | None = None) -> dict[str, float]:
+    """The torch model's network alone over a sequence, as deployed without the refinement:
+
+    - ``loss``: the mean point-to-plane loss at l0 (the paper's, unsupervised) of the steps started from the
+      previous step (constant velocity), and ``step_m``: their mean translation error against the sequence's
+      poses (ground truth, or estimated_poses.txt), where it has any: both work on real scans without truth;
+    - with ground truth, (t_rel %, r_rel deg/100 m, ATE m) of the poses from the identity start (``identity_*``),
+      the same with the runtime's ground alignment (``aligned_*``), and from the prior (``prior_*``)."""
     model.eval()
     device = next(model.parameters()).device
-    data = PairDataset([sequence], model.config)
+    data = PairDataset([sequence], model.config, cache_dir=cache_dir)
     n = len(sequence) if max_frames is None else min(max_frames, len(sequence))
     frames = [data.frame(0, i) for i in range(n)]
-    steps = []
-    for older, newer in zip(frames, frames[1:]):
-        estimate = model(FrameInputs.from_frames([newer]).to(device), FrameInputs.from_frames([older]).to(device))
-        steps.append(estimate.pose[0].cpu().numpy())
-    aligned = [align_to_ground(step, newer.ground_plane, older.ground_plane)[0] for step, older, newer in zip(steps, frames, frames[1:])]
-    gt = sequence.gt_poses[:n]
+    inputs = [FrameInputs.from_frames([f]).to(device) for f in frames]
+    identity, prior_steps, losses = [], [], []
+    for target, source in zip(inputs, inputs[1:]):
+        identity.append(model(source, target).pose[0].cpu().numpy())
+        start = torch.from_numpy(prior_steps[-1] if prior_steps else np.eye(4))[None]
+        estimate = model(source, target, start)
+        prior_steps.append(estimate.pose[0].cpu().numpy())
+        losses.append(point_to_plane_loss([estimate.pose], source.xyz, target.xyz, target.normals, model.neighbour_search).item())
+    results = {"loss": float(np.mean(losses))}
+    poses, is_truth = data.poses[0]
+    if poses is not None:
+        true_steps = [np.linalg.inv(a) @ b for a, b in zip(poses[: n - 1], poses[1:n])]
+        results["step_m"] = float(np.mean([np.linalg.norm((np.linalg.inv(t) @ e)[:3, 3]) for t, e in zip(true_steps, prior_steps)]))
+    if is_truth:
+        aligned = [align_to_ground(step, newer.ground_plane, older.ground_plane)[0] for step, older, newer in zip(identity, frames, frames[1:])]
+        gt = sequence.gt_poses[:n]
+        for name, steps in (("identity", identity), ("aligned", aligned), ("prior", prior_steps)):
+            m = evaluate_trajectory(gt, sequence.to_gt_frame(compose_steps(steps)))
+            results.update({f"{name}_t_rel": m.t_rel_percent, f"{name}_r_rel": m.r_rel_deg_per_100m, f"{name}_ate": m.ate_m})
+    return results
 
-    def errors(chosen: list[np.ndarray]) -> tuple[float, float, float]:
-        m = evaluate_trajectory(gt, sequence.to_gt_frame(compose_steps(chosen)))
-        return m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
 
-    return errors(steps), errors(aligned)
+def record_validation(log: EpochLog, results: list[dict[str, float]]) -> None:
+    """The first sequence with ground truth gives the trajectory figures; loss and step error are means over all."""
+    with_truth = [r for r in results if "identity_t_rel" in r]
+    if with_truth:
+        r = with_truth[0]
+        log.val_t_rel, log.val_r_rel, log.val_ate = r["identity_t_rel"], r["identity_r_rel"], r["identity_ate"]
+        log.val_aligned_t_rel, log.val_aligned_r_rel, log.val_aligned_ate = r["aligned_t_rel"], r["aligned_r_rel"], r["aligned_ate"]
+        log.val_prior_t_rel, log.val_prior_r_rel, log.val_prior_ate = r["prior_t_rel"], r["prior_r_rel"], r["prior_ate"]
+    log.val_loss = float(np.mean([r["loss"] for r in results]))
+    steps = [r["step_m"] for r in results if "step_m" in r]
+    log.val_step_m = float(np.mean(steps)) if steps else float("nan")
 
 
 class TrainingDiverged(SnowloError, RuntimeError):
@@ -490,8 +514,8 @@ class TrainingDiverged(SnowloError, RuntimeError):
 def _write_log(path: Path, history: list[EpochLog]) -> None:
     buf = StringIO()
     w = csv.writer(buf)
-    val = ("val_t_rel", "val_r_rel", "val_ate", "val_aligned_t_rel", "val_aligned_r_rel", "val_aligned_ate")
-    units = ("_percent", "_deg_per_100m", "_m") * 2
+    val = tuple(f"val_{kind}{v}" for kind in ("", "aligned_", "prior_") for v in ("t_rel", "r_rel", "ate")) + ("val_loss", "val_step_m")
+    units = ("_percent", "_deg_per_100m", "_m") * 3 + ("", "")
     w.writerow(["epoch", "train_loss", "lr", "seconds", *(v + u for v, u in zip(val, units)), "skipped_steps"])
     for h in history:
         w.writerow([h.epoch, f"{h.train_loss:.6f}", f"{h.lr:.3g}", f"{h.seconds:.1f}", *(f"{getattr(h, v):.4f}" for v in val), h.skipped_steps])

@@ -1,15 +1,11 @@
 """numba kernels of the host geometry: exact farthest point sampling, PCA normals, Moran's I and the
-k-nearest-neighbour search within a bound in a uniform grid (nearest.py).
+nearest-neighbour searches in a uniform grid (nearest.py).
 
-FPS. Why our own kernel: fpsample's fast QuickFPS (``bucket_fps_kdline_sampling``) is exact but ignores
-the requested start index (it starts from a point of its internal kd-order), so its start cannot be
-documented; its plain exact ``fps_sampling`` is several times slower than this kernel (docs/paper-silent.md).
-This kernel is the textbook algorithm with one exact pruning rule, in the spirit of QuickFPS:
-points are bucketed into grid cells with tight bounding boxes; a cell whose every point is already
-closer to the chosen set than the new pick can possibly be (lower bound = squared distance from the
-pick to the cell's box >= the cell's largest running distance) is skipped without touching its points.
-Skipping never changes a running distance, so the picks are those of the literal algorithm.
-Ties are broken towards the smaller original index, as ``numpy.argmax`` does.
+FPS is our own kernel because fpsample's fast exact sampler ignores the requested start index, and its plain
+exact one is slower (docs/paper-silent.md). It is the textbook algorithm with one exact pruning rule: points
+sit in grid cells with tight boxes, and a cell whose every point is already closer to the chosen set than
+the new pick can be is skipped. Skipping never changes a running distance, so the picks are those of the
+literal algorithm; ties go to the smaller index, as ``numpy.argmax``.
 """
 
 from __future__ import annotations
@@ -375,3 +371,72 @@ def grid_knn_kernel(
             distance[i, m] = np.sqrt(best[m])
             nearest[i, m] = best_j[m]
     return distance, nearest
+
+
+@njit(cache=True, nogil=True)
+def deskew_kernel(xyz: np.ndarray, which: np.ndarray, rotations: np.ndarray, shifts: np.ndarray) -> np.ndarray:
+    """Each point moved by its bin's transform: out[i] = rotations[which[i]] @ xyz[i] + shifts[which[i]] (deskew.py)."""
+    out = np.empty_like(xyz)
+    for i in range(xyz.shape[0]):
+        b = which[i]
+        for r in range(3):
+            out[i, r] = rotations[b, r, 0] * xyz[i, 0] + rotations[b, r, 1] * xyz[i, 1] + rotations[b, r, 2] * xyz[i, 2] + shifts[b, r]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def refine_equations_kernel(
+    source: np.ndarray, base: np.ndarray, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, cell_start: np.ndarray,
+    origin: np.ndarray, cell: float, dims: np.ndarray, max_distance: float, k2: float,
+) -> tuple[np.ndarray, np.ndarray, float, int]:  # fmt: skip
+    """One refinement iteration in one pass (refine.py): each source point warped by ``pose``, its nearest target
+    point within max_distance (the grid search of grid_nearest_kernel; ``points`` and ``normals`` in the grid's
+    sorted order), the residual r = n . (T p - q), the Geman-McClure weight base (k2 / (k2 + r^2))^2, summed into
+    the point-to-plane normal equations (solver.py). Returns (A (6, 6), b (6,), the weighted Geman-McClure cost
+    (1 for no neighbour), the count of points with a neighbour)."""
+    a = np.zeros((6, 6))
+    b = np.zeros(6)
+    h = np.empty(6)
+    warped32 = np.empty((1, 3), np.float32)
+    reach = int(np.ceil(max_distance / cell))
+    run_begin, run_end = _run_buffers(cell_start, dims, reach)
+    bound2 = np.float32(max_distance * max_distance)
+    cost, near = 0.0, 0
+    for i in range(source.shape[0]):
+        if not base[i] > 0:  # never used
+            continue
+        wx = pose[0, 0] * source[i, 0] + pose[0, 1] * source[i, 1] + pose[0, 2] * source[i, 2] + pose[0, 3]
+        wy = pose[1, 0] * source[i, 0] + pose[1, 1] * source[i, 1] + pose[1, 2] * source[i, 2] + pose[1, 3]
+        wz = pose[2, 0] * source[i, 0] + pose[2, 1] * source[i, 1] + pose[2, 2] * source[i, 2] + pose[2, 3]
+        warped32[0, 0], warped32[0, 1], warped32[0, 2] = wx, wy, wz
+        qx, qy, qz = warped32[0, 0], warped32[0, 1], warped32[0, 2]
+        fx, fy, fz, cx, cy, cz, first, last = _grid_cell(warped32, 0, origin, cell, dims, reach)
+        best, best_j = bound2, -1
+        for r in range(first, last + 1):
+            runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
+            for t in range(runs):
+                for j in range(run_begin[t], run_end[t]):
+                    d = _squared_distance(points, j, qx, qy, qz)
+                    if d < best:
+                        best, best_j = d, j
+            outside = _outside(fx, fy, fz, cx, cy, cz, r, cell)
+            if (best_j >= 0 and best <= outside * outside) or outside >= max_distance:
+                break
+        if best_j < 0 or not np.sqrt(best) < max_distance:
+            cost += base[i]
+            continue
+        nx, ny, nz = np.float64(normals[best_j, 0]), np.float64(normals[best_j, 1]), np.float64(normals[best_j, 2])
+        residual = nx * (wx - points[best_j, 0]) + ny * (wy - points[best_j, 1]) + nz * (wz - points[best_j, 2])
+        cost += base[i] * residual * residual / (k2 + residual * residual)
+        near += 1
+        weight = base[i] * (k2 / (k2 + residual * residual)) ** 2
+        h[0], h[1], h[2] = wy * nz - wz * ny, wz * nx - wx * nz, wx * ny - wy * nx
+        h[3], h[4], h[5] = nx, ny, nz
+        for p in range(6):
+            b[p] -= weight * h[p] * residual
+            for q in range(p, 6):
+                a[p, q] += weight * h[p] * h[q]
+    for p in range(6):
+        for q in range(p):
+            a[p, q] = a[q, p]
+    return a, b, cost, near

@@ -2,7 +2,7 @@
 
 It lives in the torch-free runtime because the deployed runtime needs the same numbers (points per
 level, neighbour counts, patch size) to build a frame's host indices; ``snowlo.model`` re-exports it.
-Defaults follow DESIGN section 4: the paper first, HPPLO-Net where the paper is silent, and our own
+Defaults follow docs/design.md, "Default configuration": the paper first, HPPLO-Net where the paper is silent, and our own
 documented choices (docs/paper-silent.md) where both are.
 """
 
@@ -11,7 +11,10 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import tomllib
+import types
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -56,8 +59,18 @@ class ModelConfig:
     # small scale gives near-zero logits, uniform attention and vanishing gradients: MPWP collapses
     # to a per-patch constant (docs/paper-silent.md). False: the architecture of checkpoints before it.
     attention_prenorm: bool = True
+    # --- host geometry the network is trained on ---
+    # the normals the encoder sees: "raw", PCA of the 50 nearest raw points within 4 m (paper IV-A), or "voxels", of
+    # the 16 nearest of the frame's 0.2 m voxels: the same surfaces at a tenth of the cost on a 200k-point scan
+    # (docs/paper-silent.md, "normals"). A trained network needs the normals it was trained on.
+    normal_source: Literal["raw", "voxels"] = "raw"
 
     def __post_init__(self) -> None:
+        check_types(self)
+        check_ranges(self, {name: (1, None) for name in ("points_per_level", "feature_widths", "normal_conv_widths", "grouping_k", "cost_volume_k",
+                                                          "flow_k", "weightnet_width", "nonlocal_width", "patch_size", "psm_hidden", "attention_dk",
+                                                          "prepool_widths", "postpool_widths", "flow_widths")})  # fmt: skip
+        check_ranges(self, {"mask_ratio": (0.0, 1.0), "uncovered_weight": (0.0, 1.0), "range_scale": (1e-3, None), "leaky_slope": (0.0, 1.0)})
         n = self.points_per_level
         if len(n) != 4 or any(b > a for a, b in zip(n, n[1:])):
             raise UsageError(f"points_per_level must be 4 non-increasing counts, got {n}")
@@ -114,7 +127,70 @@ class ModelConfig:
         return cls(**base)
 
 
-BEFORE_FIELD: dict[str, Any] = {"attention_prenorm": False}  # ModelConfig fields added later -> the behaviour before them
+BEFORE_FIELD: dict[str, Any] = {"attention_prenorm": False, "normal_source": "raw"}  # ModelConfig fields added later -> the behaviour before them
+
+
+def check_types(instance) -> None:
+    """Every field of a config dataclass has a value of its annotated type (int, float, bool, str, a Literal,
+    tuples of them, None where allowed): a config file's ``lr = "fast"`` is an error that names the field."""
+    hints = typing.get_type_hints(type(instance))
+    for f in dataclasses.fields(instance):
+        value = getattr(instance, f.name)
+        if not _is_a(value, hints[f.name]):
+            raise UsageError(f"{type(instance).__name__}.{f.name} = {value!r}: expected {_describe(hints[f.name])}")
+
+
+def _is_a(value, hint) -> bool:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is type(None):
+        return value is None
+    if origin in (typing.Union, types.UnionType):
+        return any(_is_a(value, a) for a in args)
+    if origin is typing.Literal:
+        return value in args
+    if origin is tuple:
+        if not isinstance(value, tuple):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_is_a(v, args[0]) for v in value)
+        return len(value) == len(args) and all(_is_a(v, a) for v, a in zip(value, args))
+    if hint is bool:
+        return isinstance(value, bool)
+    if hint is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if hint is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return isinstance(value, hint)
+    return isinstance(value, hint) if isinstance(hint, type) else True
+
+
+def _describe(hint) -> str:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) for a in args)
+    if origin is typing.Literal:
+        return "one of " + ", ".join(repr(a) for a in args)
+    if origin is tuple:
+        return (
+            f"a list of {_describe(args[0])}"
+            if len(args) == 2 and args[1] is Ellipsis
+            else f"a list of {len(args)} values ({', '.join(_describe(a) for a in args)})"
+        )
+    return {type(None): "nothing (null)", float: "a finite number", int: "a whole number", bool: "true or false", str: "a text"}.get(
+        hint, getattr(hint, "__name__", str(hint))
+    )
+
+
+def check_ranges(instance, bounds: dict[str, tuple[float | None, float | None]]) -> None:
+    """Each named field within (low, high), either bound None for open; a None value is left alone."""
+    for name, (low, high) in bounds.items():
+        value = getattr(instance, name)
+        values = value if isinstance(value, tuple) else (value,)
+        for v in values:
+            if v is not None and ((low is not None and v < low) or (high is not None and v > high)):
+                span = f">= {low:g}" if high is None else f"<= {high:g}" if low is None else f"in {low:g}..{high:g}"
+                raise UsageError(f"{type(instance).__name__}.{name} = {value!r}: must be {span}")
 
 
 def config_from_dict(cls: type, data: dict[str, Any]):

@@ -1,4 +1,4 @@
-"""The one error type of snowlo's domain (the hardening issue): ``SnowloError``.
+"""The one error type of snowlo's domain: ``SnowloError``.
 
 A ``SnowloError`` is a problem with the user's input, files or set-up that the user can fix (a bad
 scan, a tampered model directory, an option out of range); the message names the file and the

@@ -1,7 +1,7 @@
 """Host geometry: the one implementation of FPS, kNN, the intensity mask and spherical Moran's I.
 
 Used by training (the model's data pipeline), export, parity and the deployed runtime alike, so the
-torch model and the ONNX graphs are always fed the very same indices (DESIGN sections 2, 3, 6).
+torch model and the ONNX graphs are always fed the very same indices (docs/design.md, "Data flow", "Formulas").
 numpy + pykdtree + numba only; never torch.
 """
 
@@ -15,7 +15,7 @@ from pykdtree.kdtree import KDTree
 from ._kernels import farthest_point_sample_exact, morans_i_kernel
 from .config import ModelConfig
 
-MORANS_EPS = 1e-6  # rad^2, keeps w_kj finite for points at the same angle (DESIGN section 3)
+MORANS_EPS = 1e-6  # rad^2, keeps w_kj finite for points at the same angle (docs/design.md, "Formulas")
 MORANS_FLAT = 1e-12  # sum of squared range deviations below which a patch scores 0
 
 
@@ -72,7 +72,7 @@ def intensity_mask(intensity: np.ndarray, ratio: float = 0.01) -> np.ndarray:
 
 
 def spherical_morans_i(xyz: np.ndarray, patches: np.ndarray) -> np.ndarray:
-    """Global Moran's I of the range inside each patch (paper eqs. sa, wij; DESIGN section 3).
+    """Global Moran's I of the range inside each patch (paper eqs. sa, wij; docs/design.md, "Formulas").
 
     ``patches`` is (S, M) indices into ``xyz``. Returns (S,) float32, computed in float64.
     w_kj = 1 / (dtheta^2 + dphi^2 + eps) for k != j with dtheta wrapped to (-pi, pi]; w_kk = 0.
@@ -89,7 +89,7 @@ def spherical_morans_i(xyz: np.ndarray, patches: np.ndarray) -> np.ndarray:
 
 @dataclass
 class Pyramid:
-    """All frame-constant host indices of one frame (DESIGN section 2).
+    """All frame-constant host indices of one frame (docs/design.md, "Data flow").
 
     Level l points are ``xyz[level_points[l]]`` (level_points[0] = arange(N0)).
     - ``fps_idx[l-1]``   (N_l,)         indices of level l points into level l-1 (l = 1..3)
@@ -141,6 +141,10 @@ class Frame:
     pyramid: Pyramid
     ground_plane: np.ndarray | None = None  # (4,) from preprocessing, for the runtime's ground alignment
     refinement_cloud: object | None = None  # refine.RefinementCloud, built by Odometry.prepare when refining
+    point_times: object | None = None  # deskew.PointTimes: how the scan's per-point times were read (None: it has none)
+    deskewed: bool = False  # its points were moved to the reference instant
+    sweep: tuple | None = None  # (scan as taken, point times, interval) of a deskewed scan, for Odometry's deskew_again
+    undeskewed: tuple | None = None  # (scan, interval, stamp) of a scan with times prepared before a step was known
 
     def level_xyz(self, level: int) -> np.ndarray:
         return self.xyz[self.pyramid.level_points[level]]
@@ -196,25 +200,6 @@ def prepare_frame(xyz: np.ndarray, normals: np.ndarray, intensity: np.ndarray | 
     )
 
 
-def compile_kernels() -> list[str]:
-    """Run every numba kernel of the host once on a tiny input, with the argument types a frame uses,
-    so that each is compiled into numba's on-disk cache (beside the package, or the user's cache
-    folder where that is read-only) now rather than in the first run: ``snowlo compile``, which
-    scripts/setup.sh runs after installing. Returns the kernels' names."""
-    from ._kernels import _fps_kernel, grid_knn_kernel, grid_nearest_kernel, morans_i_kernel, pca_normals, smallest_eigenvector
-    from .nearest import NearestIndex
-    from .preprocess import estimate_normals_at, normals_and_spread_at
-
-    rng = np.random.default_rng(0)
-    xyz = rng.normal(size=(64, 3)).astype(np.float32)
-    farthest_point_sample(xyz, 8)
-    spherical_morans_i(xyz, knn(xyz, xyz[:4], 8))
-    estimate_normals_at(xyz, xyz[:8], 4.0, 16)
-    normals_and_spread_at(xyz, xyz[:8], 1.0, 16, search="grid")  # pca_normals again, with the grid's int64 indices
-    NearestIndex(xyz, 1.0).nearest(xyz[:8], 1.0)
-    return [kernel.__name__ for kernel in (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel)]
-
-
 def _points(a: np.ndarray, name: str) -> np.ndarray:
     a = np.asarray(a)
     if a.ndim != 2 or a.shape[1] != 3:
@@ -230,7 +215,6 @@ __all__ = [
     "Frame",
     "Pyramid",
     "build_pyramid",
-    "compile_kernels",
     "farthest_point_sample",
     "intensity_mask",
     "knn",

@@ -117,10 +117,9 @@ class GroundAlignment:
 
     @classmethod
     def after_refinement(cls) -> GroundAlignment:
-        """For a step the refinement (refine.py) already solved on the ground itself, good to ~0.03 deg:
-        the planes only remove what is left on flat ground (the simulated city: 1.0 -> 0.2 deg/100 m).
-        On rolling terrain two scans' planes are different patches of ground, 0.3-2.5 deg apart, and
-        a 3 deg gate let them tilt good steps (rural road: 0.6 -> 5 % t_rel), so the gate is tight."""
+        """For a step the refinement (refine.py) already solved on the ground itself: the planes only remove
+        what is left on flat ground. On rolling terrain two scans' planes are different patches of ground,
+        degrees apart, and a wide gate let them tilt good steps, so the gate is tight (docs/paper-silent.md)."""
         return cls(max_rotation_deg=0.1, max_translation_m=0.05)
 
     @classmethod

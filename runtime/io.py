@@ -1,4 +1,4 @@
-"""Scans in: KITTI .bin, nuScenes .pcd.bin, .pcd, .ply, .npy, folders of them in natural order (DESIGN section 7)."""
+"""Scans in: KITTI .bin, nuScenes .pcd.bin, .pcd, .ply, .npy, folders of them in natural order (docs/design.md, "Poses and files")."""
 
 from __future__ import annotations
 
@@ -26,6 +26,10 @@ class Scan:
     xyz: np.ndarray  # (N, 3) float32
     intensity: np.ndarray | None = None  # (N,) float32, any scale (KITTI 0..1, Velodyne 0..255)
     name: str = "scan"
+    # (N,) float64 each point's time as the file or message stores it (any unit, relative or absolute: deskew.py
+    # finds which), or None where it has no time field
+    time: np.ndarray | None = None
+    time_field: str | None = None  # the field it came from
 
     def __post_init__(self) -> None:
         self.xyz = np.asarray(self.xyz, dtype=np.float32)
@@ -35,6 +39,10 @@ class Scan:
             self.intensity = np.asarray(self.intensity, dtype=np.float32).reshape(-1)
             if len(self.intensity) != len(self.xyz):
                 raise ScanError(f"{self.name}: {len(self.intensity)} intensities for {len(self.xyz)} points")
+        if self.time is not None:
+            self.time = np.asarray(self.time, dtype=np.float64).reshape(-1)
+            if len(self.time) != len(self.xyz):
+                raise ScanError(f"{self.name}: {len(self.time)} point times for {len(self.xyz)} points")
 
 
 def read_scan(path: str | Path, warn_no_intensity: bool = True) -> Scan:
@@ -55,11 +63,13 @@ def read_scan(path: str | Path, warn_no_intensity: bool = True) -> Scan:
             data = np.load(path, allow_pickle=False)
         except ValueError as exc:
             raise ScanError(f"{path}: not a numpy array file ({exc})") from None
-        if data.ndim != 2 or data.shape[1] not in (3, 4):
-            raise ScanError(f"{path}: expected an N x 3 or N x 4 array, got shape {data.shape}")
+        if data.ndim != 2 or data.shape[1] not in (3, 4, 5):
+            raise ScanError(f"{path}: expected an N x 3, N x 4 or N x 5 array (x, y, z[, intensity[, time]]), got shape {data.shape}")
         if not np.issubdtype(data.dtype, np.number):
             raise ScanError(f"{path}: array dtype {data.dtype} is not numeric")
-        return Scan(data[:, :3], data[:, 3] if data.shape[1] == 4 else _no_intensity(path, warn_no_intensity), name=str(path))
+        intensity = data[:, 3] if data.shape[1] >= 4 else _no_intensity(path, warn_no_intensity)
+        times = data[:, 4] if data.shape[1] == 5 else None
+        return Scan(data[:, :3], intensity, name=str(path), time=times, time_field="column 5" if times is not None else None)
     if suffix in (".pcd", ".ply"):
         return _read_point_file(path, warn_no_intensity)
     raise ScanError(f"{path}: unsupported scan format {suffix!r} (supported: {', '.join(SCAN_SUFFIXES)})")
@@ -84,23 +94,28 @@ MAX_SENSOR_RANGE = 1e4  # m: no LiDAR return is farther; values beyond it mean a
 
 
 def _plausible(rows: np.ndarray) -> float:
-    """Share of (x, y, z, intensity) rows that a sensor could have written: finite, within range."""
+    """Share of (x, y, z, intensity) rows that a sensor could have written: finite within range, or all NaN (no return)."""
     with np.errstate(invalid="ignore", over="ignore"):
         ok = np.isfinite(rows).all(axis=1) & (np.abs(rows[:, :3]) <= MAX_SENSOR_RANGE).all(axis=1)
+        ok |= np.isnan(rows[:, :3]).all(axis=1)
     return float(ok.mean()) if len(rows) else 1.0
 
 
 def _check_sensor_range(path: Path, data: np.ndarray) -> None:
-    """A KITTI .bin is float32; float64 values read as float32 are mostly out of any sensor's range."""
-    if _plausible(data) >= 0.5:
-        return
-    size = path.stat().st_size
-    if size % 32 == 0 and _plausible(np.fromfile(path, dtype=np.float64).reshape(-1, 4)) >= 0.99:
-        raise ScanError(
-            f"{path}: holds float64 values (as float32 most are beyond any sensor's range, as float64 they are plausible); "
-            "KITTI .bin is float32 x, y, z, intensity: re-save it with .astype(np.float32)"
-        )
-    raise ScanError(f"{path}: most (x, y, z, intensity) rows are NaN, inf or beyond {MAX_SENSOR_RANGE:g} m: not a KITTI float32 .bin scan")
+    """A KITTI .bin is float32. float64 values read as float32 are mostly out of any sensor's range; a float32 scan
+    saved as float64 (``astype(np.float64)``) can look plausible, but as float64 every value is a float32 one."""
+    size, plausible = path.stat().st_size, _plausible(data)
+    if size and size % 32 == 0:
+        as64 = np.fromfile(path, dtype=np.float64).reshape(-1, 4)
+        finite = as64[np.isfinite(as64).all(axis=1)]
+        upcast = len(finite) and np.mean(finite == finite.astype(np.float32)) >= 0.99  # every value a float32 one
+        if _plausible(as64) >= 0.99 and (plausible < 0.5 or upcast):
+            raise ScanError(
+                f"{path}: holds float64 values (read as float64 they are within a sensor's range"
+                f"{', every one a float32 value' if upcast else ''}); KITTI .bin is float32 x, y, z, intensity: re-save it with .astype(np.float32)"
+            )
+    if plausible < 0.5:
+        raise ScanError(f"{path}: most (x, y, z, intensity) rows are inf or beyond {MAX_SENSOR_RANGE:g} m: not a KITTI float32 .bin scan")
 
 
 def _check_npy_header(path: Path) -> None:
@@ -122,10 +137,11 @@ def _check_npy_header(path: Path) -> None:
 
 def _read_point_file(path: Path, warn_no_intensity: bool) -> Scan:
     try:
-        xyz, intensity = read_point_file(path)
+        xyz, intensity, times, clock = read_point_file(path)
     except PointFileError as exc:
         raise ScanError(str(exc)) from None
-    return Scan(xyz, intensity if intensity is not None else _no_intensity(path, warn_no_intensity), name=str(path))
+    intensity = intensity if intensity is not None else _no_intensity(path, warn_no_intensity)
+    return Scan(xyz, intensity, name=str(path), time=times, time_field=clock)
 
 
 def _no_intensity(path: Path, warn: bool) -> None:

@@ -1,16 +1,10 @@
-"""The refinement's target in streaming: the previous scan and the ground of the few before it (paper silent).
+"""The refinement's target when streaming: the previous scan, and the ground of the few scans before it.
 
-One scan is a poor target on open ground: its rings sample the ground every few metres, and the next
-scan's rings lie at the same ranges from the sensor, so on rolling ground the nearest neighbour of a
-ring point is the same ring of the previous scan whatever the vehicle did, and the refinement is drawn
-towards zero motion (a rural road: the wrong step's cost below the true one's). Scans taken from other
-positions fill the ground between the rings, as KISS-ICP's local map does. Here the map is the previous
-scan's refinement cloud, every point, plus the points of the ``Refinement.map_scans - 1`` scans before it
-that lie within ``map_ground_band_m`` of their own scan's ground plane, each scan placed by its world
-pose, in the previous scan's frame, where the previous scan has no point within the voxel (``voxel_m``).
-Only the ground is taken from older scans: falling snow is elsewhere in each scan, and older scans'
-snow in the map pulled the heavy-snow drives off (docs/accuracy.md). Each point keeps its own scan's
-normal (rotated), so nothing is recomputed.
+On open ground one scan's rings sample the ground every few metres and the next scan's rings lie at the same
+ranges, so the nearest neighbour of a ring point is the same ring whatever the vehicle did, and the
+refinement is drawn towards zero motion. Scans from other positions fill the ground between the rings, as
+KISS-ICP's local map does. Only ground points are taken from older scans: their snow is elsewhere in each
+scan (docs/paper-silent.md, "local map"). Each point keeps its own scan's normal, rotated.
 """
 
 from __future__ import annotations

@@ -1,13 +1,16 @@
-"""The model directory (DESIGN section 5): manifest.json plus one ONNX file per graph.
+"""The model directory (docs/design.md, "Model directory"): manifest.json plus one ONNX file per graph.
 
-``open_model_dir`` is the runtime's only way in: it refuses unknown format versions, missing
-graphs and any file whose sha256 differs from the manifest, before a session is created.
+``open_model_dir`` is the runtime's only way in. Before a session is created it refuses a manifest that is
+not a bounded JSON object of a known format, a config that is not valid or whose hash is not the manifest's,
+tolerances that are not positive numbers, a graph entry whose inputs or outputs differ from the spec, and any
+file outside the folder or whose sha256 differs; sessions.py then checks each graph's own stamps and tensors.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,7 +21,8 @@ from .graphs import GraphSpec, graph_specs
 MANIFEST_FORMAT = "snowlo-model/1"
 MANIFEST_NAME = "manifest.json"
 
-# Default parity tolerances (issue: export parity); written into every manifest.
+MAX_MANIFEST_BYTES = 1 << 22  # a manifest is a few kB: anything far larger is not one
+# Default parity tolerances, written into every manifest.
 DEFAULT_TOLERANCES = {
     "graph_atol": 1e-4,  # |runtime - torch| <= atol + rtol * |torch| for every graph output element
     "graph_rtol": 1e-3,
@@ -45,7 +49,11 @@ class ModelDir:
 
     @property
     def tolerances(self) -> dict[str, float]:
-        return {**DEFAULT_TOLERANCES, **self.manifest.get("parity_tolerances", {})}
+        return {**DEFAULT_TOLERANCES, **self.manifest.get("parity_tolerances", {})}  # checked by open_model_dir
+
+    @property
+    def config_hash(self) -> str:
+        return self.config.config_hash()
 
 
 def sha256_file(path: Path) -> str:
@@ -63,11 +71,8 @@ def open_model_dir(path: str | Path) -> ModelDir:
         raise ModelDirError(f"{path}: not a directory (expected a model directory written by 'snowlo export')")
     if not manifest_path.is_file():
         raise ModelDirError(f"{manifest_path}: missing; is {path} a model directory written by 'snowlo export'?")
-    try:
-        manifest = json.loads(manifest_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ModelDirError(f"{manifest_path}: not valid JSON ({exc})") from None
-    fmt = manifest.get("format") if isinstance(manifest, dict) else None
+    manifest = _read_manifest(manifest_path)
+    fmt = manifest.get("format")
     if fmt != MANIFEST_FORMAT:
         raise ModelDirError(
             f"{manifest_path}: unknown model-directory format {fmt!r}; this snowlo reads {MANIFEST_FORMAT!r}. "
@@ -77,6 +82,13 @@ def open_model_dir(path: str | Path) -> ModelDir:
         config = ModelConfig.from_saved(manifest["config"])
     except (KeyError, TypeError, ValueError) as exc:
         raise ModelDirError(f"{manifest_path}: invalid model config ({exc})") from None
+    stated = manifest.get("config_hash")
+    if stated != config.config_hash():
+        raise ModelDirError(
+            f"{manifest_path}: config_hash {str(stated)[:16]!r} is not the hash of its config ({config.config_hash()[:16]}...): "
+            "the manifest was edited after export; re-export the checkpoint"
+        )
+    _check_tolerances(manifest_path, manifest.get("parity_tolerances", {}))
     specs = {spec.name: spec for spec in graph_specs(config)}
     graphs = manifest.get("graphs")
     if not isinstance(graphs, dict):
@@ -97,13 +109,38 @@ def open_model_dir(path: str | Path) -> ModelDir:
                 f"{file}: sha256 {digest[:12]}... does not match the manifest ({entry['sha256'][:12]}...); "
                 "the file was modified or corrupted. Re-export the model."
             )
-        inputs = entry.get("inputs")
-        if inputs is not None and not isinstance(inputs, list):
-            raise ModelDirError(f"{manifest_path}: graph {name!r} 'inputs' must be a list, got {type(inputs).__name__}")
-        if inputs and [t.get("name") if isinstance(t, dict) else None for t in inputs] != spec.input_names:
-            raise ModelDirError(f"{file}: graph inputs differ from what this snowlo expects for {name!r}")
+        for key, tensors in (("inputs", spec.inputs), ("outputs", spec.outputs)):
+            if entry.get(key) is not None and entry[key] != [json.loads(json.dumps(t.to_dict())) for t in tensors]:
+                raise ModelDirError(f"{manifest_path}: graph {name!r} {key} differ from what this snowlo expects for its config (names, dtypes, shapes)")
         files[name], blobs[name] = file, blob
     return ModelDir(path, manifest, config, specs, files, blobs)
+
+
+def _read_manifest(path: Path) -> dict:
+    """manifest.json as a JSON object, refused before parsing if it is too large to be one."""
+    size = path.stat().st_size
+    if size > MAX_MANIFEST_BYTES:
+        raise ModelDirError(f"{path}: {size} bytes, too large for a manifest (at most {MAX_MANIFEST_BYTES}); is it one?")
+    try:
+        manifest = json.loads(path.read_bytes().decode("utf-8"))
+    except (ValueError, UnicodeDecodeError) as exc:  # json's errors are ValueErrors
+        raise ModelDirError(f"{path}: not valid JSON ({exc})") from None
+    except RecursionError:
+        raise ModelDirError(f"{path}: nested too deeply to be a manifest") from None
+    if not isinstance(manifest, dict):
+        raise ModelDirError(f"{path}: expected a JSON object, got {type(manifest).__name__}")
+    return manifest
+
+
+def _check_tolerances(path: Path, tolerances) -> None:
+    """Parity tolerances: a table of the known names, each a finite number > 0."""
+    if not isinstance(tolerances, dict):
+        raise ModelDirError(f"{path}: 'parity_tolerances' must be a table of numbers, got {type(tolerances).__name__}")
+    for key, value in tolerances.items():
+        if key not in DEFAULT_TOLERANCES:
+            raise ModelDirError(f"{path}: unknown parity tolerance {key!r} (known: {', '.join(DEFAULT_TOLERANCES)})")
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ModelDirError(f"{path}: parity tolerance {key} = {value!r}: must be a finite number > 0")
 
 
 def _graph_file(folder: Path, manifest_path: Path, name: str, file: str) -> Path:

@@ -17,7 +17,7 @@ def trajectory_distances(poses: np.ndarray) -> np.ndarray:
 
 
 def segment_errors(gt: np.ndarray, est: np.ndarray, lengths=KITTI_LENGTHS, step: int = KITTI_STEP) -> list[tuple[int, float, float, float]]:
-    """(first frame, length, t_err / L, r_err / L [rad/m]) of every devkit segment (DESIGN section 3)."""
+    """(first frame, length, t_err / L, r_err / L [rad/m]) of every devkit segment (docs/design.md, "Formulas")."""
     gt, est = _check(gt, est)
     dist = trajectory_distances(gt)
     out = []

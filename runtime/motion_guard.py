@@ -1,23 +1,11 @@
 """Plausibility check of each frame-to-frame step in streaming odometry (paper silent).
 
-A learned estimator can fail badly on a rare frame (a snow burst, a scene unlike its training data),
-and one such step ruins the rest of the trajectory. A vehicle cannot jump: a step outside the motion
-limits, or too far from the previous accepted step (an acceleration no car makes), is replaced by the
-previous accepted step (constant velocity) and the frame is flagged. After ``max_consecutive``
-replacements in a row the estimate is trusted again if it is within the absolute limits, so that a
-real change of motion (a dropped scan, a hard stop) cannot lock the guard onto an old step.
-
-Until a stream has a *confirmed* step, one that agreed with the step before it, the change limits do
-not apply (``MotionLimits.confirmed_reference = "first"``, the default): the first step has no prior
-and nothing to judge it by, and on a development rural road at 25 m/s its refinement ended near zero
-motion; judged against it, the true steps found next were replaced as "translation changes" and the
-wrong speed held for the whole drive. The absolute limits hold throughout. Relaxing the change limits
-after *every* unconfirmed step (``"always"``, the end of each replacement streak included) fixed that
-drive too but let a wrong step through on the held-out report's rural road; ``"never"`` is the guard
-before 2026-12-18 (docs/accuracy.md, "Development rural drives").
-
-The limits are per frame; the defaults assume a road vehicle at 10 Hz (docs/paper-silent.md), and
-``MotionLimits.for_frame_rate`` scales them to the data's frame rate.
+A learned estimator can fail badly on a rare frame, and one such step ruins the rest of the trajectory. A
+vehicle cannot jump: a step outside the motion limits, or too far from the previous accepted step, is
+replaced by the previous accepted step (constant velocity) and flagged. After ``max_consecutive``
+replacements the absolute limits alone decide, so a real change of motion cannot lock the guard. The change
+limits apply once a step has agreed with the one before it (``confirmed_reference``). The limits are per
+frame at 10 Hz, scaled to the data's frame rate (``MotionLimits.for_frame_rate``); docs/paper-silent.md.
 """
 
 from __future__ import annotations
@@ -48,20 +36,24 @@ class MotionLimits:
 
     @classmethod
     def for_frame_rate(cls, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:
-        """The defaults (set for ``reference_hz``) at ``hz`` frames per second (None: the reference).
-        A step is velocity x dt, so the absolute limits scale with dt; a change between consecutive
-        steps is acceleration x dt^2, so the change limits scale with dt^2 (2 Hz: 5x and 25x)."""
+        """The defaults (a car's, set for ``reference_hz``) at ``hz`` frames per second (None: the reference)."""
+        return cls().at_frame_rate(hz, reference_hz)
+
+    def at_frame_rate(self, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:
+        """These limits (set for ``reference_hz``) at ``hz`` frames per second (None: as they are). A step is
+        velocity x dt, so the absolute limits scale with dt; a change between consecutive steps is acceleration
+        x dt^2, so the change limits scale with dt^2 (2 Hz: 5x and 25x); rotations stay within 180 deg."""
         if hz is None:
-            return cls()
-        if not hz > 0:
-            raise ValueError(f"frame rate {hz} Hz: must be positive")
-        scale, base = reference_hz / hz, cls()
-        return replace(  # the limits scaled, every other field as the defaults have it
-            base,
-            max_translation_m=base.max_translation_m * scale,
-            max_rotation_deg=min(base.max_rotation_deg * scale, 180.0),
-            max_translation_change_m=base.max_translation_change_m * scale**2,
-            max_rotation_change_deg=min(base.max_rotation_change_deg * scale**2, 180.0),
+            return self
+        if not 0.01 <= hz <= 1000.0:  # NaN fails it too; beyond, the scaled limits are no one's (and overflow)
+            raise ValueError(f"frame rate {hz} Hz: a sensor's frame rate is 0.01 to 1000 Hz")
+        scale = reference_hz / hz
+        return replace(  # the limits scaled, every other field as it is
+            self,
+            max_translation_m=self.max_translation_m * scale,
+            max_rotation_deg=min(self.max_rotation_deg * scale, 180.0),
+            max_translation_change_m=self.max_translation_change_m * scale**2,
+            max_rotation_change_deg=min(self.max_rotation_change_deg * scale**2, 180.0),
         )
 
 

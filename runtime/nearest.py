@@ -1,16 +1,10 @@
-"""The refinement's neighbour searches: each warped voxel's nearest target voxel within a reach, and each
-voxel's neighbours for its normal.
+"""The refinement's neighbour searches in a uniform grid: each warped voxel's nearest target voxel within a
+reach, and each voxel's neighbours for its normal.
 
-Every iteration of refine.py asks, for each of the source cloud's ~5-12k voxels, for its nearest point in
-the target cloud (a scan's 0.5 m voxel means, or the local map), and only within ``max_distance_m``
-(1 m; 2 m in the coarse pass) does the answer count; building a cloud asks for each voxel's 30
-neighbours within 1 m. A kd-tree (pykdtree, OpenMP) answers the first in 4.6-5.0 ms on a real WADS pair
-(12k voxels) and 1.5 ms on a simulated one, ~30 times per frame. A uniform grid of cells the size of the
-reach answers it by looking at the 27 cells around each point (``_kernels.grid_nearest_kernel``;
-``grid_knn_kernel`` for k of them): 1.5-2.4 and 0.7 ms on one thread, with the same neighbours and the
-same float32 distances (tests/test_nearest.py compares both with a brute-force search and with pykdtree
-on real scans; docs/paper-silent.md has the figures). Where a cell holds thousands of points (a raw scan
-near the sensor) the kd-tree is faster, so the paper's raw-cloud normals stay on it.
+Cells are the size of the reach, so a query looks at the 27 cells around it (``_kernels.grid_nearest_kernel``,
+``grid_knn_kernel`` for k neighbours), on the calling thread. It gives the kd-tree's answers with the same
+float32 distances (tests/test_nearest.py); it is faster where cells hold a few points (0.5 m voxels) and slower
+in a dense raw cloud, where the paper's normals stay on pykdtree (docs/paper-silent.md has the figures).
 """
 
 from __future__ import annotations

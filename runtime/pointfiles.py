@@ -21,6 +21,9 @@ from .errors import SnowloError
 # strength (ouster_ros: "intensity" is the signal photon count, which falls with range squared, so 1 % of its
 # brightest return, the paper's mask, drops most far points; "reflectivity" is calibrated, as the mask assumes)
 INTENSITY_FIELDS = ("reflectivity", "reflectance", "intensity", "intensities", "scalar_intensity", "signal")
+# per-point time, by driver: Velodyne "time" (s relative to the header stamp), Ouster "t" (ns since the scan's start),
+# Livox / Hesai "timestamp" (ns or s, often absolute), "time_stamp", "offset_time" (ns); the unit is found by deskew.py
+TIME_FIELDS = ("time", "t", "timestamp", "time_stamp", "offset_time")
 MAX_HEADER_BYTES = 1 << 16
 
 _PCD_TYPES = {("F", 4): "f4", ("F", 8): "f8", ("U", 1): "u1", ("U", 2): "u2", ("U", 4): "u4", ("U", 8): "u8",
@@ -40,22 +43,27 @@ def intensity_field(names) -> str | None:
     return next((by_name[f] for f in INTENSITY_FIELDS if f in by_name), None)
 
 
-def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
-    """(N, 3) float32 points and (N,) float32 intensity (None without such a field)."""
+def time_field(names) -> str | None:
+    """The field of ``names`` that holds each point's time: the first of TIME_FIELDS present (any case), or None."""
+    by_name = {n.lower(): n for n in reversed(list(names))}
+    return next((by_name[f] for f in TIME_FIELDS if f in by_name), None)
+
+
+def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, str | None]:
+    """(N, 3) float32 points, (N,) float32 intensity, (N,) float64 per-point time as stored (each None without its
+    field) and the time's field name."""
     raw = path.read_bytes()
     records = _read_pcd(path, raw) if path.suffix.lower() == ".pcd" else _read_ply(path, raw)
     names = records.dtype.names or ()
     missing = [axis for axis in "xyz" if axis not in names]
     if missing:
         raise PointFileError(f"{path}: no {', '.join(missing)} field (fields: {', '.join(names)})")
-    if len(records) == 0:
-        raise PointFileError(f"{path}: holds no points")
-    field = intensity_field(names)
-    for name in ("x", "y", "z", field):
+    field, clock = intensity_field(names), time_field(names)
+    for name in ("x", "y", "z", field, clock):
         if name is not None and records.dtype[name].shape:
             raise PointFileError(f"{path}: field {name!r} has {records.dtype[name].shape} values per point; it must have one")
     xyz = np.stack([records[axis].astype(np.float32) for axis in "xyz"], axis=1)
-    return xyz, (records[field].astype(np.float32) if field else None)
+    return xyz, (records[field].astype(np.float32) if field else None), (records[clock].astype(np.float64) if clock else None), clock
 
 
 def _header(path: Path, raw: bytes, end_marker: bytes) -> tuple[list[list[str]], int]:

@@ -76,11 +76,23 @@ def read_poses(path: str | Path) -> np.ndarray:
         poses[:, :3, :3] = Rotation.from_quat(quats).as_matrix()
         poses[:, :3, 3] = data[:, 1:4]
     for number, rotation in zip(numbers, poses[:, :3, :3]):
-        error = np.abs(rotation.T @ rotation - np.eye(3)).max()
-        if error > ROTATION_TOL or np.linalg.det(rotation) < 0:
-            what = "a reflection" if np.linalg.det(rotation) < 0 else f"R^T R differs from I by {error:.3g}"
-            raise PoseFileError(f"{path}:{number}: not a rigid pose ({what}; scaled, sheared or singular rotation)")
+        problem = rotation_problem(rotation)
+        if problem:
+            raise PoseFileError(f"{path}:{number}: not a rigid pose ({problem})")
     return poses
+
+
+def rotation_problem(rotation: np.ndarray) -> str | None:
+    """Why a 3 x 3 matrix is not a rotation as pose files write one (non-finite, a reflection, scaled, sheared
+    or singular), or None."""
+    if not np.isfinite(rotation).all():
+        return "NaN or inf in the rotation"
+    error = np.abs(rotation.T @ rotation - np.eye(3)).max()
+    if np.linalg.det(rotation) < 0:
+        return "a reflection"
+    if error > ROTATION_TOL:
+        return f"R^T R differs from I by {error:.3g}; scaled, sheared or singular rotation"
+    return None
 
 
 def read_tum_stamps(path: str | Path) -> np.ndarray:

@@ -1,8 +1,8 @@
-"""The paper's preprocessing (section IV-A; DESIGN section 2), deterministic.
+"""The paper's preprocessing (section IV-A; docs/design.md, "Data flow"), deterministic.
 
     drop points within 1 m of the sensor -> crop at 30 m -> remove ground (points within 0.5 m of the fitted ground plane)
     -> 0.2 m voxels -> sample to N0 (or fill up with raw points) -> normals at the kept points from raw-cloud
-       neighbourhoods (hybrid radius 4 m, max_nn 50, oriented to the sensor)
+       neighbourhoods (hybrid radius 4 m, max_nn 50, oriented to the sensor), or from the voxels' 16 nearest
 
 Normals are those of the raw cloud (as the paper computes them before downsampling) but are only
 evaluated where they are needed: at the N0 kept points, with neighbourhoods searched in the raw
@@ -13,18 +13,16 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from typing import Literal
 
 import numpy as np
 from pykdtree.kdtree import KDTree
 
-from ._kernels import pca_normals
 from .config import ModelConfig
 from .errors import SnowloError
 from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
-from .nearest import NearestIndex
+from .normals import estimate_normals_at
 from .voxels import voxel_downsample
 
 
@@ -49,6 +47,8 @@ class PreprocessConfig:
     voxel_size: float = 0.2  # m
     normal_radius: float = 4.0  # m, hybrid search radius
     normal_max_nn: int = 50
+    normal_source: str = "raw"  # ModelConfig.normal_source: "raw" (normal_max_nn raw points) or "voxels"
+    voxel_normal_nn: int = 16  # neighbours of a normal among the frame's voxels (normal_source "voxels")
     ground_fit: GroundFit = GroundFit()  # RANSAC, then least squares (runtime/ground.py)
     # drop the points the intensity mask would zero (I < ratio * max I of the cropped scan) before
     # voxelisation, so that they do not take places among the N0 points (None: keep them)
@@ -66,7 +66,7 @@ class PreprocessConfig:
         """What training, export parity and the runtime use for a model: its crop radius, and with the
         mask on, the masked points dropped before voxelisation (docs/paper-silent.md)."""
         drop = config.mask_ratio if config.use_mask else None
-        return cls(**{"max_range": config.range_scale, "drop_below_mask": drop, **overrides})
+        return cls(**{"max_range": config.range_scale, "drop_below_mask": drop, "normal_source": config.normal_source, **overrides})
 
 
 @dataclass
@@ -138,8 +138,11 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         pts_i = np.concatenate([vox_i, intensity[keep][extra]]) if vox_i is not None else None
     lap("sample")
     # normals of the raw cloud at the kept points, oriented to the sensor (origin)
-    near = range2 <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
-    normals = estimate_normals_at(raw[near], pts, cfg.normal_radius, cfg.normal_max_nn)
+    if cfg.normal_source == "voxels":  # the frame's own voxels (the kept surfaces), not the raw cloud around them
+        normals = estimate_normals_at(vox, pts, cfg.normal_radius, cfg.voxel_normal_nn)
+    else:
+        near = range2 <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
+        normals = estimate_normals_at(raw[near], pts, cfg.normal_radius, cfg.normal_max_nn)
     lap("normals")
     return Preprocessed(
         xyz=pts.astype(np.float32),
@@ -184,37 +187,6 @@ def _mask_hint(intensity, in_range, cfg: PreprocessConfig) -> str:
         f"; the intensity mask dropped {dropped:.0%} of the points within {cfg.max_range:g} m (below {cfg.drop_below_mask:g} x the "
         f"brightest return, {brightest:g}): if that return is an outlier, run without the mask (snowlo run --no-mask)"
     )
-
-
-def estimate_normals_at(cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int) -> np.ndarray:
-    """PCA normals at ``query`` from up to ``max_nn`` cloud neighbours within ``radius`` (Open3D's hybrid
-    search), flipped to face the origin. Fewer than 3 neighbours: the unit vector towards the sensor."""
-    return normals_and_spread_at(cloud, query, radius, max_nn)[0]
-
-
-def normals_and_spread_at(
-    cloud: np.ndarray, query: np.ndarray, radius: float, max_nn: int, search: Literal["kdtree", "grid"] = "kdtree"
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``estimate_normals_at``, with each neighbourhood's spread (middle / largest eigenvalue: 0 a line,
-    1 a disc; _kernels.pca_normals) and its neighbour count. ``search``: the neighbours from pykdtree
-    (OpenMP; faster than scipy's cKDTree for this build + 50-NN query) or from a grid of ``radius``
-    cells (nearest.py: twice as fast where a cell holds a few points, as in the refinement's 0.5 m
-    voxels; slower in a dense raw cloud; docs/paper-silent.md). The same neighbours either way (ties aside)."""
-    cloud32 = np.ascontiguousarray(cloud, dtype=np.float32)
-    query32 = np.ascontiguousarray(query, dtype=np.float32)
-    if search == "grid":
-        dist, idx = NearestIndex(cloud32, radius).query(query32, max_nn, radius)
-    elif search == "kdtree":
-        dist, idx = KDTree(cloud32, leafsize=16).query(query32, k=max_nn, distance_upper_bound=radius)
-    else:
-        raise ValueError(f"normals_and_spread_at: search must be 'kdtree' or 'grid', got {search!r}")
-    count = np.isfinite(dist).sum(axis=1)  # missing neighbours come back as inf, sorted last
-    normals, spread = pca_normals(cloud32, idx, count)  # only the first count[i] (valid) neighbours are read
-    to_sensor = -query / np.maximum(np.linalg.norm(query, axis=1, keepdims=True), 1e-9)
-    normals = np.where(count[:, None] >= 3, normals, to_sensor)
-    flip = np.einsum("ij,ij->i", normals, to_sensor) < 0
-    normals[flip] *= -1
-    return normals / np.linalg.norm(normals, axis=1, keepdims=True), spread, count
 
 
 def frame_from_scan(scan: Scan, config: ModelConfig, cfg: PreprocessConfig | None = None, preprocessed: Preprocessed | None = None) -> Frame:

@@ -1,33 +1,12 @@
 """Refinement of each step by nearest-neighbour point-to-plane iterations (deployment; paper silent).
 
-The network's coarse-to-fine estimate ends with one weighted point-to-plane solve per level against
-its predicted pseudo targets D_l = P_l + SF_l (paper III-C). On scenes unlike its training data the
-scene flow is what fails first (docs/accuracy.md: "network only"), while the geometry it is solved
-against is still there. So the deployed step is refined by iterations of the same solve (solver.py,
-paper eq. svd) against the target scan's own geometry:
+    warp the source cloud by T -> nearest target point q_i of each warped point (within max_distance_m)
+    -> residual r_i = n_q . (T p_i - q_i) -> Geman-McClure weight w_i -> T = solve(w) T, until it settles
 
-    warp the source cloud by T -> nearest neighbour q_i of each warped point in the target cloud
-    -> residual r_i = n_q . (T p_i - q_i) along the target's normal -> weight w_i = rho(r_i)
-    -> T = solve(w) T, until the update is below ``min_update_m``.
-
-The cloud is not the network's 8,192 level-0 points: on a feature-poor stretch (an open road, a field)
-those are a few hundred voxels padded with repeats, ground removed, within 30 m, and pin x, y and yaw
-weakly. Each scan gets its own ``RefinementCloud`` instead (built while the scan is prepared): every
-``voxel_m`` voxel of the masked scan within ``range_m``, the ground included, with PCA normals; a
-voxel whose neighbours lie on a line (one ring of a sparse sensor on the ground) has no defined
-normal and is left out, since its arbitrary normal tilts roll and pitch (vlp32: 8 deg/100 m of drift).
-
-Those iterations see a neighbour only within ``max_distance_m`` (1 m): from a start ~2 m off they settle
-in a nearer, wrong basin. So each start is also refined after a coarse pass (``coarse_distance_m`` = 2 m
-reach, a wider kernel), and the lower cost of the fine pass from the start and the fine pass from the
-coarse pass's end is kept (``refine_clouds``).
-
-rho is a Geman-McClure kernel (as KISS-ICP uses) so that snow the mask missed, moving cars and wrong
-neighbours fade out instead of pulling; pairs farther apart than ``max_distance_m`` get weight 0.
-Odometry runs the iterations from the network's step and from the constant-velocity prior and keeps
-the lower ``RefinedStep.cost`` (a wrong start ends in a wrong basin, and either start can be the
-wrong one); a step the motion guard already rejects is no start (``Refinement.starts``).
-``Odometry(refinement=None)`` or ``snowlo run --no-refine`` is the network's step alone.
+Each scan gets its own ``RefinementCloud``: every ``voxel_m`` voxel of the masked scan within ``range_m``, the
+ground included, with PCA normals (voxels on a line have none and are left out). A coarse pass with a wider
+reach first widens the basin; the lower robust cost wins among starts (the network's step, the prior).
+Why each choice, and what was measured: docs/paper-silent.md ("refinement").
 """
 
 from __future__ import annotations
@@ -37,10 +16,11 @@ from typing import Literal
 
 import numpy as np
 
+from ._kernels import refine_equations_kernel
 from .geometry import intensity_mask
 from .nearest import NearestIndex
-from .preprocess import normals_and_spread_at
-from .solver import rotation_angle, solve_point_to_plane, transform_points
+from .normals import normals_and_spread_at
+from .solver import rotation_angle, transform_from_equations
 from .voxels import voxel_downsample
 
 
@@ -156,32 +136,23 @@ def refine_step(
     if not mean > 0 or not np.isfinite(mean):  # nothing to refine on: keep the start
         return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
     base = base / mean  # scale-free: the solve is, but the mean-1 weights keep pinv's rtol meaningful
-    tgt, normals = np.asarray(target_xyz, dtype=np.float64), np.asarray(target_normals, dtype=np.float64)
     k2 = config.kernel_m**2
+    grid, normals = target_index, np.ascontiguousarray(np.asarray(target_normals, dtype=np.float32)[target_index.order])
 
-    def correspond(pose):  # warped points, their neighbours and normals, the residuals, who has one
-        warped = transform_points(pose, src)
-        distance, nearest = target_index.nearest(warped, config.max_distance_m)
-        near = distance < config.max_distance_m
-        nearest = np.where(near, nearest, 0)  # none within reach: weight 0 and cost 1, whatever it points at
-        n, q = normals[nearest], tgt[nearest]
-        return warped, q, n, np.einsum("ij,ij->i", n, warped - q), near
+    def equations(pose):  # warp, nearest target voxel, residual, Geman-McClure weight, normal equations: one kernel pass
+        return refine_equations_kernel(src, base, pose, grid.points, normals, grid.cell_start, grid.origin, grid.cell, grid.dims, config.max_distance_m, k2)
 
     pose, iterations = np.asarray(initial, dtype=np.float64).copy(), 0
     for iterations in range(1, config.max_iterations + 1):  # noqa: B007 (the count is returned)
-        warped, q, n, residual, near = correspond(pose)
-        weights = base * near * (k2 / (k2 + residual**2)) ** 2  # Geman-McClure IRLS weight
-        if not np.any(weights > 0):
+        a, b, _, near = equations(pose)
+        if near == 0:
             break
-        update = solve_point_to_plane(warped, q, n, weights)
+        update = transform_from_equations(a, b)
         pose = update @ pose
         if motion_at_10m(update) < config.min_update_m:
             break
-    *_, residual, near = correspond(pose)  # at the pose returned
-    loss = np.where(near, residual**2 / (k2 + residual**2), 1.0)  # Geman-McClure, 1 at infinity
-    cost = float(np.sum(base * loss) / np.sum(base))
-    inliers = float(np.count_nonzero(near & used) / np.count_nonzero(used))
-    return RefinedStep(pose, iterations, inliers, cost)
+    _, _, cost, near = equations(pose)  # at the pose returned
+    return RefinedStep(pose, iterations, near / np.count_nonzero(used), cost / float(np.sum(base)))
 
 
 def motion_at_10m(transform: np.ndarray) -> float:

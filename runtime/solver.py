@@ -1,4 +1,4 @@
-"""Weighted point-to-plane solve (HPPLO-Net's W_po2pl_SVD; paper eq. svd; DESIGN section 3), float64.
+"""Weighted point-to-plane solve (HPPLO-Net's W_po2pl_SVD; paper eq. svd; docs/design.md, "Formulas"), float64.
 
 One linearised Gauss-Newton step of min_x sum_i w_i (n_i . (R s_i + t - d_i))^2 around R = I:
 h_i = [s_i x n_i ; n_i], y_i = n_i . (d_i - s_i), A = sum w_i h_i h_i^T, b = sum w_i h_i y_i,
@@ -37,6 +37,11 @@ def solve_point_to_plane(src: np.ndarray, dst: np.ndarray, normals: np.ndarray, 
     y = np.einsum("ij,ij->i", n, d - s)
     a = (h * w[:, None]).T @ h
     b = (h * w[:, None]).T @ y
+    return transform_from_equations(a, b)
+
+
+def transform_from_equations(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The step of the normal equations A x = b (x = pinv(A) b: rotations about x, y, z, then the translation)."""
     x = np.linalg.pinv(a, rtol=PINV_RTOL) @ b
     t = np.eye(4)
     t[:3, :3] = euler_zyx_to_matrix(x[0], x[1], x[2])
@@ -54,4 +59,4 @@ def rotation_angle(r: np.ndarray) -> float:
     return float(np.arctan2(sin_part, (np.trace(r) - 1.0) / 2.0))
 
 
-__all__ = ["PINV_RTOL", "euler_zyx_to_matrix", "rotation_angle", "solve_point_to_plane", "transform_points"]
+__all__ = ["PINV_RTOL", "euler_zyx_to_matrix", "rotation_angle", "solve_point_to_plane", "transform_from_equations", "transform_points"]

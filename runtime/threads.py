@@ -1,25 +1,21 @@
-"""Who uses the two cores: onnxruntime's pool for the graphs, OpenMP (pykdtree) for the kd-trees, and
-numpy's BLAS at one thread.
+"""Who uses the two cores: onnxruntime's pool for the graphs, OpenMP (pykdtree) for the kd-trees, and numpy's
+BLAS at one thread while snowlo's own code runs (threadpoolctl; the caller's numpy is left as it was).
 
-The host's BLAS calls are skinny products ((N, 3) @ (3,), (N, 3) @ (3, 100)) that gain nothing from a
-second thread, but OpenBLAS's threads busy-wait after each call and take a core from the kd-tree
-queries and the graphs that follow: ``prepare`` of a 112k-point scan took 120-130 ms with the default
-two BLAS threads and 61 ms with one (``snowlo bench``, this 2-core machine). The limit holds only
-while snowlo's own code runs (threadpoolctl; the caller's numpy is left as it was).
-
-OpenBLAS's thread count is one global setting, but setting it from a thread other than the main
-one is unreliable (after the main thread has set it, a worker's change can be ignored, and the
-limit then never came back up). So only the main thread changes it, counted so that nested uses
-(``snowlo run``'s loop around ``Odometry``'s steps) restore it once; in other threads the block is a
-no-op, and runs under whatever the main thread holds: ``snowlo run`` holds the limit for the whole
-loop, so the scan prepared in its worker thread gets it too.
+The host's BLAS calls are skinny products that gain nothing from a second thread, while OpenBLAS's threads
+busy-wait after each call and take a core from the kd-trees and the graphs. The thread count is one global
+setting that only the main thread changes reliably, so only the main thread changes it, counted so that nested
+uses restore it once; elsewhere the block is a no-op under whatever the main thread holds.
 """
 
 from __future__ import annotations
 
+import os
 import threading
+import warnings
 
 from threadpoolctl import ThreadpoolController
+
+from .errors import UsageError
 
 
 class SingleThreadedBlas:
@@ -50,4 +46,19 @@ class SingleThreadedBlas:
 
 SINGLE_THREADED_BLAS = SingleThreadedBlas()
 
-__all__ = ["SINGLE_THREADED_BLAS", "SingleThreadedBlas"]
+
+def thread_count(threads: int | None) -> int:
+    """The graphs' intra-op threads: ``threads`` (None: every core), refused below 1 and held to the cores,
+    with a warning: more threads than cores only contend (and thousands starve the machine's other processes)."""
+    cores = os.cpu_count() or 1
+    if threads is None:
+        return cores
+    if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+        raise UsageError(f"--threads {threads!r}: the number of threads for the graphs, 1..{cores} (this machine's cores)")
+    if threads > cores:
+        warnings.warn(f"--threads {threads}: this machine has {cores} cores; using {cores}", stacklevel=2)
+        return cores
+    return threads
+
+
+__all__ = ["SINGLE_THREADED_BLAS", "SingleThreadedBlas", "thread_count"]

@@ -20,6 +20,7 @@ from ..runtime.io import Scan
 # PointField datatypes (sensor_msgs/PointField): 1 INT8 .. 8 FLOAT64
 _DATATYPE = {"i1": 1, "u1": 2, "i2": 3, "u2": 4, "i4": 5, "u4": 6, "f4": 7, "f8": 8}
 RECORDING_KINDS = ("ros1", "ros2", "mcap")
+SWEEP_S = 0.1  # one turn of the simulated sensor (sensor.SPIN_S)
 
 
 @dataclass(frozen=True)
@@ -33,10 +34,18 @@ class FieldLayout:
     # a raw return strength published beside the calibrated intensity (ouster_ros: "intensity" is the signal
     # photon count, falling with range squared), written as intensity x 1e4 / range^2; readers must not take it
     raw_strength: str | None = None
+    # the per-point time field and how the driver writes it: a value = time since the scan's start x time_scale
+    # (Ouster's t: ns since the start, the stamp at the start), or relative to a stamp at the scan's end (Velodyne's
+    # time: s, negative); a scan without times is written without the field
+    time_field: str | None = None
+    time_scale: float = 1.0
+    stamp_at_end: bool = False
 
 
 FIELD_LAYOUTS = {
-    "velodyne": FieldLayout((("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("ring", "u2")), padding=2),
+    "velodyne": FieldLayout(
+        (("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("ring", "u2"), ("time", "f4")), padding=2, time_field="time", stamp_at_end=True
+    ),
     "float64": FieldLayout((("x", "f8"), ("y", "f8"), ("z", "f8"), ("intensity", "f8"))),
     "ouster": FieldLayout(
         (("x", "f4"), ("y", "f4"), ("z", "f4"), ("intensity", "f4"), ("t", "u4"), ("reflectivity", "u2"), ("ring", "u2")),
@@ -44,6 +53,8 @@ FIELD_LAYOUTS = {
         intensity_scale=255.0,
         nan_rows=7,
         raw_strength="intensity",
+        time_field="t",
+        time_scale=1e9,
     ),
     "no-intensity": FieldLayout((("x", "f4"), ("y", "f4"), ("z", "f4")), padding=4, nan_rows=5),
 }
@@ -62,7 +73,9 @@ def write_recording(
         raise UsageError(f"recording kind {kind!r}: choose one of {', '.join(RECORDING_KINDS)}")
     path = Path(path)
     typestore = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
-    messages = [pointcloud2_message(typestore, scan, stamp, FIELD_LAYOUTS[layout]) for scan, stamp in zip(scans, stamps_s)]
+    chosen = FIELD_LAYOUTS[layout]
+    stamps_s = [stamp + SWEEP_S if chosen.stamp_at_end and scan.time is not None else stamp for scan, stamp in zip(scans, stamps_s)]
+    messages = [pointcloud2_message(typestore, scan, stamp, chosen) for scan, stamp in zip(scans, stamps_s)]
     msgtype = "sensor_msgs/msg/PointCloud2"
     if kind == "ros1":
         from rosbags.rosbag1 import Writer
@@ -85,7 +98,7 @@ def write_recording(
 def pointcloud2_message(typestore, scan: Scan, stamp_s: float, layout: FieldLayout):
     """One PointCloud2 (height 1, little-endian) holding ``scan`` in ``layout``."""
     types = typestore.types
-    dtype = np.dtype([(name, fmt) for name, fmt in layout.fields])
+    dtype = np.dtype([(name, fmt) for name, fmt in layout.fields if name != layout.time_field or scan.time is not None])
     point_step = dtype.itemsize + layout.padding
     records = np.zeros(len(scan.xyz), dtype=np.dtype({"names": list(dtype.names), "formats": [dtype[n] for n in dtype.names],
                                                       "offsets": [dtype.fields[n][1] for n in dtype.names], "itemsize": point_step}))  # fmt: skip
@@ -94,7 +107,9 @@ def pointcloud2_message(typestore, scan: Scan, stamp_s: float, layout: FieldLayo
         xyz[:: layout.nan_rows] = np.nan
     for axis, name in enumerate("xyz"):
         records[name] = xyz[:, axis]
-    intensity_name = next((n for n in dtype.names if n not in ("x", "y", "z", "ring", "t", layout.raw_strength)), None)
+    if layout.time_field in dtype.names:  # scan.time: seconds since the scan's start
+        records[layout.time_field] = (scan.time - (SWEEP_S if layout.stamp_at_end else 0.0)) * layout.time_scale
+    intensity_name = next((n for n in dtype.names if n not in ("x", "y", "z", "ring", layout.time_field, layout.raw_strength)), None)
     if intensity_name is not None and scan.intensity is not None:
         records[intensity_name] = np.round(scan.intensity * layout.intensity_scale) if dtype[intensity_name].kind in "iu" else scan.intensity
         if layout.raw_strength is not None:

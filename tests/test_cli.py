@@ -86,3 +86,13 @@ def test_unusable_input_exits_2_without_traceback(exported, tmp_path):
     assert out.returncode == 2 and "encoder.onnx: sha256" in out.stderr and "Traceback" not in out.stderr
     debug = run_script("--debug", "parity", str(ckpt), str(tampered), "--frames", "2")
     assert debug.returncode != 0 and "Traceback" in debug.stderr
+
+
+def test_the_command_reference_is_the_apps_own_help():
+    from snowlo.cli.reference import reference
+
+    text = (Path(__file__).resolve().parents[1] / "docs" / "cli.md").read_text()
+    assert text == reference(), "docs/cli.md is out of step with the commands: python -m snowlo.cli.reference > docs/cli.md"
+    for command in ("run", "export", "parity", "train", "bench stages", "bench points"):
+        assert f"## snowlo {command}\n" in text
+    assert "| `--no-refine` |" not in text and "| `--refine / --no-refine` | --refine |" in text  # a switch as --help shows it

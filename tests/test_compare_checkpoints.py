@@ -1,4 +1,4 @@
-"""scripts/compare_checkpoints.py: each checkpoint exported once, run deployed and alone on every sequence."""
+"""tools/compare_checkpoints.py: each checkpoint exported once, run deployed and alone on every sequence."""
 
 from __future__ import annotations
 
@@ -10,15 +10,17 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from snowlo.model import load_checkpoint, save_checkpoint
 from snowlo.runtime.manifest import sha256_file
 from snowlo.sim.simulator import SimConfig, write_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "compare_checkpoints.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "compare_checkpoints.py"
 
 
+@pytest.mark.slow
 def test_each_checkpoint_is_exported_once_and_scored_on_every_sequence(tmp_path, exported_small):
     checkpoint, _ = exported_small
     exports = tmp_path / "exports"

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from snowlo.evaluation.compare import bundled_checkpoint
+from snowlo.data import bundled_checkpoint
 from snowlo.model import ModelConfig, read_checkpoint
 
 from .conftest import run_cli as run

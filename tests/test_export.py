@@ -20,8 +20,9 @@ from snowlo.export.exporter import ExportError
 from snowlo.model import FrameInputs, ModelConfig, SnowLO, load_checkpoint, save_checkpoint
 from snowlo.runtime.geometry import prepare_frame
 from snowlo.runtime.manifest import MANIFEST_FORMAT, ModelDirError, open_model_dir, sha256_file
-from snowlo.runtime.odometry import InputError, Odometry
+from snowlo.runtime.odometry import Odometry
 from snowlo.runtime.refine import Refinement
+from snowlo.runtime.sessions import InputError
 from snowlo.sim.synthetic import scene_points, se3, synthetic_frames
 
 from .conftest import pair_frames
@@ -82,13 +83,14 @@ def test_graphs_gather_rows_and_tiny_weights_export_as_zero(small):
             assert not ((values > 0) & (values < 1e-30)).any(), (name, init.name)
 
 
+@pytest.mark.slow
 def test_the_l0_attention_exports_as_one_fused_node_and_portable_graphs_compute_the_same(small, tmp_path):
     # default: the non-local block's N0 x N0 attention is one onnxruntime MultiHeadAttention (flash
     # on CPU), the patch attentions stay plain; "portable" writes default-domain ops only. The plain
     # graph is the reference: both must give the same encoder outputs on the same inputs.
     import onnxruntime as ort
 
-    from snowlo.runtime.odometry import session_options
+    from snowlo.runtime.sessions import session_options
 
     ckpt, fused_dir = small
     portable_dir = export_model(ckpt, tmp_path / "portable", attention="portable")
@@ -153,6 +155,7 @@ def test_parity_small_config_at_two_point_counts(small):
     assert any(d.shape == (1, 1024, 3) for d in report.outputs)
 
 
+@pytest.mark.slow
 def test_the_superpoint_variant_exports_its_fused_attention_with_parity(tmp_path):
     # the cheaper non-local block (keys and values at the l3 superpoints) goes through the same
     # fused attention node, with N0 queries and N3 keys

@@ -111,3 +111,65 @@ def test_manifest_edits_end_in_a_model_or_a_model_dir_error(manifest_seed, tmp_p
     except ModelDirError:
         return
     assert set(model.graph_bytes) == set(model.specs)
+
+
+STREAM_EXAMPLES = int(os.environ.get("FUZZ_STREAM_EXAMPLES", "60"))
+
+
+@pytest.fixture(scope="module")
+def stream_reference(exported_small, tmp_path_factory):
+    """Three scans of the analytic scene and the unedited directory's poses on them."""
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.sim.synthetic import scene_points
+
+    rng = np.random.default_rng(5)
+    scans = []
+    for i in range(3):
+        xyz, _ = scene_points(4000, rng)
+        scans.append(Scan(xyz + np.array([0.3 * i, 0.0, 0.0]), rng.uniform(0.1, 1.0, len(xyz)), name=f"s{i}"))
+    odometry = Odometry(exported_small[1])
+    return scans, np.stack([odometry.register(s) for s in scans])
+
+
+_VALUES = st.one_of(
+    st.none(), st.booleans(), st.integers(-(2**40), 2**40), st.floats(allow_nan=True, allow_infinity=True, allow_subnormal=False), st.text(max_size=8),
+    st.lists(st.integers(-5, 10**6), max_size=5), st.dictionaries(st.text(max_size=4), st.integers(), max_size=2),
+)  # fmt: skip
+
+
+@settings(max_examples=STREAM_EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture], database=None)
+@given(data=st.data())
+def test_manifest_value_edits_are_refused_or_change_no_pose(manifest_seed, stream_reference, tmp_path, data):
+    """An edited value (a config field, a tolerance, a graph entry, a nesting, a huge number) ends in a one-line
+    error of the model directory, or a stream whose poses are those of the unedited directory: never another
+    exception, never other poses."""
+    from snowlo.runtime.errors import SnowloError
+    from snowlo.runtime.odometry import Odometry
+
+    model_dir = tmp_path / "model"
+    if model_dir.exists():
+        shutil.rmtree(model_dir)
+    shutil.copytree(manifest_seed, model_dir, copy_function=os.link)
+    tables = json.loads((manifest_seed / "manifest.json").read_text())
+    where = data.draw(st.sampled_from(["config", "parity_tolerances", "graph", "top", "nest"]))
+    if where == "config":
+        tables["config"][data.draw(st.sampled_from(sorted(tables["config"])))] = data.draw(_VALUES)
+    elif where == "parity_tolerances":
+        tables["parity_tolerances"][data.draw(st.sampled_from(sorted(tables["parity_tolerances"])))] = data.draw(_VALUES)
+    elif where == "graph":
+        graph = data.draw(st.sampled_from(sorted(tables["graphs"])))
+        tables["graphs"][graph][data.draw(st.sampled_from(sorted(tables["graphs"][graph])))] = data.draw(_VALUES)
+    elif where == "top":
+        tables[data.draw(st.sampled_from(sorted(tables)))] = data.draw(_VALUES)
+    else:
+        tables = {"config": tables} if data.draw(st.booleans()) else [tables]
+    (model_dir / "manifest.json").unlink()
+    (model_dir / "manifest.json").write_text(json.dumps(tables))
+    scans, reference = stream_reference
+    try:
+        odometry = Odometry(model_dir)
+        poses = np.stack([odometry.register(s) for s in scans])
+    except SnowloError as exc:
+        assert len(str(exc).splitlines()) == 1 and str(model_dir) in str(exc)
+        return
+    np.testing.assert_array_equal(poses, reference)

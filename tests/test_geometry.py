@@ -166,7 +166,16 @@ def test_snowlo_compile_fills_the_kernel_cache_that_a_later_process_loads(tmp_pa
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
     done = subprocess.run([sys.executable, "-m", "snowlo", "compile"], env=env, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
-    kernels = {"_fps_kernel", "pca_normals", "smallest_eigenvector", "morans_i_kernel", "grid_nearest_kernel", "grid_knn_kernel"}
+    kernels = {
+        "_fps_kernel",
+        "pca_normals",
+        "smallest_eigenvector",
+        "morans_i_kernel",
+        "grid_nearest_kernel",
+        "grid_knn_kernel",
+        "deskew_kernel",
+        "refine_equations_kernel",
+    }
     assert "compiled _fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel" in done.stdout
     assert {f.name.split(".")[1].split("-")[0] for f in (tmp_path / "cache").rglob("*.nbi")} == kernels
     probe = textwrap.dedent(

@@ -11,7 +11,8 @@ import torch
 from snowlo.model import ModelConfig, SnowLO
 from snowlo.model.inputs import FrameInputs
 from snowlo.model.loss import point_to_plane_loss
-from snowlo.model.train import PairDataset, TrainConfig, train
+from snowlo.model.pairs import PairDataset
+from snowlo.model.train import TrainConfig, train
 from snowlo.runtime.sources import open_sequence
 from snowlo.sim.simulator import SimConfig, write_sequence
 
@@ -26,7 +27,8 @@ def drive(tmp_path_factory):
 def gradient_rms(config: ModelConfig, drive) -> dict[str, float]:
     torch.manual_seed(0)
     model = SnowLO(config)
-    source, target = (FrameInputs.from_frames([f]) for f in PairDataset([open_sequence(drive)], config)[1])
+    pair = PairDataset([open_sequence(drive)], config)[1]
+    source, target = FrameInputs.from_frames([pair.source]), FrameInputs.from_frames([pair.target])
     out = model(source, target)
     point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search).backward()
     return {name: (p.grad.pow(2).mean().sqrt().item() if p.grad is not None else 0.0) for name, p in model.named_parameters()}

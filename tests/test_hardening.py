@@ -1,4 +1,4 @@
-"""Model directories and scan files as an attacker or a careless user would make them (issue: hardening).
+"""Model directories and scan files as an attacker or a careless user would make them (hardening).
 
 Each test builds its own bad input from a real exported model directory or real files."""
 

@@ -56,7 +56,7 @@ def test_npy_pcd_ply_with_and_without_intensity(tmp_path, rng):
     with pytest.warns(UserWarning, match="no intensity field; the intensity mask is disabled"):
         assert read_scan(tmp_path / "b.npy").intensity is None
     np.save(tmp_path / "c.npy", np.zeros((5, 2)))
-    with pytest.raises(ScanError, match=r"c\.npy: expected an N x 3 or N x 4 array"):
+    with pytest.raises(ScanError, match=r"c\.npy: expected an N x 3, N x 4 or N x 5 array"):
         read_scan(tmp_path / "c.npy")
     for suffix in (".pcd", ".ply"):
         cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(xyz))
@@ -309,7 +309,7 @@ def test_flakes_bright_enough_to_pass_the_mask_are_dropped_as_isolated_voxels(rn
 def test_normals_at_kept_points_equal_open3d_hybrid_normals(rng):
     # our normals (pykdtree neighbourhoods + Jacobi eigenvectors, only at the query points) against
     # Open3D's estimate_normals with the same hybrid search over the whole cloud, at points of it
-    from snowlo.runtime.preprocess import estimate_normals_at
+    from snowlo.runtime.normals import estimate_normals_at
 
     xyz, _ = _cloud(rng, 20000)
     xyz += rng.normal(0, 0.01, xyz.shape).astype(np.float32)  # no exactly planar neighbourhoods (ties in the eigenvalues)

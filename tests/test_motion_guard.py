@@ -131,7 +131,8 @@ def test_replaying_the_network_steps_gives_the_streamed_poses(exported_small):
     """compare_methods replays one network run through other post-processing settings; that replay
     must be what streaming with those settings gives."""
     from snowlo.runtime.io import Scan
-    from snowlo.runtime.odometry import Odometry, StepPostprocess
+    from snowlo.runtime.odometry import Odometry
+    from snowlo.runtime.steps import StepPostprocess
     from snowlo.sim.simulator import SimConfig, Simulator
 
     _, model_dir = exported_small

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from pykdtree.kdtree import KDTree
 
 from snowlo.runtime.nearest import NearestIndex
-from snowlo.runtime.preprocess import normals_and_spread_at
+from snowlo.runtime.normals import normals_and_spread_at
 
 
 def brute_force(points: np.ndarray, query: np.ndarray, k: int, max_distance: float) -> tuple[np.ndarray, np.ndarray]:

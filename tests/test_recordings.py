@@ -105,11 +105,11 @@ def test_training_and_parity_read_recordings(scans, exported_small, tmp_path):
     parity = run("parity", str(checkpoint), str(model_dir), "--data", str(bag), "--frames", "3", "--threads", "1")
     assert parity.returncode == 0, parity.stdout + parity.stderr
     from snowlo.model import load_checkpoint
-    from snowlo.model.train import PairDataset
+    from snowlo.model.pairs import PairDataset
 
     data = PairDataset([open_sequence(bag)], load_checkpoint(checkpoint).config)
-    source, target = data[0]
-    assert len(data) == 2 and source.xyz.shape == target.xyz.shape
+    pair = data[0]
+    assert len(data) == 2 and pair.source.xyz.shape == pair.target.xyz.shape
 
 
 def _write_ros1(path, topics: dict[str, str], clouds, stamps):

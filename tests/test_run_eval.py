@@ -46,7 +46,7 @@ def test_run_writes_a_new_run_folder_each_time(sequence, exported_small, tmp_pat
     tum = [line.split() for line in (run_dir / "poses_tum.txt").read_text().splitlines()]
     assert all(len(r) == 8 for r in tum) and [float(r[0]) for r in tum] == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5])
     header = (run_dir / "timings.csv").read_text().splitlines()[0]
-    assert header == "frame,read_ms,preprocess_ms,pyramid_ms,refine_cloud_ms,encoder_ms,pose_ms,refine_ms,total_ms,rss_mb"
+    assert header == "frame,read_ms,deskew_ms,preprocess_ms,pyramid_ms,refine_cloud_ms,encoder_ms,pose_ms,refine_ms,total_ms,rss_mb"
     rss = [float(line.split(",")[-1]) for line in (run_dir / "timings.csv").read_text().splitlines()[1:]]
     meta = json.loads((run_dir / "metadata.json").read_text())
     assert len(rss) == 6 and all(50 < r <= meta["peak_rss_mb"] + 1 for r in rss)  # resident memory after each frame, MB
@@ -74,8 +74,8 @@ def test_run_switches_off_the_deployment_steps(sequence, exported_small, tmp_pat
     meta = json.loads((out / "latest" / "metadata.json").read_text())
     assert meta["ground_alignment"] == "off" and meta["motion_guard"] == "off" and meta["refinement"] == "off"
     rows = [line.split(",") for line in (out / "latest" / "timings.csv").read_text().splitlines()[1:]]
-    assert [float(r[7]) for r in rows] == [0.0, 0.0, 0.0]  # no refinement: no time in it
-    assert all(float(r[4]) < 1.0 for r in rows)  # and no refinement cloud built
+    assert [float(r[8]) for r in rows] == [0.0, 0.0, 0.0]  # no refinement: no time in it
+    assert all(float(r[5]) < 1.0 for r in rows)  # and no refinement cloud built
     assert meta["ground_aligned_steps"] == 0 and meta["replaced_steps"] == {}
 
 
@@ -157,10 +157,10 @@ def test_parity_on_scans_of_a_folder(sequence, exported_small):
 
 def test_overlapped_preparation_gives_the_sequential_poses(sequence, exported_small, tmp_path):
     # the next scan is read and prepared in a second thread while the graphs run: the same poses
-    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.pipeline import RunOptions, run_sequence
 
     _, model_dir = exported_small
-    results = [run_sequence(model_dir, sequence, tmp_path / name, overlap=overlap) for name, overlap in (("seq", False), ("overlap", True))]
+    results = [run_sequence(model_dir, sequence, tmp_path / name, options=RunOptions(overlap=overlap)) for name, overlap in (("seq", False), ("overlap", True))]
     assert np.array_equal(results[0].poses, results[1].poses)
     assert results[0].replaced_steps == results[1].replaced_steps
     assert [row["frame"] for row in results[1].timings_ms] == list(range(6))
@@ -168,11 +168,11 @@ def test_overlapped_preparation_gives_the_sequential_poses(sequence, exported_sm
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_ends_the_run_with_a_complete_folder_of_the_frames_done(sequence, exported_small, tmp_path, signum):
-    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.pipeline import RunOptions, run_sequence
 
     _, model_dir = exported_small
     out = tmp_path / "runs"
-    run_sequence(model_dir, sequence, out, max_frames=2)  # an earlier, complete run: latest points at it
+    run_sequence(model_dir, sequence, out, options=RunOptions(max_frames=2))  # an earlier, complete run: latest points at it
     before = (out / "latest").resolve()
     stop_after_three = lambda done, total: os.kill(os.getpid(), signum) if done == 3 else None  # noqa: E731
     outer = signal.signal(signum, signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL)  # as in a terminal
@@ -192,12 +192,13 @@ def test_a_signal_ends_the_run_with_a_complete_folder_of_the_frames_done(sequenc
 
 def test_an_ignored_sigint_stays_ignored(sequence, exported_small, tmp_path):
     # started under nohup or as a background job: SIGINT is ignored, and the run does not take it up
-    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.pipeline import RunOptions, run_sequence
 
     _, model_dir = exported_small
     outer = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        result = run_sequence(model_dir, sequence, tmp_path / "runs", max_frames=3, on_frame=lambda done, total: os.kill(os.getpid(), signal.SIGINT))
+        signal_each_frame = lambda done, total: os.kill(os.getpid(), signal.SIGINT)  # noqa: E731
+        result = run_sequence(model_dir, sequence, tmp_path / "runs", options=RunOptions(max_frames=3), on_frame=signal_each_frame)
         assert not result.interrupted and len(result.frames) == 3 and signal.getsignal(signal.SIGINT) is signal.SIG_IGN
     finally:
         signal.signal(signal.SIGINT, outer)
@@ -205,14 +206,14 @@ def test_an_ignored_sigint_stays_ignored(sequence, exported_small, tmp_path):
 
 def test_bench_times_the_same_graphs_at_other_point_counts_and_the_scan_sources(sequence, exported_small):
     _, model_dir = exported_small
-    scaled = run("bench", "--points", "256,1024", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
+    scaled = run("bench", "points", "256,1024", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
     assert scaled.returncode == 0, scaled.stderr
     rows = json.loads(scaled.stdout)
     assert set(rows) == {"256", "1024"} and all(r["overlapped_ms"] > 0 and r["peak_rss_mb"] > 50 for r in rows.values())
-    bad = run("bench", "--points", "many", "--model-dir", str(model_dir))
+    bad = run("bench", "points", "many", "--model-dir", str(model_dir))
     assert bad.returncode == 2 and "expected point counts" in bad.stderr
     pytest.importorskip("rosbags")
-    read = run("bench", "--sources", "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
+    read = run("bench", "sources", "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
     assert read.returncode == 0, read.stderr
     rates = json.loads(read.stdout)
     assert set(rates) == {"KITTI folder (.bin)", "ROS 1 bag", "ROS 2 bag (sqlite3)", "MCAP file"} and all(r["scans_per_s"] > 0 for r in rates.values())
@@ -221,7 +222,7 @@ def test_bench_times_the_same_graphs_at_other_point_counts_and_the_scan_sources(
 def test_bench_profile_counts_the_graphs_macs_and_names_their_top_ops(sequence, exported_small):
     _, model_dir = exported_small
     cfg = ModelConfig.small()
-    out = run("bench", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--no-torch", "--profile", "--json")
+    out = run("bench", "stages", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--no-torch", "--profile", "--json")
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     graphs = {g["graph"]: g for g in report["graphs"]}
@@ -259,7 +260,7 @@ def test_graph_profile_counts_the_macs_of_a_known_product():
 def test_every_row_of_the_accuracy_report_runs_and_the_replayed_rows_match_their_streamed_twins(sequence, exported_small):
     """compare_methods runs each report row (streamed or replayed) on real scans; a replayed row equals
     streaming the same settings (the replay takes the gate that an unrefined step gets)."""
-    from snowlo.evaluation.compare import REPORT_METHODS, compare_methods
+    from snowlo.evaluation.methods import REPORT_METHODS, compare_methods
     from snowlo.runtime.motion_guard import MotionLimits
     from snowlo.runtime.odometry import Odometry
     from snowlo.runtime.sources import open_sequence
@@ -317,7 +318,7 @@ def test_a_scan_with_too_little_to_register_is_coasted_over(sequence, exported_s
     shown = run("run", str(model_dir), str(cut), "--out", str(tmp_path / "cli"))
     assert shown.returncode == 0 and "unusable scans: 1 had too little to register" in shown.stdout
     # the accuracy report's replayed rows coast as their own stream would
-    from snowlo.evaluation.compare import compare_methods
+    from snowlo.evaluation.methods import compare_methods
 
     _, replayed, _ = compare_methods(model_dir, cut, threads=1, methods=("network + ground alignment",))
     streamed = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=None)

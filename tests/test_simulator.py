@@ -104,7 +104,7 @@ def test_other_sensors(sensor, beams):
 
 
 def test_every_nth_scan_keeps_the_scans_labels_poses_and_times_of_those_frames(tmp_path):
-    from snowlo.evaluation.compare import every_nth
+    from snowlo.evaluation.report import every_nth
 
     full = write_sequence(tmp_path / "full", SimConfig(frames=7, snow="light", seed=5))
     thinned = open_sequence(every_nth(full, tmp_path / "thin", 3))

@@ -1,4 +1,4 @@
-"""scripts/step_errors.py on a simulated drive: one line per step, each measured against the true step."""
+"""tools/step_errors.py on a simulated drive: one line per step, each measured against the true step."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 
 from snowlo.sim.simulator import SimConfig, write_sequence
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "step_errors.py"
+SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "step_errors.py"
 
 
 def test_step_errors_prints_each_step_against_the_truth(tmp_path, exported_small):

@@ -44,13 +44,13 @@ def test_single_threaded_blas_is_scoped_counted_and_set_by_the_main_thread_only(
 
 def test_an_overlapped_run_gives_the_blas_threads_back(exported_small, tmp_path):
     # the regression: with the worker thread changing OpenBLAS too, its thread count stayed at 1
-    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.pipeline import RunOptions, run_sequence
     from snowlo.sim.simulator import SimConfig, write_sequence
 
     np.ones((4, 4)) @ np.ones((4, 4))
     before = blas_threads()
     sequence = write_sequence(tmp_path / "seq", SimConfig(frames=6, snow="heavy", seed=21))
-    run_sequence(exported_small[1], sequence, tmp_path / "runs", overlap=True)
+    run_sequence(exported_small[1], sequence, tmp_path / "runs", options=RunOptions(overlap=True))
     assert blas_threads() == before
 
 

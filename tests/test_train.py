@@ -43,7 +43,7 @@ def test_resume_reproduces_the_uninterrupted_run(data, tmp_path):
     for name in ("epoch_001.pt", "epoch_002.pt", "last.pt", "train_log.csv"):
         assert (tmp_path / "split" / name).exists()
     log = (tmp_path / "full" / "train_log.csv").read_text().splitlines()
-    assert log[0].startswith("epoch,train_loss,lr") and log[0].endswith(",val_aligned_r_rel_deg_per_100m,val_aligned_ate_m,skipped_steps") and len(log) == 3
+    assert log[0].startswith("epoch,train_loss,lr") and log[0].endswith(",val_prior_ate_m,val_loss,val_step_m,skipped_steps") and len(log) == 3
 
 
 def test_training_refuses_to_reuse_a_run_folder(data, tmp_path):
@@ -57,7 +57,7 @@ def test_training_refuses_to_reuse_a_run_folder(data, tmp_path):
 
 def test_loss_falls_on_a_small_sequence(data, tmp_path):
     seq, _ = data
-    cfg = TrainConfig(epochs=6, batch_size=2, pairs_per_epoch=4, frame_skips=(1,), workers=0, seed=0)
+    cfg = TrainConfig(epochs=6, batch_size=2, pairs_per_epoch=4, frame_skips=(1,), workers=0, seed=0, prior_share=0.0)
     history = train([seq], tmp_path / "fall", TINY, cfg)
     assert history[-1].train_loss < history[0].train_loss
 
@@ -105,6 +105,7 @@ def _tiny_config_file(path, batch_size: int) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_two_processes_train_as_one_with_twice_the_batch_and_resume(data, tmp_path):
     # torchrun, 2 CPU processes (DDP over gloo), batch 1 each == 1 process, batch 2: every step sees the same pairs
     import subprocess
@@ -155,13 +156,14 @@ def test_device_and_precision_mistakes_are_one_line_errors(data, tmp_path, optio
 def test_mixed_precision_runs_the_networks_in_bf16_and_the_geometry_in_float64(data):
     from snowlo.model import SnowLO
     from snowlo.model.inputs import FrameInputs
-    from snowlo.model.train import PairDataset
+    from snowlo.model.pairs import PairDataset
     from snowlo.runtime.sources import open_sequence
 
     seq, _ = data
     torch.manual_seed(0)
     model = SnowLO(TINY)
-    source, target = (FrameInputs.from_frames([f]) for f in PairDataset([open_sequence(seq)], TINY)[0])
+    pair = PairDataset([open_sequence(seq)], TINY)[0]
+    source, target = FrameInputs.from_frames([pair.source]), FrameInputs.from_frames([pair.target])
     full = model(source, target)
     model.autocast_dtype = torch.bfloat16
     mixed = model(source, target)
@@ -180,7 +182,7 @@ def test_profile_steps_prints_the_training_throughput(data, tmp_path):
 
 
 def test_pairs_farther_apart_than_max_pair_motion_are_left_out_by_their_ground_truth(data, tmp_path):
-    from snowlo.model.train import PairDataset
+    from snowlo.model.pairs import PairDataset, StartPolicy
     from snowlo.runtime.sources import open_sequence
 
     seq = open_sequence(data[0])
@@ -188,20 +190,20 @@ def test_pairs_farther_apart_than_max_pair_motion_are_left_out_by_their_ground_t
     every = PairDataset([seq], TINY, skips=(1, 2, 3))
     apart = {pair: float(np.sqrt(((positions[pair[1]] - positions[pair[2]]) ** 2).sum())) for pair in every.pairs}
     limit = float(np.median(list(apart.values())))  # half the pairs, by a literal distance of their poses
-    kept = PairDataset([seq], TINY, skips=(1, 2, 3), max_motion_m=limit)
+    kept = PairDataset([seq], TINY, skips=(1, 2, 3), starts=StartPolicy(prior_share=0.0, max_identity_motion_m=limit))
     assert set(kept.pairs) == {pair for pair, d in apart.items() if d <= limit} and 0 < len(kept) < len(every)
     assert kept.left_out == len(every) - len(kept)
     with pytest.raises(ValueError, match="max_pair_motion_m"):
-        PairDataset([seq], TINY, skips=(1,), max_motion_m=0.0)
-    cfg = dataclasses.replace(FAST, frame_skips=(1, 2, 3), max_pair_motion_m=limit, epochs=1, pairs_per_epoch=2)
-    with pytest.warns(UserWarning, match=rf"^{kept.left_out} of {len(every)} pairs left out: their scans are over max_pair_motion_m = {limit} m apart$"):
+        PairDataset([seq], TINY, skips=(1,), starts=StartPolicy(prior_share=0.0, max_identity_motion_m=0.0))
+    cfg = dataclasses.replace(FAST, frame_skips=(1, 2, 3), max_pair_motion_m=limit, epochs=1, pairs_per_epoch=2, prior_share=0.0)
+    with pytest.warns(UserWarning, match=rf"^{kept.left_out} of {len(every)} pairs left out: their scans are over max_pair_motion_m = {limit} m apart, "):
         train([data[0]], tmp_path / "run", TINY, cfg)
 
 
 def test_ship_checkpoint_keeps_the_weights_and_the_recipe_and_drops_the_optimiser(data, tmp_path):
     seq, _ = data
     train([seq], tmp_path / "run", TINY, dataclasses.replace(FAST, pairs_per_epoch=2))
-    script = Path(__file__).resolve().parents[1] / "scripts" / "ship_checkpoint.py"
+    script = Path(__file__).resolve().parents[1] / "tools" / "ship_checkpoint.py"
     source, out = tmp_path / "run" / "epoch_001.pt", tmp_path / "shipped.pt"
     command = [sys.executable, str(script), str(source), str(out), "--recipe", "two tiny epochs", "--selected-by", "the first"]
     shipped = subprocess.run(command, capture_output=True, text=True, timeout=300)
@@ -218,3 +220,63 @@ def test_ship_checkpoint_keeps_the_weights_and_the_recipe_and_drops_the_optimise
     assert again.returncode != 0 and "already exists; pass --overwrite" in again.stderr
     shipped_twice = subprocess.run(command[:2] + [str(out), str(tmp_path / "twice.pt")] + command[4:], capture_output=True, text=True, timeout=300)
     assert shipped_twice.returncode != 0 and "not a training checkpoint" in shipped_twice.stderr
+
+
+def test_pairs_start_from_the_perturbed_previous_step_or_the_identity_the_same_in_every_epoch_replay(data):
+    from snowlo.model.pairs import PairDataset, StartPolicy
+    from snowlo.runtime.sources import open_sequence
+
+    seq = open_sequence(data[0])
+    lidar = seq.gt_poses  # the simulator's calib is the identity: its poses are the LiDAR's
+    policy = StartPolicy(prior_share=0.5, noise_m=0.05, noise_deg=0.5, max_identity_motion_m=None)
+    pairs = PairDataset([seq], TINY, skips=(1, 2), starts=policy, seed=7)
+    starts = {"prior": 0, "identity": 0}
+    for epoch in (0, 1, 2):
+        for i, (_, src, tgt) in enumerate(pairs.pairs):
+            item = pairs[(epoch, i)]
+            truth = np.linalg.inv(lidar[tgt]) @ lidar[src]
+            np.testing.assert_allclose(item.truth, truth, atol=1e-9)  # the true step: source into target
+            if np.array_equal(item.initial, np.eye(4)):
+                starts["identity"] += 1
+                continue
+            starts["prior"] += 1
+            skip = src - tgt
+            assert tgt - skip >= 0  # a prior needs the step before at the same skip
+            previous = np.linalg.inv(lidar[tgt - skip]) @ lidar[tgt]
+            error = np.linalg.inv(previous) @ item.initial
+            assert 0 < np.linalg.norm(error[:3, 3]) < 0.05 * 6  # within six sigma of the stated noise
+            assert np.degrees(np.arccos(np.clip((np.trace(error[:3, :3]) - 1) / 2, -1, 1))) < 0.5 * 6
+            np.testing.assert_array_equal(pairs[(epoch, i)].initial, item.initial)  # seeded by (seed, epoch, pair)
+    assert starts["prior"] > 0 and starts["identity"] > 0
+    first_pairs = [i for i, (_, src, tgt) in enumerate(pairs.pairs) if tgt - (src - tgt) < 0]
+    assert all(np.array_equal(pairs[(0, i)].initial, np.eye(4)) for i in first_pairs)  # no step before: the identity
+
+
+def test_the_supervised_pose_loss_is_the_mean_point_distance_to_the_true_motion():
+    from snowlo.model.loss import pose_loss
+
+    rng = np.random.default_rng(4)
+    xyz = torch.from_numpy(rng.normal(size=(2, 50, 3)).astype(np.float32))
+    truth = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    truth[0, :3, 3] = torch.tensor([1.0, 0.0, 0.0])
+    truth[1] = float("nan")  # the second pair has no ground truth: it counts 0
+    pose = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    pose[0, :3, 3] = torch.tensor([0.4, 0.0, 0.0])
+    exact = torch.eye(4, dtype=torch.float64).repeat(2, 1, 1)
+    exact[0] = truth[0]
+    loss = pose_loss([pose, exact], truth, xyz)
+    assert loss.item() == pytest.approx((0.6 + 0.0) / 2)  # level 1: 0.6 m on pair 0, averaged over both pairs; level 2 exact
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).resolve().parents[1] / "configs").glob("*.toml")), ids=lambda p: p.name)
+def test_every_config_file_states_every_field_it_relies_on(path):
+    import tomllib
+
+    from snowlo.model.train import config_tables
+
+    tables = tomllib.loads(path.read_text())
+    assert set(tables) == {"model", "train"}
+    assert set(tables["model"]) == {f.name for f in dataclasses.fields(ModelConfig)}
+    assert set(tables["train"]) == {f.name for f in dataclasses.fields(TrainConfig)}
+    model, train_config = config_tables(path)  # and every value is valid
+    assert model is not None and train_config is not None

@@ -1,4 +1,4 @@
-"""A KITTI odometry sequence (DESIGN section 7).
+"""A KITTI odometry sequence (docs/design.md, "Poses and files").
 
     <seq>/velodyne/000000.bin ...   scans
     <seq>/poses.txt                 ground truth (or <root>/poses/<seq>.txt, the KITTI dataset layout)

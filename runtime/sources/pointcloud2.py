@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..io import Scan, ScanError
-from ..pointfiles import intensity_field
+from ..pointfiles import intensity_field, time_field
 
 # sensor_msgs/PointField datatypes
 POINTFIELD_TYPES = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
@@ -24,8 +24,8 @@ def pointcloud2_scan(msg, name: str) -> Scan:
     missing = [axis for axis in "xyz" if axis not in fields]
     if missing:
         raise ScanError(f"{name}: PointCloud2 has no {', '.join(missing)} field (fields: {', '.join(fields) or 'none'})")
-    intensity = intensity_field(fields)
-    used = ["x", "y", "z"] + ([intensity] if intensity else [])
+    intensity, clock = intensity_field(fields), time_field(fields)
+    used = ["x", "y", "z"] + ([intensity] if intensity else []) + ([clock] if clock else [])
     order = ">" if msg.is_bigendian else "<"
     formats = []
     for field_name in used:
@@ -39,7 +39,8 @@ def pointcloud2_scan(msg, name: str) -> Scan:
             raise ScanError(f"{name}: field {field_name!r} at offset {f.offset} runs past point_step {msg.point_step}")
     records = _records(msg, np.dtype({"names": used, "formats": formats, "offsets": [fields[n].offset for n in used], "itemsize": msg.point_step}), name)
     xyz = np.stack([records[axis].astype(np.float32) for axis in "xyz"], axis=1)
-    return Scan(xyz, records[intensity].astype(np.float32) if intensity else None, name=name)
+    times = records[clock].astype(np.float64) if clock else None
+    return Scan(xyz, records[intensity].astype(np.float32) if intensity else None, name=name, time=times, time_field=clock)
 
 
 def _records(msg, dtype: np.dtype, name: str) -> np.ndarray:
@@ -50,7 +51,7 @@ def _records(msg, dtype: np.dtype, name: str) -> np.ndarray:
         raise ScanError(f"{name}: row_step {row_step} is less than width {width} x point_step {dtype.itemsize}")
     if len(data) < height * row_step:
         raise ScanError(f"{name}: data holds {len(data)} bytes; height {height} x row_step {row_step} needs {height * row_step}")
-    if height * width == 0:
-        raise ScanError(f"{name}: PointCloud2 holds no points")
+    if height * width == 0:  # a well-formed scan with nothing in it (a blocked sensor): coasted over, as every empty scan
+        return np.empty(0, dtype)
     rows = data[: height * row_step].reshape(height, row_step)[:, : width * dtype.itemsize]
     return np.ascontiguousarray(rows).view(dtype).reshape(-1)

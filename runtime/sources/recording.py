@@ -1,15 +1,10 @@
-"""Robot recordings: ROS 1 bags, ROS 2 bags (sqlite3 or MCAP storage, the folder or its file) and
-MCAP files, read with the pure-Python ``rosbags`` (``pip install 'snowlo[bags]'``; no ROS install).
+"""Robot recordings: ROS 1 bags, ROS 2 bags (sqlite3 or MCAP storage, the folder or its file) and MCAP
+files, read with the pure-Python ``rosbags`` (``pip install 'snowlo[bags]'``; no ROS install).
 
-The frames are the ``sensor_msgs/PointCloud2`` messages of one topic (chosen automatically when
-the recording has exactly one such topic), in log-time order. Timestamps are the messages' header
-stamps (the sensor's clock) when every message has one and they increase, otherwise the log times;
-the motion guard takes its frame rate from them.
-
-Opening indexes the topic once (log time and header stamp of each message, read from the raw
-bytes, nothing decoded); a frame is then read by its log time, so training can draw pairs in any
-order. A recording cut short (no index, no summary: a killed recorder) is read as far as it is
-intact (``salvage.py``), with a warning that says where it stops.
+The frames are the ``sensor_msgs/PointCloud2`` messages of one topic, in log-time order; timestamps are the
+header stamps where every message has an increasing one, otherwise the log times. Opening indexes the topic
+once (nothing decoded), so frames can be read in any order. A recording cut short (a killed recorder) is read
+as far as it is intact (salvage.py), with a warning saying where it stops.
 """
 
 from __future__ import annotations
@@ -23,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UsageError
-from ..io import Scan, ScanError
+from ..io import SCAN_SUFFIXES, Scan, ScanError
 from . import salvage
 from .pointcloud2 import pointcloud2_scan
 from .sequence import DatasetError, ScanSequence
@@ -33,9 +28,14 @@ SUFFIXES = (".bag", ".mcap", ".db3")
 
 
 def accepts(path: Path) -> bool:
-    if path.is_dir():
-        return (path / "metadata.yaml").is_file()
+    if path.is_dir():  # a ROS 2 bag folder, or one whose metadata.yaml was lost (a recorder killed early)
+        return (path / "metadata.yaml").is_file() or bool(_bag_files(path)) and not any(p.suffix.lower() in SCAN_SUFFIXES for p in path.iterdir())
     return path.suffix.lower() in SUFFIXES or path.name.lower().endswith(".bag.active")
+
+
+def _bag_files(folder: Path) -> list[Path]:
+    """The storage files of a ROS 2 bag folder (MCAP or sqlite3), in name order."""
+    return sorted(p for p in folder.iterdir() if p.suffix.lower() in (".mcap", ".db3") and p.is_file())
 
 
 def kind_of(path: Path) -> str:
@@ -105,7 +105,7 @@ def open_source(path: Path, topic: str | None = None) -> ScanSequence:
         import rosbags  # noqa: F401
     except ImportError:
         raise UsageError(f"{path}: reading a {kind_of(path)} needs the rosbags library: pip install 'snowlo[bags]'") from None
-    log_ns, stamps, topic, located = _index(path, topic)
+    log_ns, stamps, topic, located, read_from = _index(path, topic)
     damage = f"damaged after message {len(log_ns)} of {topic} ({located.damage})" if located is not None and located.damage else None
     if damage:
         warnings.warn(f"{path}: {damage}; using the {len(log_ns)} intact messages before it", stacklevel=2)
@@ -118,7 +118,7 @@ def open_source(path: Path, topic: str | None = None) -> ScanSequence:
     stamps = np.asarray(stamps, dtype=np.int64)
     use_header = bool((stamps > 0).all() and (np.diff(stamps) > 0).all())
     name = path.name if path.is_dir() else path.name.split(".")[0]
-    sequence = ScanSequence(name, path, PointCloudMessages(path, topic, log_ns, occurrence, located), kind=kind_of(path), damage=damage)
+    sequence = ScanSequence(name, path, PointCloudMessages(read_from, topic, log_ns, occurrence, located), kind=kind_of(path), damage=damage)
     sequence.times = (stamps if use_header else log_ns) / 1e9
     sequence.times_from = f"{topic} header stamps" if use_header else f"{topic} log times"
     return sequence
@@ -135,16 +135,19 @@ def _open_reader(path: Path):
     return reader
 
 
-def _index(path: Path, topic: str | None) -> tuple[list[int], list[int], str, salvage.Located | None]:
-    """(log times, header stamps, topic, None) of a sound recording; of a damaged one, what salvage finds."""
+def _index(path: Path, topic: str | None) -> tuple[list[int], list[int], str, salvage.Located | None, Path]:
+    """(log times, header stamps, topic, None, path) of a sound recording; of a damaged one, what salvage finds
+    in the file it reads (a ROS 2 bag folder's MCAP file)."""
     from rosbags.highlevel import AnyReaderError
 
-    if not path.name.lower().endswith(".bag.active"):
+    if path.is_dir() and not (path / "metadata.yaml").is_file():  # a recorder killed before it wrote the metadata
+        path = _salvageable(path, "no metadata.yaml")
+    elif not path.name.lower().endswith(".bag.active"):
         try:
             reader = _open_reader(path)
-        except AnyReaderError as exc:
-            if path.suffix.lower() not in (".bag", ".mcap"):
-                raise DatasetError(f"{path}: damaged {kind_of(path)} ({exc})") from None
+        except (AnyReaderError, UnicodeDecodeError, ValueError) as exc:  # a damaged file, or a bag folder's bad metadata.yaml
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            path = _salvageable(path, first)
         else:
             try:
                 topic = _choose_topic(path, topic, {c.topic: c.msgtype for c in reader.connections})
@@ -152,7 +155,7 @@ def _index(path: Path, topic: str | None) -> tuple[list[int], list[int], str, sa
                 for _, t, raw in reader.messages([c for c in reader.connections if c.topic == topic]):
                     log_ns.append(t)
                     stamps.append(header_stamp_ns(raw, ros1))
-                return log_ns, stamps, topic, None
+                return log_ns, stamps, topic, None, path
             finally:
                 reader.close()
     buffer = salvage.mapped(path)
@@ -161,7 +164,22 @@ def _index(path: Path, topic: str | None) -> tuple[list[int], list[int], str, sa
     topic = _choose_topic(path, topic, topics)
     located, cache = everything.only(topic), {}
     stamps = [header_stamp_ns(located.raw(buffer, i, cache), not is_mcap) for i in range(len(located.log_ns))]
-    return located.log_ns, stamps, topic, located
+    return located.log_ns, stamps, topic, located, path
+
+
+def _salvageable(path: Path, problem: str) -> Path:
+    """The file to salvage messages from when ``path`` cannot be opened whole: a ROS 1 bag or MCAP file itself; of a
+    ROS 2 bag folder its MCAP file (its metadata.yaml missing, not text, or not YAML, or its .mcap cut short).
+    An sqlite3 recording is refused: its journal keeps a crashed recording whole, so a cut file is damage."""
+    if path.is_dir():
+        files = _bag_files(path)
+        if len(files) == 1 and files[0].suffix.lower() == ".mcap":
+            warnings.warn(f"{path}: {problem}; reading its MCAP file {files[0].name} as far as it is intact", stacklevel=3)
+            return files[0]
+        raise DatasetError(f"{path}: damaged ROS 2 bag ({problem})")
+    if path.suffix.lower() not in (".bag", ".mcap"):
+        raise DatasetError(f"{path}: damaged {kind_of(path)} ({problem})")
+    return path
 
 
 def header_stamp_ns(raw: bytes, ros1: bool) -> int:

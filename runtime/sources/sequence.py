@@ -7,6 +7,7 @@ train, parity, bench) reads frames through ``ScanSequence.read`` and never asks 
 
 from __future__ import annotations
 
+import math
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,13 +17,14 @@ import numpy as np
 
 from ..errors import SnowloError
 from ..io import Scan
-from ..poses import read_poses
+from ..poses import read_poses, rotation_problem
 
 ASSUMED_FRAME_RATE_HZ = 10.0  # KITTI's, used when a sequence has no timestamps
 # a time between two scans of more than this many frame intervals (from the median) means scans are missing
 # (a recording that dropped messages); gaps of up to MAX_MISSING_SCANS are bridged (missing_scans)
 GAP_INTERVALS = 1.5
 MAX_MISSING_SCANS = 10
+FRAME_RATE_RANGE_HZ = (0.01, 1000.0)  # a scan every 100 s to a thousand a second: what a LiDAR (or key-frames) can be
 
 
 class DatasetError(SnowloError, ValueError):
@@ -71,11 +73,19 @@ class ScanSequence:
 
     @property
     def frame_rate_hz(self) -> float | None:
-        """From the median time between frames; None without timestamps (or with fewer than two)."""
+        """From the median time between frames; None without timestamps (or with fewer than two). A rate no
+        sensor has (outside FRAME_RATE_RANGE_HZ: a stamp in the wrong unit) is refused, naming the stamps' source."""
         if self.times is None or len(self.times) < 2:
             return None
         dt = float(np.median(np.diff(self.times)))
-        return 1.0 / dt if dt > 0 else None
+        rate = 1.0 / dt if dt > 0 else float("inf")
+        low, high = FRAME_RATE_RANGE_HZ
+        if not low <= rate <= high:
+            raise DatasetError(
+                f"{self.folder}: its timestamps ({self.times_from}) are {dt:.3g} s apart, {rate:.3g} scans per second: "
+                f"not a sensor's frame rate ({low:g}-{high:g} Hz); are they in another unit?"
+            )
+        return rate
 
     def missing_scans(self, indices: np.ndarray) -> np.ndarray:
         """For each of ``indices`` (the frames of a run, in order), how many scans are missing between it and
@@ -101,10 +111,7 @@ class ScanSequence:
             self.calib_tr = read_calib_tr(calib)
         times = folder / "times.txt"
         if times.is_file():
-            try:
-                self.times = np.loadtxt(times, ndmin=1).astype(np.float64).reshape(-1)
-            except ValueError as exc:
-                raise DatasetError(f"{times}: not a column of numbers ({exc})") from None
+            self.times = read_times(times)
             if len(self.times) != len(self):
                 raise DatasetError(f"{times}: {len(self.times)} timestamps for {len(self)} scans in {self.folder}")
         for gt in (folder / "poses.txt", *gt_candidates):
@@ -118,13 +125,46 @@ class ScanSequence:
 
 
 def read_calib_tr(path: Path) -> np.ndarray:
-    for line in path.read_text().splitlines():
+    """The LiDAR -> camera-0 extrinsic ``Tr`` of a KITTI calib.txt, checked to be a finite rigid transform."""
+    for number, line in enumerate(_text_lines(path), 1):
         key, _, values = line.partition(":")
         if key.strip() in ("Tr", "Tr_velo_to_cam"):
             numbers = values.split()
             if len(numbers) != 12:
-                raise DatasetError(f"{path}: 'Tr' has {len(numbers)} numbers, expected 12")
-            tr = np.eye(4)
-            tr[:3] = np.asarray(numbers, dtype=np.float64).reshape(3, 4)
+                raise DatasetError(f"{path}:{number}: 'Tr' has {len(numbers)} numbers, expected 12")
+            try:
+                tr = np.eye(4)
+                tr[:3] = np.asarray([float(v) for v in numbers]).reshape(3, 4)
+            except ValueError:
+                raise DatasetError(f"{path}:{number}: 'Tr' is not 12 numbers") from None
+            problem = "NaN or inf in the translation" if not np.isfinite(tr[:3, 3]).all() else rotation_problem(tr[:3, :3])
+            if problem:
+                raise DatasetError(f"{path}:{number}: 'Tr' is not a rigid transform ({problem})")
             return tr
     raise DatasetError(f"{path}: no 'Tr:' line (LiDAR -> camera extrinsic)")
+
+
+def read_times(path: Path) -> np.ndarray:
+    """times.txt: one finite time in seconds per line, strictly increasing (blank lines ignored)."""
+    times, previous = [], None
+    for number, line in enumerate(_text_lines(path), 1):
+        if not line.strip():
+            continue
+        try:
+            t = float(line.split()[0])
+        except ValueError:
+            raise DatasetError(f"{path}:{number}: not a time in seconds ({line.strip()[:40]!r})") from None
+        if not math.isfinite(t):
+            raise DatasetError(f"{path}:{number}: {line.strip()!r} is not a finite time")
+        if previous is not None and t <= previous:
+            raise DatasetError(f"{path}:{number}: time {t:g} s does not come after the line before ({previous:g} s); times must increase")
+        times.append(t)
+        previous = t
+    return np.asarray(times, dtype=np.float64)
+
+
+def _text_lines(path: Path) -> list[str]:
+    try:
+        return path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise DatasetError(f"{path}: not a text file") from None

@@ -1,18 +1,12 @@
 """The deployed odometry with the default refinement and guard and with changed settings, on the same sequences.
 
-    .venv/bin/python scripts/compare_refinement.py MODEL_DIR SEQ_DIR... [--set FIELD=VALUE ...] [--guard FIELD=VALUE ...]
+    .venv/bin/python tools/compare_refinement.py MODEL_DIR SEQ_DIR... [--set FIELD=VALUE ...] [--guard FIELD=VALUE ...]
 
-Each SEQ_DIR is a simulated sequence with ground truth (``snowlo simulate``, or the folders that
-``snowlo accuracy --seed N`` writes into accuracy-data/). Prints t_rel %, r_rel deg/100 m and the motion
-guard's replacements for "snowlo (runtime)" with the defaults and with ``Refinement(FIELD=VALUE, ...)``
-(``--set``) and the motion guard's ``MotionLimits`` fields (``--guard``, set as given, after the scaling to
-the sequence's frame rate), one line per sequence. It is how the refinement's settings were chosen on
-development seeds (docs/paper-silent.md, rows on the refinement), e.g. ``--set coarse_distance_m=None``
-or ``--set map_scans=1``, and the guard's ``--guard confirmed_reference=never`` (docs/accuracy.md).
-``--finest-level 1`` runs the changed row's network to level 1 only (``Odometry(finest_level=1)``: no level-0 flow head).
-``--time N`` also registers the first N scans of each sequence with both settings, scan by scan
-in turn in one process (so the machine's drift hits both alike), and prints the median ms per frame of the
-refinement and of ``register``.
+Prints t_rel, r_rel and the guard's replacements of "snowlo (runtime)" with the defaults and with
+``Refinement(FIELD=VALUE, ...)`` (``--set``) and ``MotionLimits`` fields (``--guard``), one line per simulated
+sequence with ground truth; ``--finest-level`` stops the changed row's network early; ``--time N`` also times
+both on the first N scans, interleaved in one process. How the refinement's settings were chosen on
+development seeds (docs/paper-silent.md).
 """
 
 from __future__ import annotations
@@ -21,11 +15,11 @@ import argparse
 import ast
 import statistics
 import time
-from dataclasses import replace
 from pathlib import Path
 
-from snowlo.evaluation import compare
+from snowlo.evaluation import methods
 from snowlo.runtime.motion_guard import MotionLimits
+from snowlo.runtime.options import DeploymentOptions
 from snowlo.runtime.refine import Refinement
 
 
@@ -54,29 +48,24 @@ def main() -> None:
     parser.add_argument("--time", type=int, default=0, metavar="N", help="also time both on the first N scans, interleaved")
     args = parser.parse_args()
     changed = Refinement(**dict(args.settings))
-    rows = {"default": compare.Variant(), "changed": compare.Variant(refine=changed, guard_settings=tuple(args.guard), finest_level=args.finest_level)}
+    rows = {"default": DeploymentOptions(), "changed": DeploymentOptions(refinement=changed, guard_settings=tuple(args.guard), finest_level=args.finest_level)}
     print(f"changed: {changed}" + (f", guard {dict(args.guard)}" if args.guard else "") + (f", finest level {args.finest_level}" if args.finest_level else ""))
     for seq in args.sequences:
         cells = []
         for label, variant in rows.items():
-            compare.SNOWLO_VARIANTS[label] = variant  # compare_methods looks a snowlo row up by name
-            r = compare.compare_methods(args.model_dir, seq, methods=(label,))[1][label]
+            methods.SNOWLO_VARIANTS[label] = variant  # compare_methods looks a snowlo row up by name
+            r = methods.compare_methods(args.model_dir, seq, methods=(label,))[1][label]
             cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d}")
         print(f"{seq.name:40s} " + " | ".join(cells), flush=True)
         if args.time:
             print(" " * 41 + interleaved_timing(args.model_dir, seq, rows, args.time), flush=True)
 
 
-def interleaved_timing(model_dir: Path, seq_dir: Path, variants: dict[str, compare.Variant], frames: int) -> str:
-    from snowlo.runtime.odometry import Odometry
+def interleaved_timing(model_dir: Path, seq_dir: Path, variants: dict[str, DeploymentOptions], frames: int) -> str:
     from snowlo.runtime.sources import open_sequence
 
     seq = open_sequence(seq_dir)
-    limits = MotionLimits.for_frame_rate(seq.frame_rate_hz)
-    runs = {
-        label: Odometry(model_dir, refinement=v.refine, finest_level=v.finest_level, motion_limits=replace(limits, **dict(v.guard_settings)))
-        for label, v in variants.items()
-    }
+    runs = {label: v.odometry(model_dir, seq.frame_rate_hz) for label, v in variants.items()}
     refine_ms, register_ms = {label: [] for label in runs}, {label: [] for label in runs}
     for i in range(min(frames, len(seq))):
         scan = seq.read(i)

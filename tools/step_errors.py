@@ -1,16 +1,11 @@
 """Where a drive goes wrong: each step of the deployed odometry against the ground truth.
 
-    .venv/bin/python scripts/step_errors.py MODEL_DIR SEQ_DIR [--frames N] [--costs]
+    .venv/bin/python tools/step_errors.py MODEL_DIR SEQ_DIR [--frames N] [--costs]
 
-SEQ_DIR is a sequence with poses.txt (``snowlo simulate``, or the folders ``snowlo accuracy`` writes).
-One line per step: the true step's length, and how far the network's step, the refined step and the
-step used (after the ground alignment and the motion guard) are from the true one, as
-``refine.motion_at_10m`` of the difference (translation + 10 m x angle, metres); the refinement's
-iterations and the guard's reason where it replaced the step. ``--costs`` adds, per step, the
-refinement against the previous scan's cloud from zero motion and from the true step: where each ends,
-its robust cost (``RefinedStep.cost``, what picks among candidates), the fraction of source voxels with a
-neighbour within ``max_distance_m``, and the mean loss on the voxels both match: how the rural-road
-diagnosis of docs/accuracy.md was measured.
+One line per step: the true step's length, and how far the network's, the refined and the used step are from
+it (``refine.motion_at_10m`` of the difference, m), the refinement's iterations and the guard's reason where it
+replaced the step. ``--costs`` adds the refinement from zero motion and from the true step: where each ends,
+its robust cost, and the share of source voxels with a neighbour (the rural-road diagnosis of docs/history.md).
 """
 
 from __future__ import annotations

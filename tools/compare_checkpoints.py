@@ -1,6 +1,6 @@
 """Checkpoints through the deployed pipeline on the same development sequences: how an epoch is chosen.
 
-    .venv/bin/python scripts/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq SEQ_DIR ...] [--exports DIR]
+    .venv/bin/python tools/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq SEQ_DIR ...] [--exports DIR]
 
 Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused while
 the manifest's checkpoint sha256 matches the file: a last.pt that has moved on is exported again) and run over every SEQ_DIR (simulated, with ground truth) as
@@ -17,7 +17,7 @@ import json
 import statistics
 from pathlib import Path
 
-from snowlo.evaluation import compare
+from snowlo.evaluation import methods
 from snowlo.export.exporter import export_model
 from snowlo.runtime.manifest import MANIFEST_NAME, sha256_file
 
@@ -42,7 +42,7 @@ def main() -> None:
     for checkpoint in args.checkpoints:
         model_dir = exported(checkpoint, args.exports)
         for seq in args.sequences:
-            results = compare.compare_methods(model_dir, seq, methods=ROWS)[1]
+            results = methods.compare_methods(model_dir, seq, methods=ROWS)[1]
             cells = [f"{name} {r.t_rel:6.2f} / {r.r_rel:6.2f}" + (f", guard {r.replaced}" if r.replaced is not None else "") for name, r in results.items()]
             print(f"{str(checkpoint):40s} {seq.name:32s} " + " | ".join(cells), flush=True)
             deployed.setdefault(checkpoint, []).append(results[ROWS[0]].t_rel)

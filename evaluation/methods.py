@@ -1,0 +1,138 @@
+"""Odometry methods side by side on one sequence with ground truth: snowlo's deployments and the baselines."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..runtime.options import NETWORK_ONLY, DeploymentOptions
+from ..runtime.refine import Refinement
+
+# each snowlo row is a deployment (runtime/options.py): the runtime as deployed, and with steps switched off
+SNOWLO_VARIANTS = {
+    "snowlo (runtime)": DeploymentOptions(),
+    "snowlo, no refinement": DeploymentOptions(refinement=None),
+    "snowlo, refinement from the prior": DeploymentOptions(refinement=Refinement(starts="prior")),
+    "snowlo, mask off": DeploymentOptions(mask=False),
+    "snowlo, no prior": DeploymentOptions(prior=False),
+    "snowlo, no deskewing": DeploymentOptions(deskew=False),
+    "snowlo, car platform": DeploymentOptions(platform="car"),
+    "network + ground alignment": DeploymentOptions(guard=False, prior=False, refinement=None),
+    "network only": DeploymentOptions(ground_alignment=False, guard=False, prior=False, refinement=None),
+    "network only, mask off": DeploymentOptions(mask=False, ground_alignment=False, guard=False, prior=False, refinement=None),
+}
+BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity")  # KISS-ICP where installed
+METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
+CAR_BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
+REPORT_METHODS = (*(k for k in SNOWLO_VARIANTS if k not in ("snowlo, no deskewing", "snowlo, car platform")), *CAR_BASELINES)
+HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement from the prior", "snowlo, mask off", "network only", *CAR_BASELINES)
+# a handheld or indoor set: the platform's deployment beside a car's limits and ground alignment
+PLATFORM_METHODS = ("snowlo (runtime)", "snowlo, car platform", "snowlo, no refinement", "network only", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
+# a skewed set: snowlo and KISS-ICP each with and without deskewing
+SKEW_METHODS = ("snowlo (runtime)", "snowlo, no deskewing", "network only", "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity")
+
+
+@dataclass
+class MethodResult:
+    poses: np.ndarray
+    ms_per_frame: float
+    t_rel: float = float("nan")
+    r_rel: float = float("nan")
+    ate: float = float("nan")
+    replaced: int | None = None  # steps the motion guard replaced (None: no guard)
+    aligned: int | None = None  # steps whose z, roll, pitch came from the ground planes (None: off)
+
+
+def compare_methods(
+    model_dir: Path, seq_dir: Path, threads: int | None = None, methods=METHODS, platform: str = "car"
+) -> tuple[np.ndarray, dict[str, MethodResult], tuple]:
+    """Run each method over the sequence; evaluate against its ground truth. Returns (gt, results, the segments used).
+    ``platform``: what carries the sensor, for every snowlo row but "snowlo, car platform"."""
+    import importlib.util
+
+    from snowlo.evaluation.baselines import IcpPointToPlane, KissIcp, constant_velocity
+    from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
+    from snowlo.runtime.poses import compose_steps
+    from snowlo.runtime.sources import open_sequence
+    from snowlo.runtime.steps import StepPostprocess
+
+    seq = open_sequence(seq_dir)
+    scans = [seq.read(i) for i in range(len(seq))]
+    stamps = seq.stamps(np.arange(len(seq)))
+    gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
+    results: dict[str, MethodResult] = {}
+    network: dict[bool, tuple[list, float]] = {}  # use_mask -> (step records, ms per frame)
+    for name in methods:
+        if name == "constant velocity":
+            results[name] = MethodResult(constant_velocity(gt), 0.0)
+        elif name in BASELINES:
+            if name.startswith("KISS-ICP") and importlib.util.find_spec("kiss_icp") is None:
+                continue  # an optional peer (pip install kiss-icp), not a dependency
+            if name.startswith("KISS-ICP"):
+                method = KissIcp(deskew=name.endswith("(deskew)"))
+            else:
+                method = IcpPointToPlane(mask_ratio=0.01 if name.endswith("mask") else None)
+            t0 = time.perf_counter()
+            poses = np.stack([method.register(s) for s in scans])
+            results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
+        else:
+            v = SNOWLO_VARIANTS[name]
+            v = v if name == "snowlo, car platform" else replace(v, platform=platform)
+            if v.streamed:  # a streaming run of its own, as snowlo run does it
+                steps, ms = _stream(v.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
+            else:  # the network's steps from the identity, run once per mask and level setting; this row's post-processing replayed
+                if (v.mask, v.finest_level) not in network:
+                    alone = replace(NETWORK_ONLY, mask=v.mask, finest_level=v.finest_level)
+                    network[v.mask, v.finest_level] = _stream(alone.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
+                records, ms = network[v.mask, v.finest_level]
+                steps = _replayed(StepPostprocess(v.ground(), v.motion_limits(seq.frame_rate_hz)), records)
+            results[name] = MethodResult(
+                compose_steps([s.step for s in steps]), ms,
+                replaced=sum(s.replaced is not None for s in steps) if v.guard else None,
+                aligned=sum(s.ground_aligned for s in steps) if v.ground_alignment else None,
+            )  # fmt: skip
+    for r in results.values():
+        m = evaluate_trajectory(gt, r.poses)
+        r.t_rel, r.r_rel, r.ate = m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
+    return gt, results, segments_label(fitting_lengths(gt))
+
+
+def _replayed(post, records: list) -> list:
+    """``post`` (a StepPostprocess) applied to a network-only stream's records, as that row's own stream
+    would have: a scan the stream coasted over takes this row's previous step (Odometry.coast)."""
+    from snowlo.runtime.steps import StepRecord
+
+    steps, coasted = [], None
+    for r in records:
+        if r.skipped is None:
+            steps.append(post(r.raw, *r.planes, coasted=coasted))
+            coasted = None
+        else:
+            step = steps[-1].step if steps else np.eye(4)
+            coasted = step if coasted is None else coasted @ step
+            steps.append(StepRecord(step=step, skipped=r.skipped))
+    return steps
+
+
+def _stream(odometry, scans, stamps) -> tuple[list, float]:
+    """The StepRecord of every pair of a streaming run over ``scans`` (at their ``stamps``), and its ms per frame."""
+    t0, records = time.perf_counter(), []
+    for scan, stamp in zip(scans, stamps):
+        odometry.register(scan, float(stamp))
+        records.append(odometry.last)
+    return records[1:], (time.perf_counter() - t0) / len(scans) * 1e3
+
+
+def plotted(results: dict[str, MethodResult]) -> dict[str, np.ndarray]:
+    """Trajectories for the plot: the network-only rows are left out, one wild step would set its scale."""
+    return {k: v.poses for k, v in results.items() if k != "constant velocity" and not k.startswith("network")}
+
+
+def result_cells(name: str, r: MethodResult) -> tuple[str, ...]:
+    ms = f"{r.ms_per_frame:.0f}" if r.ms_per_frame else "-"
+    aligned = "-" if r.aligned is None else str(r.aligned)
+    replaced = "-" if r.replaced is None else str(r.replaced)
+    return name, f"{r.t_rel:.2f}", f"{r.r_rel:.2f}", f"{r.ate:.2f}", ms, aligned, replaced

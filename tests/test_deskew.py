@@ -1,0 +1,165 @@
+"""Per-point time through every reader, its unit and reference instant, deskewing against the simulator's exact
+sweep, and skewed recordings that give the unskewed drive's poses."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from snowlo.runtime.deskew import deskew, deskewed, point_times, sweep_motion
+from snowlo.runtime.io import Scan, read_scan
+from snowlo.runtime.poses import read_poses
+from snowlo.sim.simulator import SimConfig, Simulator, write_sequence
+
+from .conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def skewed(tmp_path_factory):
+    """A fast drive (18-24 m/s) simulated as the sensor takes it, and the same drive without skew."""
+    root = tmp_path_factory.mktemp("skew")
+    cfg = SimConfig(frames=12, snow="none", seed=13, speed_range=(18.0, 24.0))
+    return write_sequence(root / "skewed", SimConfig(**{**cfg.__dict__, "skew": True})), write_sequence(root / "plain", cfg)
+
+
+def _times_scan(values, name="scan"):
+    rng = np.random.default_rng(0)
+    return Scan(rng.normal(0, 10, (len(values), 3)), rng.uniform(0, 1, len(values)), name=name, time=np.asarray(values, float), time_field="t")
+
+
+@pytest.mark.parametrize(
+    "values, unit, interval",
+    [
+        (np.linspace(0.0, 0.1, 1000), "s", 0.1),
+        (np.linspace(0.0, 100.0, 1000), "ms", 0.1),
+        (np.linspace(0.0, 1e5, 1000), "us", 0.1),
+        (np.linspace(0, 99_990_000, 1000).astype(np.uint32), "ns", 0.1),  # Ouster's t
+        (np.linspace(0.0, 1.0, 1000), "fraction of the sweep", 0.1),
+        (np.linspace(0.0, 0.05, 1000), "s", 0.05),  # a 20 Hz sensor
+        (np.linspace(0.0, 0.03, 1000), "s", 0.1),  # a partial scan: a third of a turn
+        (np.linspace(0.0, 0.1, 1000), "s", 0.5),  # key-frames at 2 Hz of a 10 Hz sensor
+    ],
+    ids=["s", "ms", "us", "ns", "fraction", "20hz", "partial", "keyframes"],
+)
+def test_the_unit_of_a_time_field_is_found_from_its_span_against_the_frame_interval(values, unit, interval):
+    seconds, how = point_times(_times_scan(values), interval)
+    assert how.unit == unit and how.clock == "offsets"
+    span = {"fraction of the sweep": interval}.get(unit, float(np.ptp(values)) * {"s": 1, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}.get(unit, 1))
+    assert np.nanmax(seconds) - np.nanmin(seconds) == pytest.approx(span, rel=1e-6)
+
+
+def test_clock_times_are_relative_to_the_stamp_where_it_lies_within_the_sweep():
+    stamp = 1_700_000_000.25
+    seconds, how = point_times(_times_scan(stamp + np.linspace(0.0, 0.1, 500)), 0.1, stamp_s=stamp)  # Hesai: epoch seconds
+    assert how.clock == "absolute" and how.reference == "the stamp (time 0)" and np.nanmin(seconds) == pytest.approx(0.0, abs=1e-6)
+    ns, how = point_times(_times_scan((stamp + np.linspace(0.0, 0.1, 500)) * 1e9), 0.1, stamp_s=stamp)  # Livox: epoch ns
+    assert how.unit == "ns" and how.clock == "absolute" and np.nanmax(ns) == pytest.approx(0.1, abs=1e-5)
+
+
+@pytest.mark.parametrize(
+    "values, stamp, reference, offset",
+    [
+        (np.linspace(0.0, 0.1, 101), "auto", "the stamp (time 0)", 0.0),  # Ouster: stamp at the start, times after it
+        (np.linspace(-0.1, 0.0, 101), "auto", "the stamp (time 0)", 0.0),  # Velodyne: stamp at the end, times before it
+        (np.linspace(-0.1, 0.0, 101), "start", "start", -0.1),
+        (np.linspace(0.0, 0.1, 101), "end", "end", 0.1),
+        (np.linspace(0.0, 0.1, 101), "middle", "middle", 0.05),
+        (np.linspace(0.02, 0.12, 101), "auto", "start", 0.02),  # time 0 outside the sweep: its start
+    ],
+)
+def test_the_reference_instant_follows_the_header_stamp_convention(values, stamp, reference, offset):
+    seconds, how = point_times(_times_scan(values), 0.1, stamp=stamp)
+    assert how.reference == reference and how.offset_s == pytest.approx(offset, abs=1e-9)
+    assert seconds[np.argmin(values)] == pytest.approx(values.min() - offset, abs=1e-9)  # relative to the reference
+
+
+def test_bad_point_times_are_dropped_with_a_warning_and_an_all_bad_scan_is_used_as_it_is():
+    values = np.linspace(0.0, 0.1, 1000)
+    values[10], values[20] = np.nan, 5.0  # NaN, and far beyond the frame interval
+    with pytest.warns(UserWarning, match="2 points with a time that is not finite or beyond the frame interval; dropped"):
+        seconds, _ = point_times(_times_scan(values), 0.1)
+    assert np.isnan(seconds[[10, 20]]).all() and np.isfinite(np.delete(seconds, [10, 20])).all()
+    scan = _times_scan(np.full(100, np.nan))
+    with pytest.warns(UserWarning, match="used without deskewing"):
+        assert point_times(scan, 0.1) == (None, None)
+    assert point_times(Scan(np.zeros((3, 3)), None), 0.1) == (None, None)  # no time field: as it is, no warning
+
+
+def test_deskewing_with_the_true_motion_recovers_the_simulators_sweep():
+    sim = Simulator(SimConfig(frames=4, snow="none", seed=21, speed_range=(20.0, 20.0), skew=True))
+    points, _, times = sim.timed_scan(1)
+    start, end = sim.trajectory[1], sim.trajectory[2]
+    fraction = times / 0.1  # the simulator's own column poses
+    relative = Rotation.from_matrix(start[:3, :3].T @ end[:3, :3]).as_rotvec()
+    rotations = start[:3, :3] @ Rotation.from_rotvec(fraction[:, None] * relative).as_matrix()
+    world = np.einsum("nij,nj->ni", rotations, points[:, :3].astype(np.float64)) + start[:3, 3] + fraction[:, None] * (end[:3, 3] - start[:3, 3])
+    step = np.linalg.inv(start) @ end
+    moved = deskew(points[:, :3], times.astype(np.float64), step, 0.1).astype(np.float64) @ start[:3, :3].T + start[:3, 3]
+    raw = points[:, :3].astype(np.float64) @ start[:3, :3].T + start[:3, 3]
+    assert np.linalg.norm(raw - world, axis=1).max() > 1.5  # 2 m of motion within the scan
+    assert np.linalg.norm(moved - world, axis=1).max() < 0.01  # deskewed: within 1 cm of where the points are
+
+
+def test_the_sweep_motion_is_the_mean_of_the_last_steps():
+    a, b = np.eye(4), np.eye(4)
+    a[:3, 3], b[:3, 3] = (1.0, 0.0, 0.0), (2.0, 0.0, 0.0)
+    b[:3, :3] = Rotation.from_euler("z", 4, degrees=True).as_matrix()
+    mean = sweep_motion([a, b])
+    assert np.allclose(mean[:3, 3], (1.5, 0.0, 0.0)) and Rotation.from_matrix(mean[:3, :3]).magnitude() == pytest.approx(np.radians(2.0))
+
+
+def test_every_reader_carries_the_time_field(tmp_path, skewed):
+    scan = read_scan(skewed[0] / "velodyne" / "000003.pcd")  # the simulator's skewed PCD: t in seconds
+    assert scan.time_field == "t" and 0.0 <= scan.time.min() and scan.time.max() < 0.1
+    rows = np.c_[scan.xyz, scan.intensity, scan.time].astype(np.float32)
+    np.save(tmp_path / "five.npy", rows)
+    assert np.allclose(read_scan(tmp_path / "five.npy").time, scan.time, atol=1e-7)
+    names = "".join(f"property float {n}\n" for n in ("x", "y", "z", "intensity", "time"))
+    (tmp_path / "a.ply").write_bytes(f"ply\nformat binary_little_endian 1.0\nelement vertex {len(rows)}\n{names}end_header\n".encode() + rows.tobytes())
+    ply = read_scan(tmp_path / "a.ply")
+    assert ply.time_field == "time" and np.allclose(ply.time, scan.time, atol=1e-7)
+    assert read_scan(skewed[1] / "velodyne" / "000003.bin").time is None  # no time field: None
+
+
+@pytest.mark.parametrize("layout, extra", [("ouster", ()), ("velodyne", ("--stamp", "start"))], ids=["ouster-t-ns", "velodyne-time-s"])
+def test_skewed_recordings_give_the_unskewed_drives_poses(exported_small, skewed, tmp_path, layout, extra):
+    pytest.importorskip("rosbags")
+    from snowlo.sim.recordings import write_recording
+
+    scans = [read_scan(p) for p in sorted((skewed[0] / "velodyne").iterdir())]
+    bag = write_recording(tmp_path / "bag", scans, np.arange(len(scans)) / 10, kind="ros2", layout=layout)
+    model = exported_small[1]
+    plain = run_cli("run", str(model), str(skewed[1]), "--out", str(tmp_path / "plain"), "--json")
+    ran = run_cli("run", str(model), str(bag), "--out", str(tmp_path / "bag-runs"), "--json", *extra)
+    raw = run_cli("run", str(model), str(bag), "--out", str(tmp_path / "raw-runs"), "--json", "--no-deskew", *extra)
+    assert plain.returncode == ran.returncode == raw.returncode == 0, ran.stderr
+    reference = read_poses(tmp_path / "plain" / "latest" / "poses_kitti.txt")
+    metadata = json.loads((tmp_path / "bag-runs" / "latest" / "metadata.json").read_text())
+    assert metadata["deskewing"]["point_times"]["unit"] == ("ns" if layout == "ouster" else "s")
+    assert metadata["deskewing"]["scans"] >= len(scans) - 3
+    error = {}
+    for name in ("bag-runs", "raw-runs"):
+        poses = read_poses(tmp_path / name / "latest" / "poses_kitti.txt")
+        error[name] = np.linalg.norm(poses[:, :3, 3] - reference[:, :3, 3], axis=1).max()
+    assert error["bag-runs"] < 0.15  # the stated tolerance: 15 cm over a 40 m drive at 20 m/s
+    tum = np.loadtxt(tmp_path / "bag-runs" / "latest" / "poses_tum.txt")[:, 0]
+    assert np.allclose(tum, np.arange(len(scans)) / 10, atol=1e-6)  # each pose at its scan's start
+
+
+def test_a_skewed_scan_with_a_dropped_time_field_is_used_as_it_is(exported_small, skewed, tmp_path):
+    out = run_cli("run", str(exported_small[1]), str(skewed[1]), "--out", str(tmp_path / "runs"), "--json")
+    assert out.returncode == 0 and json.loads(out.stdout)["deskewed_scans"] == 0
+    assert json.loads((tmp_path / "runs" / "latest" / "metadata.json").read_text())["deskewing"]["point_times"] is None
+
+
+def test_deskewed_scans_keep_their_other_fields():
+    scan = _times_scan(np.linspace(0.0, 0.1, 300))
+    seconds, _ = point_times(scan, 0.1)
+    step = np.eye(4)
+    step[:3, 3] = (2.0, 0.0, 0.0)
+    out = deskewed(scan, seconds, step, 0.1)
+    assert len(out.xyz) == 300 and np.array_equal(out.intensity, scan.intensity)
+    assert np.allclose(out.xyz[-1], scan.xyz[-1] + (2.0 * seconds[-1] / 0.1, 0, 0), atol=0.02)  # the last point moved by nearly the whole step
