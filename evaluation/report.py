@@ -28,6 +28,7 @@ class EvaluationSet:
     motion: str = "vehicle"  # how the sensor moves (sim.config.MOTIONS); "handheld": run as snowlo run --platform handheld
     skew: bool = False  # scans as the sensor takes them (per-point time)
     speed: tuple[float, float] | None = None  # m/s (None: the scene's)
+    lateral: float | None = None  # m/s^2 in corners (SimConfig.max_lateral_accel)
 
 
 EVALUATION_SETS = (
@@ -41,7 +42,16 @@ EVALUATION_SETS = (
     EvaluationSet("parking-heavy", "heavy snow, parking lot (held-out scene family)", "heavy", scene="parking", frames=150, held_out=True),
     EvaluationSet("handheld-street", "light snow, a handheld vlp16 walked along the street grid", "light", "vlp16", 150, held_out=True, motion="handheld"),
     EvaluationSet("indoor", "a handheld os1-128 walked through a building's floor", "none", "os1-128", 150, held_out=True, scene="indoor", motion="handheld"),
-    EvaluationSet("skewed", "skewed scans at 15-25 m/s on the street grid (90 deg turns)", "none", frames=150, held_out=True, skew=True, speed=(15.0, 25.0)),
+    EvaluationSet(
+        "skewed",
+        "skewed scans at up to 15-25 m/s on the street grid, slowing for its corners",
+        "none",
+        frames=150,
+        held_out=True,
+        skew=True,
+        speed=(15.0, 25.0),
+        lateral=4.0,
+    ),
 )
 
 
@@ -66,7 +76,15 @@ def evaluation_sequence(data_root: Path, chosen: EvaluationSet, seed: int, frame
     if (seq_dir / "poses.txt").is_file():
         return seq_dir
     cfg = SimConfig(
-        frames=count, snow=chosen.snow, seed=seed, sensor=chosen.sensor, scene=chosen.scene, motion=chosen.motion, skew=chosen.skew, speed_range=chosen.speed
+        frames=count,
+        snow=chosen.snow,
+        seed=seed,
+        sensor=chosen.sensor,
+        scene=chosen.scene,
+        motion=chosen.motion,
+        skew=chosen.skew,
+        speed_range=chosen.speed,
+        max_lateral_accel=chosen.lateral,
     )
     if chosen.step == 1:
         return write_sequence(seq_dir, cfg)

@@ -1,4 +1,4 @@
-"""SnowLO: the snowy-weather unsupervised LiDAR odometry network (paper section III), module by module.
+"""SnowLO, the snowy-weather unsupervised LiDAR odometry network (paper section III), module by module.
 
 Encoder (per frame, exported as one graph)
   FeaturePyramid   normals -> input conv -> non-local block at l0 -> PointConv down to l1..l3 (III-A)

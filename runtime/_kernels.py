@@ -296,6 +296,26 @@ def _run_buffers(cell_start, dims, reach):
     return np.empty(size, cell_start.dtype), np.empty(size, cell_start.dtype)
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _nearest_within(query, i, points, cell_start, origin, cell, dims, reach, max_distance, bound2, run_begin, run_end):
+    """Query point i's nearest point, searched shell by shell until no unsearched point can be nearer:
+    (squared distance, sorted position), (bound2, -1) for none within max_distance."""
+    qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+    fx, fy, fz, cx, cy, cz, first, last = _grid_cell(query, i, origin, cell, dims, reach)
+    best, best_j = bound2, -1  # what a point must beat: the bound, then the best so far
+    for r in range(first, last + 1):
+        runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
+        for t in range(runs):
+            for j in range(run_begin[t], run_end[t]):
+                d = _squared_distance(points, j, qx, qy, qz)
+                if d < best:
+                    best, best_j = d, j
+        outside = _outside(fx, fy, fz, cx, cy, cz, r, cell)
+        if (best_j >= 0 and best <= outside * outside) or outside >= max_distance:
+            break
+    return best, best_j
+
+
 @njit(cache=True, nogil=True)
 def grid_nearest_kernel(
     query: np.ndarray, points: np.ndarray, cell_start: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray, max_distance: float
@@ -308,21 +328,7 @@ def grid_nearest_kernel(
     run_begin, run_end = _run_buffers(cell_start, dims, reach)
     bound2 = np.float32(max_distance * max_distance)
     for i in range(count):
-        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
-        fx, fy, fz, cx, cy, cz, first, last = _grid_cell(query, i, origin, cell, dims, reach)
-        best = bound2  # what a point must beat: the bound, then the best so far
-        best_j = -1
-        for r in range(first, last + 1):
-            runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
-            for t in range(runs):
-                for j in range(run_begin[t], run_end[t]):
-                    d = _squared_distance(points, j, qx, qy, qz)
-                    if d < best:
-                        best = d
-                        best_j = j
-            outside = _outside(fx, fy, fz, cx, cy, cz, r, cell)
-            if (best_j >= 0 and best <= outside * outside) or outside >= max_distance:
-                break
+        best, best_j = _nearest_within(query, i, points, cell_start, origin, cell, dims, reach, max_distance, bound2, run_begin, run_end)
         if best_j >= 0:
             distance[i] = np.sqrt(best)
             nearest[i] = best_j
@@ -409,19 +415,7 @@ def refine_equations_kernel(
         wy = pose[1, 0] * source[i, 0] + pose[1, 1] * source[i, 1] + pose[1, 2] * source[i, 2] + pose[1, 3]
         wz = pose[2, 0] * source[i, 0] + pose[2, 1] * source[i, 1] + pose[2, 2] * source[i, 2] + pose[2, 3]
         warped32[0, 0], warped32[0, 1], warped32[0, 2] = wx, wy, wz
-        qx, qy, qz = warped32[0, 0], warped32[0, 1], warped32[0, 2]
-        fx, fy, fz, cx, cy, cz, first, last = _grid_cell(warped32, 0, origin, cell, dims, reach)
-        best, best_j = bound2, -1
-        for r in range(first, last + 1):
-            runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
-            for t in range(runs):
-                for j in range(run_begin[t], run_end[t]):
-                    d = _squared_distance(points, j, qx, qy, qz)
-                    if d < best:
-                        best, best_j = d, j
-            outside = _outside(fx, fy, fz, cx, cy, cz, r, cell)
-            if (best_j >= 0 and best <= outside * outside) or outside >= max_distance:
-                break
+        best, best_j = _nearest_within(warped32, 0, points, cell_start, origin, cell, dims, reach, max_distance, bound2, run_begin, run_end)
         if best_j < 0 or not np.sqrt(best) < max_distance:
             cost += base[i]
             continue

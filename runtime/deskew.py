@@ -1,14 +1,11 @@
 """Per-point time and motion compensation (deskewing) of a spinning LiDAR's scan (paper silent: KITTI is compensated).
 
 A scan is taken over a turn of the sensor (0.1 s at 10 Hz); while the vehicle moves, each point is measured in the
-sensor frame of its own instant. Here each point is moved to the scan's reference instant with the constant-velocity
-motion of the previous step, before anything else sees the scan:
-
-    the time field as stored -> seconds (the unit found from its span against the frame interval) -> relative to the
-    reference instant (``stamp``: where the time is 0, the sweep's start, end or middle) -> p_ref = S^(t / dt) p
-
-where S is the previous step (this scan's motion over dt, by constant velocity). Points with a time that is not
-finite or lies beyond the frame interval are dropped with a warning; a scan with no usable time is used as it is.
+sensor frame of its own instant. Each point is moved to the scan's reference instant before anything else sees it:
+time field -> seconds (unit from its span against the frame interval) -> relative to the reference instant
+(``stamp``: start, end or middle of the sweep) -> p_ref = S^(t / dt) p, with S the recent steps' mean motion.
+Points whose time is not finite or lies beyond the frame interval are dropped with a warning; a scan with no
+usable time is used as is.
 """
 
 from __future__ import annotations

@@ -34,6 +34,10 @@ class SimConfig:
     # each azimuth column taken at its own time as the sensor spins (0.1 s a turn) and moves: the scan is skewed, each
     # point carries its time since the scan started, and the pose written is the one at the scan's start
     skew: bool = False
+    # m/s^2: the driver slows for each corner so that v^2 * curvature stays under this (a careful driver: ~3-4;
+    # None: the speed ignores the corners, as the drives before this field did, which at rural speeds on the
+    # street grid's tight corners means turns no car can make)
+    max_lateral_accel: float | None = None
 
     def __post_init__(self):
         if self.snow not in SNOW_LEVELS:
@@ -50,6 +54,8 @@ class SimConfig:
             raise UsageError("frames and frame_step must be >= 1")
         if self.intensity_scale <= 0 or (self.sensor_height is not None and not 0.3 <= self.sensor_height <= 5.0):
             raise UsageError("intensity_scale must be > 0 and sensor_height within 0.3..5 m")
+        if self.max_lateral_accel is not None and not self.max_lateral_accel > 0:
+            raise UsageError(f"max_lateral_accel must be > 0 m/s^2 (or None), got {self.max_lateral_accel!r}")
 
     @property
     def speeds(self) -> tuple[float, float]:

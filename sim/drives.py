@@ -72,7 +72,10 @@ def follow_path(cfg: SimConfig, rng: np.random.Generator, pts: np.ndarray, terra
     t = np.arange(steps) * dt
     knots = rng.uniform(*cfg.speeds, size=max(2, steps // 40 + 2))
     speed = np.interp(t, np.linspace(0, t[-1] if steps > 1 else 1, len(knots)), knots)
-    s = np.concatenate([[0], np.cumsum(speed[:-1] * dt)]) + 5.0
+    if cfg.max_lateral_accel is None:
+        s = np.concatenate([[0], np.cumsum(speed[:-1] * dt)]) + 5.0
+    else:
+        s = _slowed_for_corners(speed, dt, s_path, pts, cfg.max_lateral_accel)
     x, y = np.interp(s, s_path, pts[:, 0]), np.interp(s, s_path, pts[:, 1])
     ahead = s + 1.0
     yaw = np.arctan2(np.interp(ahead, s_path, pts[:, 1]) - y, np.interp(ahead, s_path, pts[:, 0]) - x)
@@ -130,6 +133,25 @@ def handheld_walk(cfg: SimConfig, rng: np.random.Generator, pts: np.ndarray) -> 
         poses[i, :3, :3] = euler_zyx_to_matrix(roll[i], pitch[i], yaw[i]) @ tilt
         poses[i, :3, 3] = (x[i], y[i], z[i])
     return poses
+
+
+def _slowed_for_corners(speed: np.ndarray, dt: float, s_path: np.ndarray, pts: np.ndarray, lateral: float, longitudinal: float = 3.0) -> np.ndarray:
+    """Arc length at each 10 Hz step of a drive at ``speed`` (m/s) that keeps v^2 * curvature <= ``lateral`` m/s^2,
+    braking and speeding up at ``longitudinal`` m/s^2 at most (v^2 <= v_next^2 + 2 a ds, both ways along the path)."""
+    heading = np.unwrap(np.arctan2(np.diff(pts[:, 1]), np.diff(pts[:, 0])))
+    ds = np.maximum(np.diff(s_path), 1e-6)
+    curvature = np.abs(np.gradient(heading, np.cumsum(ds)))
+    curvature = np.convolve(curvature, np.ones(9) / 9, mode="same")  # over ~2 m of path
+    cap = np.sqrt(lateral / np.maximum(curvature, 1e-9))
+    for i in range(len(cap) - 2, -1, -1):  # brake early enough for the next corner
+        cap[i] = min(cap[i], np.sqrt(cap[i + 1] ** 2 + 2 * longitudinal * ds[i]))
+    for i in range(1, len(cap)):  # and leave it no faster than the car speeds up
+        cap[i] = min(cap[i], np.sqrt(cap[i - 1] ** 2 + 2 * longitudinal * ds[i - 1]))
+    s = np.empty(len(speed))
+    s[0] = 5.0
+    for i in range(1, len(speed)):
+        s[i] = s[i - 1] + min(speed[i - 1], np.interp(s[i - 1], s_path[:-1], cap)) * dt
+    return s
 
 
 def _fillet(pts: np.ndarray, radius: float, step: float = 0.25) -> np.ndarray:

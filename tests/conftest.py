@@ -3,6 +3,8 @@ needed), an exported small model, and the CLI run in-process."""
 
 from __future__ import annotations
 
+import json
+import shutil
 from dataclasses import dataclass
 
 import numpy as np
@@ -82,3 +84,19 @@ def run_cli(*args: str) -> CliResult:
     if result.exception is not None and not isinstance(result.exception, SystemExit):
         raise result.exception
     return CliResult(result.exit_code, result.stdout, result.stderr)
+
+
+@pytest.fixture
+def model_copy(exported_small, tmp_path):
+    """A copy of the small export that a test may edit."""
+    copy = tmp_path / "model"
+    shutil.copytree(exported_small[1], copy)
+    return copy
+
+
+def edit_manifest(model_dir, edit) -> None:
+    """Apply ``edit`` to the manifest.json of ``model_dir`` (a copy) and write it back."""
+    path = model_dir / "manifest.json"
+    manifest = json.loads(path.read_text())
+    edit(manifest)
+    path.write_text(json.dumps(manifest))

@@ -16,15 +16,7 @@ from snowlo.runtime.manifest import ModelDirError, open_model_dir, sha256_file
 from snowlo.runtime.odometry import Odometry
 from snowlo.sim.synthetic import scene_points
 
-from .conftest import run_cli
-
-
-@pytest.fixture
-def model_copy(exported_small, tmp_path):
-    _, model_dir = exported_small
-    copy = tmp_path / "model"
-    shutil.copytree(model_dir, copy)
-    return copy
+from .conftest import edit_manifest, run_cli
 
 
 @pytest.fixture
@@ -38,17 +30,10 @@ def scans(tmp_path):
     return folder
 
 
-def _edit_manifest(model_dir, edit) -> None:
-    path = model_dir / "manifest.json"
-    manifest = json.loads(path.read_text())
-    edit(manifest)
-    path.write_text(json.dumps(manifest))
-
-
 def test_the_bytes_that_were_hashed_are_the_bytes_that_are_loaded(model_copy):
     # the manifest points the encoder at an intact copy; the file the spec names is then tampered with
     shutil.copy(model_copy / "encoder.onnx", model_copy / "encoder_copy.onnx")
-    _edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file="encoder_copy.onnx"))
+    edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file="encoder_copy.onnx"))
     with open(model_copy / "encoder.onnx", "r+b") as f:
         f.seek(200)
         f.write(b"\xff" * 16)
@@ -60,7 +45,7 @@ def test_the_bytes_that_were_hashed_are_the_bytes_that_are_loaded(model_copy):
 
 @pytest.mark.parametrize("file", ["/etc/hostname", "../model/encoder.onnx", "sub/encoder.onnx", ".."])
 def test_graph_files_outside_the_folder_are_refused_before_reading(model_copy, scans, file):
-    _edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file=file))
+    edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file=file))
     with pytest.raises(ModelDirError, match="must be a plain file name inside"):
         open_model_dir(model_copy)
     out = run_cli("run", str(model_copy), str(scans), "--out", str(scans.parent / "runs"))
@@ -88,7 +73,7 @@ def test_a_link_out_of_the_folder_is_refused(model_copy, tmp_path):
     ],
 )
 def test_malformed_manifest_entries_are_one_line_errors(model_copy, scans, edit, message):
-    _edit_manifest(model_copy, edit)
+    edit_manifest(model_copy, edit)
     with pytest.raises(ModelDirError, match=message):
         open_model_dir(model_copy)
     out = run_cli("run", str(model_copy), str(scans), "--out", str(scans.parent / "runs"))
@@ -109,7 +94,7 @@ def test_graphs_with_external_data_are_refused(model_copy, tmp_path, where):
                     entry.value = "../outside-weights.bin"
         onnx.save_model(graph, model_copy / "flow_head3.onnx")
     digest = sha256_file(model_copy / "flow_head3.onnx")
-    _edit_manifest(model_copy, lambda m: m["graphs"]["flow_head3"].update(sha256=digest))
+    edit_manifest(model_copy, lambda m: m["graphs"]["flow_head3"].update(sha256=digest))
     with pytest.raises(ModelDirError, match=r"flow_head3\.onnx: onnxruntime cannot load this graph .*no external data"):
         Odometry(model_copy)
 

@@ -19,7 +19,7 @@ from snowlo.runtime.files import OutputExistsError, rename_no_replace
 from snowlo.runtime.manifest import ModelDirError, open_model_dir, sha256_file
 from snowlo.runtime.odometry import Odometry
 
-from .conftest import run_cli
+from .conftest import edit_manifest, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -27,20 +27,6 @@ def drive(tmp_path_factory):
     from snowlo.sim.simulator import SimConfig, write_sequence
 
     return write_sequence(tmp_path_factory.mktemp("drive") / "seq", SimConfig(frames=6, snow="none", seed=3))
-
-
-@pytest.fixture
-def model_copy(exported_small, tmp_path):
-    copy = tmp_path / "model"
-    shutil.copytree(exported_small[1], copy)
-    return copy
-
-
-def _edit(model_dir, edit) -> None:
-    path = model_dir / "manifest.json"
-    manifest = json.loads(path.read_text())
-    edit(manifest)
-    path.write_text(json.dumps(manifest))
 
 
 def _rehash(manifest) -> None:
@@ -70,7 +56,7 @@ def _refused(model_dir, drive, tmp_path, *words) -> str:
     ids=["mask-ratio", "zero-hash", "mask-ratio-rehashed", "cost-volume-k-rehashed"],
 )
 def test_a_model_directory_whose_config_was_edited_is_refused(model_copy, drive, tmp_path, edit, words):
-    _edit(model_copy, edit)
+    edit_manifest(model_copy, edit)
     _refused(model_copy, drive, tmp_path, *words)
 
 
@@ -83,7 +69,7 @@ def _swap(model_copy, a: str, b: str) -> None:
         for name in (a, b):
             m["graphs"][name]["sha256"] = sha256_file(model_copy / m["graphs"][name]["file"])
 
-    _edit(model_copy, fix)
+    edit_manifest(model_copy, fix)
 
 
 def test_graphs_that_do_not_match_the_spec_are_refused_when_the_directory_is_opened(model_copy, drive, tmp_path):
@@ -93,7 +79,7 @@ def test_graphs_that_do_not_match_the_spec_are_refused_when_the_directory_is_ope
 
 
 def test_the_encoder_entry_pointed_at_a_flow_head_is_refused(model_copy, drive, tmp_path):
-    _edit(model_copy, lambda m: m["graphs"]["encoder"].update(file="flow_head0.onnx", sha256=m["graphs"]["flow_head0"]["sha256"]))
+    edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update(file="flow_head0.onnx", sha256=m["graphs"]["flow_head0"]["sha256"]))
     _refused(model_copy, drive, tmp_path, "not the 'encoder' graph")
 
 
@@ -105,7 +91,7 @@ def test_a_graph_restamped_for_another_name_is_still_refused_by_its_tensors(mode
         if entry.key == "snowlo_graph":
             entry.value = "flow_head2"
     onnx.save(model, model_copy / "flow_head2.onnx")
-    _edit(model_copy, lambda m: m["graphs"]["flow_head2"].update(sha256=sha256_file(model_copy / "flow_head2.onnx")))
+    edit_manifest(model_copy, lambda m: m["graphs"]["flow_head2"].update(sha256=sha256_file(model_copy / "flow_head2.onnx")))
     with pytest.raises(ModelDirError, match="flow_head2.onnx: not the 'flow_head2' graph .* (input|output)"):
         Odometry(model_copy)
 
@@ -120,7 +106,7 @@ def test_a_graph_restamped_for_another_name_is_still_refused_by_its_tensors(mode
     ],
 )
 def test_parity_tolerances_are_numbers(model_copy, exported_small, tolerances, message):
-    _edit(model_copy, lambda m: m.update(parity_tolerances=tolerances))
+    edit_manifest(model_copy, lambda m: m.update(parity_tolerances=tolerances))
     with pytest.raises(ModelDirError, match=message):
         open_model_dir(model_copy)
     out = run_cli("parity", str(exported_small[0]), str(model_copy))

@@ -152,3 +152,13 @@ def test_scripts_hold_the_set_up_and_tools_the_development_tools_which_the_packa
     for package in PACKAGES:
         for file, names in imported(package).items():
             assert "tools" not in names, f"{package}/{file} imports tools/"
+
+
+def test_module_docstrings_say_what_and_why_in_ten_lines_at_most():
+    long = {}
+    for package in (*PACKAGES, "tools"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            text = ast.get_docstring(ast.parse(path.read_text())) or ""
+            if len(text.strip().splitlines()) > 10:
+                long[str(path.relative_to(ROOT))] = len(text.strip().splitlines())
+    assert not long, f"module docstrings over 10 lines: {long}"

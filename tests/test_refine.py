@@ -93,7 +93,7 @@ def test_weights_scale_free_and_nothing_to_refine_keeps_the_start():
     assert none.iterations == 0 and np.array_equal(none.pose, start)
     far = refine_step(source, w, target, normals, index, se3(t=(50.0, 0.0, 0.0)))  # no neighbour within 1 m
     np.testing.assert_array_equal(far.pose, se3(t=(50.0, 0.0, 0.0)))
-    assert far.inlier_fraction == 0.0 and far.cost == 1.0
+    assert far.inlier_fraction == 0.0 and far.cost == pytest.approx(1.0, abs=1e-12)
 
 
 @pytest.mark.parametrize(

@@ -184,3 +184,21 @@ def test_intensity_scale_and_sensor_height():
     assert kitti[:, 3].max() <= 1.0
     high, _ = Simulator(SimConfig(frames=2, snow="none", seed=7, sensor_height=2.6)).scan(1)
     assert fit_ground(high[:, :3])[3] == pytest.approx(2.6, abs=0.05)  # the road 2.6 m below the sensor
+
+
+def test_a_drive_with_a_lateral_limit_slows_for_its_corners_and_one_without_does_not():
+    from snowlo.sim.config import SimConfig
+    from snowlo.sim.drives import city_path, follow_path
+
+    def lateral_and_speed(limit):
+        cfg = SimConfig(frames=150, snow="none", seed=5, speed_range=(15.0, 25.0), max_lateral_accel=limit)
+        rng = np.random.default_rng(5)
+        poses = follow_path(cfg, rng, city_path(cfg, rng))
+        yaw_rate = np.abs(np.diff(np.unwrap(np.arctan2(poses[:, 1, 0], poses[:, 0, 0])))) / 0.1
+        speed = np.linalg.norm(np.diff(poses[:, :2, 3], axis=0), axis=1) / 0.1
+        return (speed * yaw_rate).max(), speed.min()
+
+    fast_lateral, fast_slowest = lateral_and_speed(None)
+    careful_lateral, careful_slowest = lateral_and_speed(4.0)
+    assert fast_lateral > 20.0 and fast_slowest > 14.0  # the old drives: tight corners at full speed
+    assert careful_lateral < 4.0 * 1.3 and careful_slowest < 8.0  # the yaw is sampled at 10 Hz: a little over the limit

@@ -1,5 +1,4 @@
 """Checkpoints through the deployed pipeline on the same development sequences: how an epoch is chosen.
-
     .venv/bin/python tools/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq SEQ_DIR ...] [--exports DIR]
 
 Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused while

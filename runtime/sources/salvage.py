@@ -5,9 +5,7 @@ A ROS 1 bag keeps its index at the end of the file and an MCAP file its summary 
 records, so here they are read front to back, as far as they are intact: each message of the
 wanted topic is located (file offset, or chunk + offset inside it), nothing more is decoded. A
 ROS 2 sqlite3 bag has no such mode: sqlite's journal rolls a torn write back, so a crashed recording
-stays a readable database; a truncated one is reported as damaged.
-
-Formats: ROS bag v2.0 (http://wiki.ros.org/Bags/Format/2.0), MCAP (https://mcap.dev/spec).
+stays a readable database; a truncated one is reported as damaged. Formats: ROS bag v2.0 (http://wiki.ros.org/Bags/Format/2.0), MCAP (https://mcap.dev/spec).
 """
 
 from __future__ import annotations
