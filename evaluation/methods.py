@@ -19,6 +19,7 @@ SNOWLO_VARIANTS = {
     "snowlo, mask off": DeploymentOptions(mask=False),
     "snowlo, no prior": DeploymentOptions(prior=False),
     "snowlo, no deskewing": DeploymentOptions(deskew=False),
+    "snowlo, deskewed again": DeploymentOptions(deskew_again=True),
     "snowlo, car platform": DeploymentOptions(platform="car"),
     "network + ground alignment": DeploymentOptions(guard=False, prior=False, refinement=None),
     "network only": DeploymentOptions(ground_alignment=False, guard=False, prior=False, refinement=None),
@@ -27,12 +28,16 @@ SNOWLO_VARIANTS = {
 BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity")  # KISS-ICP where installed
 METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
 CAR_BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
-REPORT_METHODS = (*(k for k in SNOWLO_VARIANTS if k not in ("snowlo, no deskewing", "snowlo, car platform")), *CAR_BASELINES)
+REPORT_METHODS = (*(k for k in SNOWLO_VARIANTS if k not in ("snowlo, no deskewing", "snowlo, deskewed again", "snowlo, car platform")), *CAR_BASELINES)
 HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement from the prior", "snowlo, mask off", "network only", *CAR_BASELINES)
 # a handheld or indoor set: the platform's deployment beside a car's limits and ground alignment
 PLATFORM_METHODS = ("snowlo (runtime)", "snowlo, car platform", "snowlo, no refinement", "network only", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
 # a skewed set: snowlo and KISS-ICP each with and without deskewing
-SKEW_METHODS = ("snowlo (runtime)", "snowlo, no deskewing", "network only", "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity")
+SKEW_METHODS = (
+    "snowlo (runtime)", "snowlo, deskewed again", "snowlo, no deskewing", "network only",
+    "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity",
+)  # fmt: skip
+UNSKEWED_METHODS = tuple(m for m in SKEW_METHODS if "deskew" not in m)  # nothing to deskew
 
 
 @dataclass

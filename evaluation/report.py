@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ..runtime.errors import UsageError
-from .methods import HELD_OUT_METHODS, PLATFORM_METHODS, REPORT_METHODS, SKEW_METHODS, MethodResult, compare_methods, plotted, result_cells
+from .methods import HELD_OUT_METHODS, PLATFORM_METHODS, REPORT_METHODS, SKEW_METHODS, UNSKEWED_METHODS, MethodResult, compare_methods, plotted, result_cells
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,7 @@ class EvaluationSet:
     skew: bool = False  # scans as the sensor takes them (per-point time)
     speed: tuple[float, float] | None = None  # m/s (None: the scene's)
     lateral: float | None = None  # m/s^2 in corners (SimConfig.max_lateral_accel)
+    methods: tuple[str, ...] = ()  # the rows of its table (empty: chosen by its kind, methods_for)
 
 
 EVALUATION_SETS = (
@@ -52,6 +53,17 @@ EVALUATION_SETS = (
         speed=(15.0, 25.0),
         lateral=4.0,
     ),
+    # the skewed set's drive with instantaneous scans: what deskewing should recover (the same seed, the same path)
+    EvaluationSet(
+        "unskewed",
+        "the skewed set's drive, its scans instantaneous (deskewing's oracle)",
+        "none",
+        frames=150,
+        held_out=True,
+        speed=(15.0, 25.0),
+        lateral=4.0,
+        methods=UNSKEWED_METHODS,
+    ),
 )
 
 
@@ -59,6 +71,8 @@ REPORT_START, REPORT_END = "<!-- accuracy-results:start -->", "<!-- accuracy-res
 
 
 def methods_for(chosen: EvaluationSet) -> tuple[str, ...]:
+    if chosen.methods:
+        return chosen.methods
     if chosen.skew:
         return SKEW_METHODS
     if chosen.motion == "handheld":

@@ -26,7 +26,7 @@ from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionLimits
 from .network import EncodedFrame, PairResult, coarse_to_fine, encode_frame, pyramid_level
 from .platforms import platform as platform_named
-from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, preprocess
+from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, ground_plane, preprocess
 from .refine import Refinement, RefinementCloud, motion_at_10m, refine_clouds, refinement_cloud
 from .sessions import GraphSession, InputError, session_options
 from .steps import StepPostprocess, StepRecord
@@ -165,6 +165,7 @@ class Odometry:
                 refined = self._refine_best(current, self.local_map.target(), self._starts(raw, prior, planes, coasted))
                 if self.deskew_again and frame.sweep is not None:  # the scan deskewed again by its own refined step
                     refined = self._refine_deskewed_again(current, refined, coasted)
+                    planes = current.frame.ground_plane, self._previous.frame.ground_plane
             t2 = time.perf_counter()
             record = self.postprocess(raw if refined is None else refined.pose, *planes, coasted=coasted)
             if refined is not None:
@@ -180,13 +181,15 @@ class Odometry:
         return self._world.copy()
 
     def _refine_deskewed_again(self, current: EncodedFrame, refined, coasted: np.ndarray | None):
-        """The scan's refinement cloud built again from its points deskewed by this pair's refined step (the motion
-        nearest in time to its sweep, where the first deskewing had only earlier steps), and refined again from there."""
+        """The scan's refinement cloud and ground plane built again from its points deskewed by this pair's refined
+        step (the motion nearest in time to its sweep, where the first deskewing had only earlier steps), and refined
+        again from there. Once: iterated, the step and the deskewing fed each other off (docs/accuracy.md)."""
         raw, seconds, interval = current.frame.sweep
         step = refined.pose if coasted is None else np.linalg.inv(coasted) @ refined.pose
         again = deskewed(raw, seconds, step, interval)
         mask_ratio = self.config.mask_ratio if self.config.use_mask else None
         current.frame.refinement_cloud = refinement_cloud(again.xyz, again.intensity, self.refinement, mask_ratio)
+        current.frame.ground_plane = ground_plane(again.xyz, self.preprocess_config)  # the alignment's, as deskewed
         return self.refine(current, self.local_map.target(), refined.pose)
 
     def _deskew_previous(self, motion: np.ndarray) -> None:

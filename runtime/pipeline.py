@@ -161,7 +161,7 @@ def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object]
     rate = sequence.frame_rate_hz if sequence is not None else None
     typical = 1.0 / rate if rate else DEFAULT_INTERVAL_S
 
-    def prepare(position):
+    def prepare(position, motion):
         item = items[position]
         t0 = time.perf_counter()
         scan = read(item)
@@ -169,18 +169,19 @@ def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object]
         interval = float(stamps[position] - stamps[position - 1]) if stamps is not None and position > 0 else typical
         stamp = float(stamps[position]) if stamps is not None else None
         try:
-            frame, timings = odometry.prepare_timed(scan, odometry.deskew_motion(), interval if interval > 0 else typical, stamp)
+            frame, timings = odometry.prepare_timed(scan, motion, interval if interval > 0 else typical, stamp)
         except UnusableScan as unusable:
             return item, unusable, {"read": read_ms}
         return item, frame, {"read": read_ms, **timings}
 
     if not overlap:
-        yield from map(prepare, range(len(items)))
+        for position in range(len(items)):
+            yield prepare(position, odometry.deskew_motion())
         return
     with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(prepare, 0)
+        pending = pool.submit(prepare, 0, odometry.deskew_motion())
         for following in [*range(1, len(items)), None]:
             current = pending.result()
-            if following is not None:
-                pending = pool.submit(prepare, following)
+            if following is not None:  # its deskewing motion taken here, before the current scan's step is added
+                pending = pool.submit(prepare, following, odometry.deskew_motion())
             yield current

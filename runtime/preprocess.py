@@ -80,6 +80,12 @@ class Preprocessed:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
+def ground_plane(xyz: np.ndarray, cfg: PreprocessConfig = PreprocessConfig()) -> np.ndarray | None:
+    """The ground plane ``preprocess`` fits: to the points between min_range and max_range."""
+    range2 = np.einsum("ij,ij->i", xyz, xyz)
+    return fit_ground(xyz[(range2 >= cfg.min_range**2) & (range2 <= cfg.max_range**2)], cfg.ground_fit)
+
+
 def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessConfig()) -> Preprocessed:
     t0 = time.perf_counter()
     timings: dict[str, float] = {}

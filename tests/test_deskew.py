@@ -163,3 +163,25 @@ def test_deskewed_scans_keep_their_other_fields():
     out = deskewed(scan, seconds, step, 0.1)
     assert len(out.xyz) == 300 and np.array_equal(out.intensity, scan.intensity)
     assert np.allclose(out.xyz[-1], scan.xyz[-1] + (2.0 * seconds[-1] / 0.1, 0, 0), atol=0.02)  # the last point moved by nearly the whole step
+
+
+def test_a_scan_deskewed_again_is_refined_and_ground_aligned_on_its_points_moved_by_the_step_given(exported_small, skewed):
+    from snowlo.runtime import Odometry
+    from snowlo.runtime.preprocess import ground_plane
+    from snowlo.runtime.refine import RefinedStep, refinement_cloud
+
+    odo = Odometry(exported_small[1], deskew_again=True)
+    scans = [read_scan(p) for p in sorted((skewed[0] / "velodyne").iterdir())[:2]]
+    odo.register(scans[0], 0.0)
+    first_step = np.eye(4)
+    first_step[0, 3] = 2.0  # 20 m/s forward: the motion the first deskewing used
+    current = odo.encode(odo.prepare(scans[1], first_step, 0.1, 0.1))
+    chosen = np.eye(4)
+    chosen[:3, :3], chosen[0, 3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix(), 1.6
+    odo._refine_deskewed_again(current, RefinedStep(chosen, 1, 1.0), None)
+    raw, seconds, interval = current.frame.sweep
+    expected = deskewed(raw, seconds, chosen, interval)
+    assert not np.allclose(expected.xyz, deskewed(raw, seconds, first_step, interval).xyz, atol=0.05)
+    np.testing.assert_allclose(current.frame.ground_plane, ground_plane(expected.xyz, odo.preprocess_config))
+    cloud = refinement_cloud(expected.xyz, expected.intensity, odo.refinement, odo.config.mask_ratio if odo.config.use_mask else None)
+    np.testing.assert_array_equal(current.frame.refinement_cloud.xyz, cloud.xyz)
