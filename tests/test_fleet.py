@@ -52,6 +52,7 @@ def test_a_fleet_runs_every_log_keeps_a_bad_one_apart_and_resumes(exported_small
     assert {r["key"]: r["t_rel"] for r in again["results"] if r["status"] == "done"} == {k: r["t_rel"] for k, r in done.items()}
 
 
+@pytest.mark.slow  # a second export and two fleet runs of both models: ~50 s
 def test_compare_runs_two_exports_side_by_side(exported_small, logs, tmp_path):
     import torch
 
