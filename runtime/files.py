@@ -57,8 +57,11 @@ def atomic_directory(path: str | os.PathLike, overwrite: bool = False) -> Iterat
     Refuses an existing non-empty ``path`` unless ``overwrite``: earlier results are never lost silently.
     """
     path = Path(path)
-    if path.exists() and (not path.is_dir() or any(path.iterdir())) and not overwrite:
+    if path.exists() and not path.is_dir():
+        raise OutputExistsError(f"{path}: is a file, not a folder; choose a new folder")
+    if path.exists() and any(path.iterdir()) and not overwrite:
         raise OutputExistsError(f"{path}: already exists and is not empty; choose a new folder or pass --force to replace it")
+    writable_folder(path.parent, "folder")  # a file on the way, or no right to write: said before any work
     path.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
     try:

@@ -153,6 +153,11 @@ def test_an_output_that_cannot_be_written_is_refused_before_the_first_frame(expo
     assert trained.returncode == 2 and "is a file" in trained.stderr
     parity = run_cli("parity", str(exported_small[0]), str(exported_small[1]), "--json", str(afile / "p.json"))
     assert parity.returncode == 2 and "is a file" in parity.stderr
+    into_and_under = [("simulate", str(afile), "--frames", "2"), ("simulate", str(afile / "seq"), "--frames", "2")]
+    for command in (*into_and_under, ("export", str(exported_small[0]), str(afile / "m"))):
+        out = run_cli(*command)
+        assert out.returncode == 2 and "afile: is a file, not a folder" in out.stderr, (command, out.stderr)
+    assert afile.read_text() == "mine"
 
 
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into a read-only folder")
