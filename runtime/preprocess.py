@@ -80,9 +80,10 @@ class Preprocessed:
     timings_ms: dict[str, float] = field(default_factory=dict)
 
 
-def ground_plane(xyz: np.ndarray, cfg: PreprocessConfig = PreprocessConfig()) -> np.ndarray | None:
-    """The ground plane ``preprocess`` fits: to the points between min_range and max_range."""
-    range2 = np.einsum("ij,ij->i", xyz, xyz)
+def ground_plane(xyz: np.ndarray, cfg: PreprocessConfig = PreprocessConfig(), range2: np.ndarray | None = None) -> np.ndarray | None:
+    """The ground plane of a scan: fitted to its points between min_range and max_range (``range2``: their squared
+    ranges, where the caller has them)."""
+    range2 = np.einsum("ij,ij->i", xyz, xyz) if range2 is None else range2
     return fit_ground(xyz[(range2 >= cfg.min_range**2) & (range2 <= cfg.max_range**2)], cfg.ground_fit)
 
 
@@ -115,7 +116,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     in_range = range2 <= cfg.max_range**2
     lap("crop")
     # ground removal
-    plane = fit_ground(raw[in_range], cfg.ground_fit)
+    plane = ground_plane(raw, cfg, range2)
     off_ground = np.abs(raw @ plane[:3] + plane[3]) >= cfg.ground_band if plane is not None else None
     lap("ground")
     keep, vox, vox_i = _surface_voxels(raw, intensity, in_range if off_ground is None else in_range & off_ground, cfg, lap)
