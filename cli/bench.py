@@ -115,7 +115,7 @@ def fleet_throughput(
     workers: int = typer.Option(2, "--workers", min=1, help="Ray tasks at once (one CPU and one graph thread each)."),
     as_json: bool = AS_JSON,
 ) -> None:
-    """snowlo fleet's frames per second over simulated drives, against the same runs one after another (all cores each)."""
+    """snowlo fleet's frames per second over simulated drives, against the same runs one after another (a process per drive, and one warm process)."""
     need("bench fleet", "fleet", "ray")
     need("bench fleet", "sim", "open3d")
     from snowlo.data import bundled_checkpoint

@@ -387,10 +387,10 @@ def point_scaling_rows(model_dir: Path, scans: list[Scan], counts: list[int], wo
 
 
 def fleet_against_sequential(model_dir: Path, root: Path, drives: int, frames: int, workers: int) -> dict:
-    """Frames per second of the drives run one after another (all cores each), and as a fleet of ``workers`` tasks of
-    one core each, on the same simulated drives and model; the ratio of the two (Ray's start-up included)."""
-    import time
-
+    """Frames per second over the same simulated drives and model, three ways: ``snowlo run`` once per drive, one
+    process after another (the shell loop a fleet replaces); the drives one after another in one warm process (all
+    cores each, the next scan prepared beside the graphs); and ``snowlo fleet`` with ``workers`` tasks of one core
+    each, Ray's start-up included. The ratios are the fleet's rate over each of the two."""
     from ..runtime.pipeline import RunOptions, run_sequence
     from ..sim.simulator import SimConfig, write_sequence
     from .fleet import FleetOptions, discover_logs, run_fleet
@@ -400,15 +400,26 @@ def fleet_against_sequential(model_dir: Path, root: Path, drives: int, frames: i
     logs = discover_logs([str(root / "drives")])
     t0 = time.perf_counter()
     for log in logs:
-        run_sequence(model_dir, log, root / "sequential", options=RunOptions())
-    sequential = time.perf_counter() - t0
+        cmd = [sys.executable, "-m", "snowlo", "run", str(model_dir), str(log), "--out", str(root / "shell-loop")]
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+    shell_loop = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for log in logs:
+        run_sequence(model_dir, log, root / "one-process", options=RunOptions())
+    one_process = time.perf_counter() - t0
     fleet = run_fleet(model_dir, logs, root / "fleet", FleetOptions(threads=1, cpus=workers))
     total = drives * frames
+    fleet_fps = fleet.frames / fleet.wall_s
     return {
         "frames": total,
-        "sequential_s": sequential,
-        "sequential_fps": total / sequential,
-        "fleet_s": fleet.wall_s,
-        "fleet_fps": fleet.frames / fleet.wall_s,
-        "fleet / sequential": (fleet.frames / fleet.wall_s) / (total / sequential),
+        "snowlo run per drive, one after another: s": shell_loop,
+        "snowlo run per drive, one after another: fps": total / shell_loop,
+        "one process, drives one after another: s": one_process,
+        "one process, drives one after another: fps": total / one_process,
+        "snowlo fleet: s": fleet.wall_s,
+        "snowlo fleet: fps": fleet_fps,
+        "fleet / snowlo run per drive": fleet_fps / (total / shell_loop),
+        "fleet / one process": fleet_fps / (total / one_process),
     }

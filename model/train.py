@@ -302,7 +302,10 @@ def start_run(
     if init is not None:
         model = load_checkpoint(init)
         if model_config is not None and model_config != model.config:
-            raise UsageError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's")
+            # no weight depends on the point counts, so a run may fine-tune at another N0 (4096 -> 8192)
+            if dataclasses.replace(model_config, points_per_level=model.config.points_per_level) != model.config:
+                raise UsageError(f"{init}: its model config differs from the one given; fine-tuning keeps the checkpoint's but for points_per_level")
+            model.config = model_config
     else:
         model = SnowLO(model_config or ModelConfig())
     return _placed(RunState(model, train_config, None, None, history=[]), place)

@@ -108,3 +108,14 @@ def test_a_node_killed_mid_run_has_its_logs_retried_on_the_other(exported_small,
     assert killed and all(r.status == "done" for r in stormy.results)
     table = lambda run: sorted((r.key, r.frames, r.t_rel, r.r_rel, r.ate, r.replaced) for r in run.results)  # noqa: E731
     assert table(stormy) == table(calm)  # the summary is complete and the same as the undisturbed run's
+
+
+@pytest.mark.slow  # two drives run three ways (two of them in child processes): ~40 s
+def test_the_fleet_bench_times_the_same_drives_three_ways(exported_small):
+    _, model = exported_small
+    out = run_cli("bench", "fleet", "--model-dir", str(model), "--drives", "2", "--frames", "5", "--workers", "2", "--json")
+    figures = _summary(out)
+    assert out.returncode == 0 and figures["frames"] == 10
+    for how in ("snowlo run per drive, one after another", "one process, drives one after another", "snowlo fleet"):
+        assert figures[f"{how}: s"] > 0 and figures[f"{how}: fps"] == pytest.approx(10 / figures[f"{how}: s"])
+    assert figures["fleet / one process"] == pytest.approx(figures["snowlo fleet: fps"] / figures["one process, drives one after another: fps"])

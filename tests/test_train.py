@@ -73,6 +73,12 @@ def test_fine_tuning_starts_from_the_given_weights(data, tmp_path):
     a, b = load_checkpoint(start).state_dict(), load_checkpoint(tmp_path / "tune" / "last.pt").state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)  # lr 0: the weights are exactly the initial ones
     assert len(tuned) == 1
+    # another N0 (no weight depends on it) is a fine-tune the checkpoint records; another width is not
+    denser = dataclasses.replace(TINY, points_per_level=tuple(2 * n for n in TINY.points_per_level))
+    train([seq], tmp_path / "denser", denser, cfg, init=start)
+    assert load_checkpoint(tmp_path / "denser" / "last.pt").config == denser
+    with pytest.raises(ValueError, match="but for points_per_level"):
+        train([seq], tmp_path / "wider", dataclasses.replace(TINY, weightnet_width=TINY.weightnet_width + 1), cfg, init=start)
 
 
 def test_non_finite_steps_are_skipped_without_an_update_and_a_diverged_run_stops_by_name(data, tmp_path):

@@ -1,16 +1,29 @@
 #!/usr/bin/env bash
-# Start, or resume, the training run of configs/recipe.toml, kept in the tracked folder training-run/
+# Start, or resume, a stage of the next checkpoint's training run, kept in the tracked folder training-run/
 # (last.pt with optimiser, scheduler and history; train_log.csv; command.txt), under nohup and nice.
 # Epoch checkpoints go to data/epochs/ (ignored), prepared frames to data/cache/.
-#   bash tools/train_recipe.sh            start, or resume where training-run/last.pt is
+#   bash tools/train_recipe.sh                   stage 1, configs/recipe.toml (N0 = 4096): start or resume
+#   bash tools/train_recipe.sh recipe-finetune   stage 2, configs/recipe-finetune.toml (N0 = 8192): starts from
+#                                                stage 1's final state (commit STAGE1_COMMIT), or resumes
 set -euo pipefail
 cd "$(dirname "$0")/.."
+stage=${1:-recipe}
+STAGE1_COMMIT=7afe157  # training-run/ after stage 1's 30th epoch
+[ -f "configs/$stage.toml" ] || { echo "train_recipe.sh: no configs/$stage.toml (stages: recipe, recipe-finetune)" >&2; exit 2; }
 D=data/recipe
 train=(); for s in "$D"/sim-1??-* "$D"/*-train; do train+=("$s"); done
 val=(--val "$D/sim-val-200" --val "$D/sim-val-201-rural" --val "$D/kitti-urban-val" --val "$D/radiate-fog-val" --val "$D/snowy-kitti-val")
-cmd=(.venv/bin/snowlo train "${train[@]}" "${val[@]}" --config configs/recipe.toml --out training-run --epoch-dir data/epochs --cache data/cache --device cpu)
-[ -f training-run/last.pt ] && cmd+=(--resume)
-mkdir -p training-run
+cmd=(.venv/bin/snowlo train "${train[@]}" "${val[@]}" --config "configs/$stage.toml" --out training-run --epoch-dir "data/epochs/$stage" --cache data/cache --device cpu)
+mkdir -p training-run data
+if [ -f training-run/last.pt ] && grep -q -- "--config configs/$stage.toml" training-run/command.txt; then
+  cmd+=(--resume)
+elif [ "$stage" = recipe-finetune ]; then
+  # stage 1's state leaves the run folder (its weights stay in the history at STAGE1_COMMIT, its log beside)
+  git show "$STAGE1_COMMIT:training-run/last.pt" > data/recipe-stage1.pt
+  git show "$STAGE1_COMMIT:training-run/train_log.csv" > training-run/stage1_log.csv
+  rm -f training-run/last.pt training-run/train_log.csv
+  cmd+=(--init data/recipe-stage1.pt)
+fi
 printf '%q ' "${cmd[@]}" > training-run/command.txt; echo >> training-run/command.txt
 echo "$(date -u +%FT%TZ) $(git rev-parse --short HEAD) ${cmd[*]}" >> training-run/starts.log
 nohup nice -n 10 "${cmd[@]}" >> training-run/train.out 2>&1 &
