@@ -11,7 +11,7 @@ literal algorithm; ties go to the smaller index, as ``numpy.argmax``.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, nogil=True)
@@ -390,16 +390,12 @@ def deskew_kernel(xyz: np.ndarray, which: np.ndarray, rotations: np.ndarray, shi
     return out
 
 
-@njit(cache=True, nogil=True)
-def refine_equations_kernel(
-    source: np.ndarray, base: np.ndarray, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, cell_start: np.ndarray,
+@njit(cache=True, nogil=True, inline="always")
+def _refine_equations_span(
+    lo: int, hi: int, source: np.ndarray, base: np.ndarray, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, cell_start: np.ndarray,
     origin: np.ndarray, cell: float, dims: np.ndarray, max_distance: float, k2: float,
 ) -> tuple[np.ndarray, np.ndarray, float, int]:  # fmt: skip
-    """One refinement iteration in one pass (refine.py): each source point warped by ``pose``, its nearest target
-    point within max_distance (the grid search of grid_nearest_kernel; ``points`` and ``normals`` in the grid's
-    sorted order), the residual r = n . (T p - q), the Geman-McClure weight base (k2 / (k2 + r^2))^2, summed into
-    the point-to-plane normal equations (solver.py). Returns (A (6, 6), b (6,), the weighted Geman-McClure cost
-    (1 for no neighbour), the count of points with a neighbour)."""
+    """refine_equations_kernel's sums over source points lo..hi-1, in order."""
     a = np.zeros((6, 6))
     b = np.zeros(6)
     h = np.empty(6)
@@ -408,7 +404,7 @@ def refine_equations_kernel(
     run_begin, run_end = _run_buffers(cell_start, dims, reach)
     bound2 = np.float32(max_distance * max_distance)
     cost, near = 0.0, 0
-    for i in range(source.shape[0]):
+    for i in range(lo, hi):
         if not base[i] > 0:  # never used
             continue
         wx = pose[0, 0] * source[i, 0] + pose[0, 1] * source[i, 1] + pose[0, 2] * source[i, 2] + pose[0, 3]
@@ -433,4 +429,37 @@ def refine_equations_kernel(
     for p in range(6):
         for q in range(p):
             a[p, q] = a[q, p]
+    return a, b, cost, near
+
+
+REFINE_CHUNKS = 32  # fixed: the sums, and so the steps, are the same on any number of threads
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def refine_equations_kernel(
+    source: np.ndarray, base: np.ndarray, pose: np.ndarray, points: np.ndarray, normals: np.ndarray, cell_start: np.ndarray,
+    origin: np.ndarray, cell: float, dims: np.ndarray, max_distance: float, k2: float,
+) -> tuple[np.ndarray, np.ndarray, float, int]:  # fmt: skip
+    """One refinement iteration in one pass (refine.py): each source point warped by ``pose``, its nearest target
+    point within max_distance (the grid search of grid_nearest_kernel; ``points`` and ``normals`` in the grid's
+    sorted order), the residual r = n . (T p - q), the Geman-McClure weight base (k2 / (k2 + r^2))^2, summed into
+    the point-to-plane normal equations (solver.py). Returns (A (6, 6), b (6,), the weighted Geman-McClure cost
+    (1 for no neighbour), the count of points with a neighbour). REFINE_CHUNKS spans of the points run on numba's
+    threads (numba.set_num_threads), their sums added in span order."""
+    n = source.shape[0]
+    parts_a = np.zeros((REFINE_CHUNKS, 6, 6))
+    parts_b = np.zeros((REFINE_CHUNKS, 6))
+    parts_cost = np.zeros(REFINE_CHUNKS)
+    parts_near = np.zeros(REFINE_CHUNKS, np.int64)
+    for c in prange(REFINE_CHUNKS):
+        a, b, cost, near = _refine_equations_span(
+            c * n // REFINE_CHUNKS, (c + 1) * n // REFINE_CHUNKS, source, base, pose, points, normals, cell_start, origin, cell, dims, max_distance, k2
+        )
+        parts_a[c], parts_b[c], parts_cost[c], parts_near[c] = a, b, cost, near
+    a, b, cost, near = np.zeros((6, 6)), np.zeros(6), 0.0, 0
+    for c in range(REFINE_CHUNKS):
+        a += parts_a[c]
+        b += parts_b[c]
+        cost += parts_cost[c]
+        near += parts_near[c]
     return a, b, cost, near

@@ -30,7 +30,7 @@ from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, ground_
 from .refine import Refinement, RefinementCloud, motion_at_10m, refine_clouds, refinement_cloud
 from .sessions import GraphSession, InputError, session_options
 from .steps import StepPostprocess, StepRecord
-from .threads import SINGLE_THREADED_BLAS
+from .threads import SINGLE_THREADED_BLAS, kernel_threads, thread_count
 
 DEFAULT_INTERVAL_S = 0.1  # between scans without stamps: KITTI's 10 Hz
 DESKEW_STEPS = 4  # the steps whose mean motion deskews the next scan (deskew.sweep_motion)
@@ -79,7 +79,8 @@ class Odometry:
             n = self.config.points_per_level
             self.config = dataclasses.replace(self.config, points_per_level=tuple(max(1, points_l0 * p // n[0]) for p in n))
         self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
-        options = session_options(threads)
+        self.threads = thread_count(threads)  # the graphs' and the refinement kernel's
+        options = session_options(self.threads)
         self.sessions = {
             name: GraphSession(self.model_dir.graph_path(name), self.model_dir.graph_bytes[name], spec, options, self.model_dir.config_hash)
             for name, spec in self.model_dir.specs.items()
@@ -277,7 +278,7 @@ class Odometry:
         target_cloud = target if isinstance(target, RefinementCloud) else target.frame.refinement_cloud
         if source.frame.refinement_cloud is None or target_cloud is None:
             raise ValueError("refine: a frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
-        with SINGLE_THREADED_BLAS:  # threads.py
+        with SINGLE_THREADED_BLAS, kernel_threads(self.threads):  # threads.py
             return refine_clouds(source.frame.refinement_cloud, target_cloud, start, self.refinement or Refinement())
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None, finest_level: int = 0) -> PairResult:

@@ -1,5 +1,6 @@
-"""Who uses the two cores: onnxruntime's pool for the graphs, OpenMP (pykdtree) for the kd-trees, and numpy's
-BLAS at one thread while snowlo's own code runs (threadpoolctl; the caller's numpy is left as it was).
+"""Who uses the two cores: onnxruntime's pool for the graphs, OpenMP (pykdtree) for the kd-trees, numba's
+threads for the refinement's kernel (as many as the graphs), and numpy's BLAS at one thread while snowlo's own
+code runs (threadpoolctl; the caller's numpy is left as it was).
 
 The host's BLAS calls are skinny products that gain nothing from a second thread, while OpenBLAS's threads
 busy-wait after each call and take a core from the kd-trees and the graphs. The thread count is one global
@@ -12,7 +13,10 @@ from __future__ import annotations
 import os
 import threading
 import warnings
+from collections.abc import Iterator
+from contextlib import contextmanager
 
+import numba
 from threadpoolctl import ThreadpoolController
 
 from .errors import UsageError
@@ -61,4 +65,20 @@ def thread_count(threads: int | None) -> int:
     return threads
 
 
-__all__ = ["SINGLE_THREADED_BLAS", "SingleThreadedBlas", "thread_count"]
+_PARALLEL_KERNEL = threading.Lock()  # one parallel kernel at a time: numba's workqueue layer (no OpenMP, no TBB) aborts on two
+
+
+@contextmanager
+def kernel_threads(threads: int) -> Iterator[None]:
+    """numba's parallel kernels on ``threads`` threads (at most its pool's) inside, the caller's count after
+    (numba keeps it per calling thread); other threads wait to launch theirs until this block ends."""
+    with _PARALLEL_KERNEL:
+        before = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+        try:
+            yield
+        finally:
+            numba.set_num_threads(before)
+
+
+__all__ = ["SINGLE_THREADED_BLAS", "SingleThreadedBlas", "kernel_threads", "thread_count"]

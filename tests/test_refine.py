@@ -216,3 +216,37 @@ def test_two_starts_this_close_are_refined_once(exported_small):
     assert [s is apart for s in both._starts(apart, prior)] == [True, False]
     assert len(Odometry(model_dir, threads=1, refinement=Refinement(same_start_m=0.0))._starts(close, prior)) == 2
     assert [s is prior for s in Odometry(model_dir, threads=1, refinement=Refinement(starts="prior"))._starts(close, prior)] == [True]
+
+
+def test_the_kernel_sums_the_literal_equations_the_same_on_any_number_of_threads():
+    from snowlo.runtime._kernels import refine_equations_kernel
+    from snowlo.runtime.threads import kernel_threads
+
+    rng = np.random.default_rng(4)
+    true = se3(rx=0.01, rz=0.05, t=(0.8, 0.1, 0.0))
+    source, target, normals = pair(true, rng, n=3000)
+    start, k2 = se3(rz=0.01, t=(0.1, -0.05, 0.02)) @ true, 0.3**2
+    index = NearestIndex(target, 1.0)
+    sorted_normals = np.ascontiguousarray(normals[index.order], dtype=np.float32)
+    args = (source, np.ones(len(source)), start, index.points, sorted_normals, index.cell_start, index.origin, index.cell, index.dims, 1.0, k2)
+    with kernel_threads(1):
+        one = refine_equations_kernel(*args)
+    with kernel_threads(2):
+        two = refine_equations_kernel(*args)
+    assert all(np.array_equal(x, y) for x, y in zip(one, two))  # fixed spans, summed in order: bit for bit
+    # the literal sums: brute-force nearest target point, residual along its normal, Geman-McClure weight
+    warped = transform_points(start, source)
+    distance = np.linalg.norm(warped[:, None, :] - target[None, :, :], axis=2)
+    nearest = distance.argmin(axis=1)
+    near = distance[np.arange(len(warped)), nearest] < 1.0
+    n, q, p = normals[nearest][near], target[nearest][near], warped[near]
+    residual = np.einsum("ij,ij->i", n, p - q)
+    weight = (k2 / (k2 + residual**2)) ** 2
+    h = np.hstack([np.cross(p, n), n])
+    a, b, cost, count = one
+    assert count == near.sum()
+    literal_a, literal_b = (h * weight[:, None]).T @ h, -(h * (weight * residual)[:, None]).sum(axis=0)
+    # the kernel's target points and normals are float32: agreement to their precision, of the largest entry
+    np.testing.assert_allclose(a, literal_a, rtol=1e-5, atol=1e-6 * np.abs(literal_a).max())
+    np.testing.assert_allclose(b, literal_b, rtol=1e-5, atol=1e-6 * np.abs(literal_b).max())
+    assert cost == pytest.approx((~near).sum() + np.sum(residual**2 / (k2 + residual**2)), rel=1e-6)
