@@ -49,3 +49,14 @@ def test_each_checkpoint_is_exported_once_and_scored_on_every_sequence(tmp_path,
     save_checkpoint(model, changed)
     assert script.exported(changed, exports) == manifest.parent
     assert json.loads(manifest.read_text())["checkpoint"]["sha256"] == sha256_file(changed)  # exported again, not reused
+
+    # the gates: the first checkpoint is today's, the changed one the candidate; the exit code is their verdict
+    gate_command = [*command[:2], str(checkpoint), str(changed), *command[3:], "--gate", f"--json={tmp_path / 'gate.json'}"]
+    gated = subprocess.run(gate_command, capture_output=True, text=True, timeout=900)
+    verdicts = [line for line in gated.stdout.splitlines() if line.startswith(f"gate {changed}: ")]
+    # the fixture's attention weight decayed to a denormal (conftest), and so its partner's gradient is zero
+    assert len(verdicts) == 3 and "every weight alive: FAIL (encoder.ppwp.mpwp.w_q2.weight (max |w| 2.8e-37)" in verdicts[0], gated.stdout + gated.stderr
+    assert "mpwp.w_k2.weight (0.0e+00 vs median" in verdicts[0] and gated.returncode == 1
+    figures = json.loads((tmp_path / "gate.json").read_text())
+    alone = {c: [figures[str(c)][d]["network only"]["t_rel"] for d in ("drive44", "drive45")] for c in (checkpoint, changed)}
+    assert verdicts[1].endswith("pass") == all(new < old for new, old in zip(alone[changed], alone[checkpoint]))

@@ -9,14 +9,9 @@ import pytest
 import torch
 
 from snowlo.model import ModelConfig, SnowLO
-from snowlo.model.inputs import FrameInputs
-from snowlo.model.loss import point_to_plane_loss
-from snowlo.model.pairs import PairDataset
+from snowlo.model.health import gradient_rms, weak_gradients
 from snowlo.model.train import TrainConfig, train
-from snowlo.runtime.sources import open_sequence
 from snowlo.sim.simulator import SimConfig, write_sequence
-
-VANISHING = 1e-5  # a gradient this many times smaller than the model's median gradient carries no signal
 
 
 @pytest.fixture(scope="module")
@@ -24,34 +19,24 @@ def drive(tmp_path_factory):
     return write_sequence(tmp_path_factory.mktemp("grad") / "drive", SimConfig(frames=4, snow="heavy", seed=41))
 
 
-def gradient_rms(config: ModelConfig, drive) -> dict[str, float]:
+def gradients_of(config: ModelConfig, drive) -> dict[str, float]:
     torch.manual_seed(0)
-    model = SnowLO(config)
-    pair = PairDataset([open_sequence(drive)], config)[1]
-    source, target = FrameInputs.from_frames([pair.source]), FrameInputs.from_frames([pair.target])
-    out = model(source, target)
-    point_to_plane_loss(out.level_poses, source.xyz, target.xyz, target.normals, model.neighbour_search).backward()
-    return {name: (p.grad.pow(2).mean().sqrt().item() if p.grad is not None else 0.0) for name, p in model.named_parameters()}
-
-
-def weak(rms: dict[str, float]) -> list[str]:
-    median = torch.tensor(list(rms.values())).median().item()
-    return [f"{name} ({value:.1e} vs median {median:.1e})" for name, value in rms.items() if not value > VANISHING * median]
+    return gradient_rms(SnowLO(config), drive)
 
 
 @pytest.mark.slow
 def test_every_parameter_of_the_default_model_gets_a_gradient_on_a_real_layout_pair(drive):
-    rms = gradient_rms(ModelConfig(), drive)  # a full hdl64-layout scan, 8192 points at l0
-    assert not weak(rms), weak(rms)
+    rms = gradients_of(ModelConfig(), drive)  # a full hdl64-layout scan, 8192 points at l0
+    assert not weak_gradients(rms), weak_gradients(rms)
     assert any(name.startswith("encoder.ppwp.mpwp.w_q2") for name in rms)  # MPWP's attention is among them
 
 
 def test_the_checker_sees_the_dead_attention_of_the_architecture_before_the_fix(drive):
     # the same check on the architecture of the first shipped checkpoint: its attention gets no signal
-    rms = gradient_rms(ModelConfig.small(attention_prenorm=False), drive)
-    dead = weak(rms)
+    rms = gradients_of(ModelConfig.small(attention_prenorm=False), drive)
+    dead = weak_gradients(rms)
     assert any("mpwp.w_q2" in d for d in dead) and any("non_local.key.bias" in d for d in dead), dead
-    assert not weak(gradient_rms(ModelConfig.small(), drive))  # and none with it, on the small model too
+    assert not weak_gradients(gradients_of(ModelConfig.small(), drive))  # and none with it, on the small model too
 
 
 @pytest.mark.parametrize(("optimiser", "collapses"), [("adamw", False), ("adam", True)])

@@ -1,12 +1,15 @@
-"""Checkpoints through the deployed pipeline on the same development sequences: how an epoch is chosen.
-    .venv/bin/python tools/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq SEQ_DIR ...] [--exports DIR]
+"""Checkpoints through the deployed pipeline on the same sequences: how an epoch is chosen, and the shipping gates.
+    .venv/bin/python tools/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq ...] [--exports DIR]
+    .venv/bin/python tools/compare_checkpoints.py TODAY.pt CANDIDATE.pt... --held-out DATA --gate [--json OUT]
 
-Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused while
-the manifest's checkpoint sha256 matches the file: a last.pt that has moved on is exported again) and run over every SEQ_DIR (simulated, with ground truth) as
-``snowlo run`` deploys it and as the network alone. Prints t_rel % / r_rel deg/100 m and the motion
-guard's replacements per checkpoint and sequence, then each checkpoint's mean deployed t_rel, the rule
-by which the shipped epoch was chosen (docs/accuracy.md, "Which epoch is shipped"). The sequences
-must be ones the report never uses (e.g. val-200 and seeds 906 / 960, not the report's seed 909).
+Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused while the
+manifest's checkpoint sha256 matches the file: a last.pt that has moved on is exported again) and run over every
+sequence (simulated, with ground truth) as ``snowlo run`` deploys it and as the network alone; prints t_rel % /
+r_rel deg/100 m and the guard's replacements, then each checkpoint's mean deployed t_rel. ``--seq`` sequences must
+be ones the report never uses (e.g. seeds 906 / 960); ``--held-out DATA`` adds the report's held-out sets (seed 909,
+simulated into DATA once, each with its platform). ``--gate``: the first checkpoint is today's, and each other one
+is held to the shipping gates (docs/accuracy.md, "Gates"): every weight alive, the network alone better (lower
+t_rel) than today's on every sequence, the deployed runtime no worse (within DEPLOYED_SLACK).
 """
 
 from __future__ import annotations
@@ -14,13 +17,17 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 from pathlib import Path
 
 from snowlo.evaluation import methods
+from snowlo.evaluation.report import EVALUATION_SETS, evaluation_sequence
 from snowlo.export.exporter import export_model
 from snowlo.runtime.manifest import MANIFEST_NAME, sha256_file
 
 ROWS = ("snowlo (runtime)", "network only")
+DEPLOYED_SLACK = 0.005  # t_rel percentage points: "no worse" allows the last printed digit's rounding
+GATE_SEED, GATE_FRAMES = 909, 300  # the report's
 
 
 def exported(checkpoint: Path, exports: Path) -> Path:
@@ -31,22 +38,71 @@ def exported(checkpoint: Path, exports: Path) -> Path:
     return export_model(checkpoint, out, overwrite=True)  # none yet, or graphs of an earlier state of this file
 
 
+def sequences(args) -> list[tuple[str, Path, str]]:
+    """(name, folder, platform) of every sequence: the --seq ones, then the report's held-out sets."""
+    chosen = [(seq.name, seq, "car") for seq in args.sequences]
+    if args.held_out is not None:
+        for held_out in (s for s in EVALUATION_SETS if s.held_out):
+            seq = evaluation_sequence(args.held_out, held_out, GATE_SEED, GATE_FRAMES)
+            chosen.append((held_out.key, seq, "handheld" if held_out.motion == "handheld" else "car"))
+    return chosen
+
+
+def weights_alive(checkpoint: Path, drive: Path) -> list[str]:
+    """What the gate's weight check finds wrong with ``checkpoint`` (model/health.py): empty when all is alive."""
+    from snowlo.model import load_checkpoint
+    from snowlo.model.health import dead_weights, gradient_rms, weak_gradients
+
+    model = load_checkpoint(checkpoint)
+    return dead_weights(model) + weak_gradients(gradient_rms(model, drive))
+
+
+def gate(today: Path, candidate: Path, table: dict, problems: list[str]) -> bool:
+    """Print the candidate's gate verdicts against ``today``; True when it passes every one."""
+    rows = table[str(candidate)]
+    base = table[str(today)]
+    worse_alone = [name for name, r in rows.items() if not r["network only"]["t_rel"] < base[name]["network only"]["t_rel"]]
+    worse_deployed = [name for name, r in rows.items() if r["snowlo (runtime)"]["t_rel"] > base[name]["snowlo (runtime)"]["t_rel"] + DEPLOYED_SLACK]
+    verdicts = {
+        "every weight alive": problems,
+        f"the network alone better than {today.name} on every sequence": worse_alone,
+        f"deployed no worse than {today.name} on any sequence": worse_deployed,
+    }
+    for what, failures in verdicts.items():
+        print(f"gate {candidate}: {what}: " + ("pass" if not failures else f"FAIL ({', '.join(failures[:6])})"))
+    return not any(verdicts.values())
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("checkpoints", type=Path, nargs="+")
-    parser.add_argument("--seq", dest="sequences", type=Path, action="append", required=True)
+    parser.add_argument("--seq", dest="sequences", type=Path, action="append", default=[])
+    parser.add_argument("--held-out", type=Path, default=None, help="where the report's held-out sets are (simulated once)")
+    parser.add_argument("--gate", action="store_true", help="hold every checkpoint after the first to the shipping gates")
+    parser.add_argument("--json", type=Path, default=None, help="also write every figure here")
     parser.add_argument("--exports", type=Path, default=Path("training/exports"))
     args = parser.parse_args()
-    deployed: dict[Path, list[float]] = {}
+    chosen = sequences(args)
+    if not chosen:
+        parser.error("name sequences: --seq SEQ_DIR or --held-out DATA")
+    table: dict[str, dict] = {}
     for checkpoint in args.checkpoints:
         model_dir = exported(checkpoint, args.exports)
-        for seq in args.sequences:
-            results = methods.compare_methods(model_dir, seq, methods=ROWS)[1]
-            cells = [f"{name} {r.t_rel:6.2f} / {r.r_rel:6.2f}" + (f", guard {r.replaced}" if r.replaced is not None else "") for name, r in results.items()]
-            print(f"{str(checkpoint):40s} {seq.name:32s} " + " | ".join(cells), flush=True)
-            deployed.setdefault(checkpoint, []).append(results[ROWS[0]].t_rel)
-    for checkpoint, values in deployed.items():
-        print(f"{str(checkpoint):40s} mean deployed t_rel {statistics.fmean(values):.2f} %")
+        for name, seq, platform in chosen:
+            results = methods.compare_methods(model_dir, seq, methods=ROWS, platform=platform)[1]
+            cells = [f"{row} {r.t_rel:6.2f} / {r.r_rel:6.2f}" + (f", guard {r.replaced}" if r.replaced is not None else "") for row, r in results.items()]
+            print(f"{str(checkpoint):40s} {name:32s} " + " | ".join(cells), flush=True)
+            table.setdefault(str(checkpoint), {})[name] = {row: {"t_rel": r.t_rel, "r_rel": r.r_rel, "replaced": r.replaced} for row, r in results.items()}
+    for checkpoint, rows in table.items():
+        print(f"{checkpoint:40s} mean deployed t_rel {statistics.fmean(r[ROWS[0]]['t_rel'] for r in rows.values()):.2f} %")
+    passed = True
+    if args.gate and len(args.checkpoints) > 1:
+        drive = chosen[0][1]
+        for candidate in args.checkpoints[1:]:
+            passed &= gate(args.checkpoints[0], candidate, table, weights_alive(candidate, drive))
+    if args.json is not None:
+        args.json.write_text(json.dumps(table, indent=1) + "\n")
+    sys.exit(0 if passed else 1)
 
 
 if __name__ == "__main__":
