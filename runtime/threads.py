@@ -65,6 +65,8 @@ def thread_count(threads: int | None) -> int:
     return threads
 
 
+if "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:  # OpenMP first: an older TBB on the machine only warns that it is too old
+    numba.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 _PARALLEL_KERNEL = threading.Lock()  # one parallel kernel at a time: numba's workqueue layer (no OpenMP, no TBB) aborts on two
 
 

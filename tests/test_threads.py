@@ -65,3 +65,21 @@ def test_odometry_leaves_the_callers_blas_threads_as_they_were(exported_small):
     before = blas_threads()
     odo.estimate_encoded(odo.encode(source), odo.encode(target))
     assert blas_threads() == before
+
+
+def test_the_parallel_refinement_kernel_runs_on_openmp_without_a_warning_beside_open3d():
+    # Open3D loads a TBB older than numba accepts; tried first, numba warned on every run that printed a table
+    import subprocess
+    import sys
+
+    pytest.importorskip("open3d")
+    probe = (
+        "import warnings; warnings.simplefilter('always'); import open3d, numba, numpy as np\n"
+        "from snowlo.runtime.refine import refinement_cloud, refine_clouds\n"
+        "from snowlo.runtime.threads import kernel_threads\n"
+        "cloud = refinement_cloud(np.random.default_rng(0).normal(size=(400, 3)) * 3, None)\n"
+        "with kernel_threads(2):\n    refine_clouds(cloud, cloud, np.eye(4))\n"
+        "print(numba.threading_layer())\n"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert done.returncode == 0 and done.stdout.strip() == "omp" and "TBB" not in done.stderr, done.stderr
