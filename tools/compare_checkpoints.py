@@ -2,14 +2,11 @@
     .venv/bin/python tools/compare_checkpoints.py CKPT... --seq SEQ_DIR [--seq ...] [--exports DIR]
     .venv/bin/python tools/compare_checkpoints.py TODAY.pt CANDIDATE.pt... --held-out DATA --gate [--json OUT]
 
-Each CKPT is exported once (into ``--exports``, default training/exports/<parent>-<stem>, reused while the
-manifest's checkpoint sha256 matches the file: a last.pt that has moved on is exported again) and run over every
-sequence (simulated, with ground truth) as ``snowlo run`` deploys it and as the network alone; prints t_rel % /
-r_rel deg/100 m and the guard's replacements, then each checkpoint's mean deployed t_rel. ``--seq`` sequences must
-be ones the report never uses (e.g. seeds 906 / 960); ``--held-out DATA`` adds the report's held-out sets (seed 909,
-simulated into DATA once, each with its platform). ``--gate``: the first checkpoint is today's, and each other one
-is held to the shipping gates (docs/accuracy.md, "Gates"): every weight alive, the network alone better (lower
-t_rel) than today's on every sequence, the deployed runtime no worse (within DEPLOYED_SLACK).
+Each CKPT is exported once (into ``--exports``; again when the file's sha256 changes) and run deployed and as the
+network alone on every sequence: ``--seq`` ones the report never uses (seeds 906, 960), ``--held-out DATA`` the
+report's held-out sets (seed 909, simulated into DATA once, each with its platform); t_rel % / r_rel deg/100 m and
+the guard's replacements. ``--gate``: each checkpoint after the first (today's) is held to the shipping gates
+(docs/accuracy.md, "Gates"): every weight alive, the network alone better on every sequence, deployed no worse.
 """
 
 from __future__ import annotations
