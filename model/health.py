@@ -11,9 +11,11 @@ from pathlib import Path
 
 import torch
 
+from ..runtime.sources import open_sequence
 from .inputs import FrameInputs
 from .loss import point_to_plane_loss
 from .network import SnowLO
+from .pairs import PairDataset
 
 ALIVE = 1e-4  # a weight matrix whose largest |w| is below this does nothing
 VANISHING = 1e-5  # a gradient this many times smaller than the model's median gradient carries no signal
@@ -26,9 +28,6 @@ def dead_weights(model: SnowLO) -> list[str]:
 
 def gradient_rms(model: SnowLO, drive: Path) -> dict[str, float]:
     """Each parameter's RMS gradient of the point-to-plane loss on the drive's pair (1, 0), from the identity."""
-    from ..runtime.sources import open_sequence
-    from .pairs import PairDataset
-
     model.zero_grad()
     pair = PairDataset([open_sequence(drive)], model.config)[1]
     source, target = FrameInputs.from_frames([pair.source]), FrameInputs.from_frames([pair.target])
