@@ -112,11 +112,19 @@ def host_rows(scans: list[Scan], cfg: ModelConfig, repeat: int) -> list[tuple[st
         ]
 
 
+REGISTER = "register()"
+OVERLAPPED = "snowlo run's loop: next scan prepared while the graphs run, per frame"
+ICP_ROW = "ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame"
+KISS_ROW = "KISS-ICP (its defaults for a 100 m sensor), per frame"
+
+
 def runtime_rows(
-    model_dir: str | Path, scans: list[Scan], repeat: int, threads: int | None, profile: bool = False
+    model_dir: str | Path, scans: list[Scan], repeat: int, threads: int | None, profile: bool = False, baselines: dict | None = None
 ) -> tuple[list[tuple[str, float]], dict[str, float], list[dict]]:
-    """Each onnxruntime graph, the pose estimator, and register() streaming over the scans; with
+    """Each onnxruntime graph, the pose estimator, and register() streaming over the scans, its passes taken in
+    turn with those of ``baselines`` (name: one streaming pass; their medians come back among the figures); with
     ``profile``, each graph's top ops and MACs per run (graph_cost.py)."""
+    baselines = baselines or {}
     from ..runtime.odometry import Odometry
     from ..runtime.refine import refinement_cloud
 
@@ -148,16 +156,16 @@ def runtime_rows(
     rows += nearest_rows(frames[1].refinement_cloud.xyz, cloud, network_step, refine_cfg.max_distance_m, repeat)
     pair = median_ms(lambda: odo.estimate_encoded(odo.encode(frames[1]), odo.encode(frames[0])), repeat)
     rows.append(("runtime pair: 2 encoders + pose estimator (preprocessed frames)", pair))
-    register = streaming_ms(odo.register, odo.reset, scans, repeat)
-    rows.append((f"register(): streaming over {len(scans)} scans, per frame", register))
-    if odo.local_map is not None and len(odo.local_map) > 1:  # as the streaming run above left it
+    streamed = {**baselines, REGISTER: lambda: streaming_pass(odo.register, odo.reset, scans), OVERLAPPED: lambda: overlapped_pass(odo, scans)}
+    figures = interleaved_medians(streamed, repeat)
+    rows.append((f"register(): streaming over {len(scans)} scans, per frame", figures[REGISTER]))
+    if odo.local_map is not None and len(odo.local_map) > 1:  # as the streaming runs above left it
         scans_in_map, points = len(odo.local_map), len(odo.local_map.target().xyz)
         rows.append((f"local map: {scans_in_map} scans, {points} points (local_map.py, within register)", median_ms(odo.local_map.build, repeat)))
-    overlapped = overlapped_ms(odo, scans, repeat)
-    rows.append(("snowlo run's loop: next scan prepared while the graphs run, per frame", overlapped))
+    rows.append((OVERLAPPED, figures[OVERLAPPED]))
     # profiled last: its sessions (and their thread pools) exist only after every timing above
     graphs = graph_profiles(odo, {"encoder": {k: v[None] for k, v in frames[0].arrays().items()}, **captured}, threads) if profile else []
-    return rows, {"pair": pair, "register": register, "overlapped": overlapped}, graphs
+    return rows, {"pair": pair, "register": figures.pop(REGISTER), "overlapped": figures.pop(OVERLAPPED), **figures}, graphs
 
 
 def refinement_cloud_rows(scan: Scan, config, mask_ratio: float | None, repeat: int) -> list[tuple[str, float]]:
@@ -219,36 +227,58 @@ def graph_profiles(odo, feeds: dict[str, dict[str, np.ndarray]], threads: int | 
     return out
 
 
-def overlapped_ms(odo, scans: list[Scan], repeat: int) -> float:
-    """Median wall time per frame of the run pipeline's overlapped loop (``runtime.pipeline.prepared_frames``),
+def overlapped_pass(odo, scans: list[Scan]) -> list[float]:
+    """Wall time per frame of one pass of the run pipeline's overlapped loop (``runtime.pipeline.prepared_frames``),
     with the BLAS limit held around the loop as ``run_sequence`` holds it (runtime/threads.py)."""
     from ..runtime.pipeline import prepared_frames
 
     times = []
-    while len(times) < max(repeat, len(scans) - 1):
-        odo.reset()
-        with SINGLE_THREADED_BLAS:
-            t0 = time.perf_counter()
-            for i, (_, frame, _) in enumerate(prepared_frames(odo, scans, lambda scan: scan)):
-                odo.register_frame(frame)
-                now = time.perf_counter()
-                if i:  # the first frame has no pair and nothing to overlap with
-                    times.append((now - t0) * 1e3)
-                t0 = now
-    return statistics.median(times)
+    odo.reset()
+    with SINGLE_THREADED_BLAS:
+        t0 = time.perf_counter()
+        for i, (_, frame, _) in enumerate(prepared_frames(odo, scans, lambda scan: scan)):
+            odo.register_frame(frame)
+            now = time.perf_counter()
+            if i:  # the first frame has no pair and nothing to overlap with
+                times.append((now - t0) * 1e3)
+            t0 = now
+    return times
+
+
+def streaming_pass(register: Callable[[Scan], object], reset: Callable[[], None], scans: list[Scan]) -> list[float]:
+    """Time of ``register`` per frame over one pass of the scans (the first has no pair)."""
+    reset()
+    register(scans[0])
+    times = []
+    for scan in scans[1:]:
+        t0 = time.perf_counter()
+        register(scan)
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def interleaved_medians(passes: dict[str, Callable[[], list[float]]], repeat: int, rounds: int = 3) -> dict[str, float]:
+    """The median per frame of each method, its passes taken in turn with the others' (at least ``rounds`` each,
+    and ``repeat`` frames), the order rotated every round: this VM's speed drifts by 10-30 % over a minute, and
+    a ratio of two figures timed a minute apart measures the drift as much as the methods."""
+    times: dict[str, list[float]] = {name: [] for name in passes}
+    names = list(passes)
+    done = 0
+    while done < rounds or min(len(t) for t in times.values()) < repeat:
+        for name in names[done % len(names) :] + names[: done % len(names)]:
+            times[name] += passes[name]()
+        done += 1
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def streaming_ms(register: Callable[[Scan], object], reset: Callable[[], None], scans: list[Scan], repeat: int) -> float:
-    """Median time of ``register`` per frame, streaming over the scans (the first of each pass has no pair)."""
-    times = []
-    while len(times) < max(repeat, len(scans) - 1):
-        reset()
-        register(scans[0])
-        for scan in scans[1:]:
-            t0 = time.perf_counter()
-            register(scan)
-            times.append((time.perf_counter() - t0) * 1e3)
-    return statistics.median(times)
+    """Median time of ``register`` per frame, streaming over the scans."""
+    return interleaved_medians({"register": lambda: streaming_pass(register, reset, scans)}, repeat, rounds=1)["register"]
+
+
+def overlapped_ms(odo, scans: list[Scan], repeat: int) -> float:
+    """Median wall time per frame of the overlapped loop (``overlapped_pass``)."""
+    return interleaved_medians({"overlapped": lambda: overlapped_pass(odo, scans)}, repeat, rounds=1)["overlapped"]
 
 
 def torch_pair_ms(checkpoint: Path, scans: list[Scan], repeat: int) -> tuple[str, float]:
@@ -295,21 +325,24 @@ def run_bench(
     report = BenchReport(source, int(np.median([len(s.xyz) for s in scans])))
     report.rows += host_rows(scans, cfg, repeat)
     report.rows.append(deskew_row(scans[0], repeat))
-    icp_ms = None
+    baselines = {}  # one streaming pass each, timed in turn with register()'s (interleaved_medians)
     if icp:
         from .baselines import IcpPointToPlane
 
-        baseline = IcpPointToPlane(max_range=30.0)
-        icp_ms = streaming_ms(baseline.register, baseline.reset, scans, repeat)
-        report.rows.append(("ICP-po2pl (Open3D; 30 m, 0.2 m voxels, const. velocity), per frame", icp_ms))
+        icp_baseline = IcpPointToPlane(max_range=30.0)
+        baselines[ICP_ROW] = lambda: streaming_pass(icp_baseline.register, icp_baseline.reset, scans)
     if importlib.util.find_spec("kiss_icp") is not None:
         from .baselines import KissIcp
 
         peer = KissIcp()
-        report.rows.append(("KISS-ICP (its defaults for a 100 m sensor), per frame", streaming_ms(peer.register, peer.reset, scans, repeat)))
+        baselines[KISS_ROW] = lambda: streaming_pass(peer.register, peer.reset, scans)
     if model_dir is not None:
-        rows, figures, report.graphs = runtime_rows(model_dir, scans, repeat, threads, profile)
-        report.rows += rows
+        rows, figures, report.graphs = runtime_rows(model_dir, scans, repeat, threads, profile, baselines)
+    else:
+        rows, figures = [], interleaved_medians(baselines, repeat) if baselines else {}
+    report.rows += [(name, figures[name]) for name in baselines] + rows
+    icp_ms = figures.get(ICP_ROW)
+    if model_dir is not None:
         if profile:
             from .graph_cost import gemm_peak_gflops
 

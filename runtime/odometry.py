@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Literal
 
@@ -26,7 +27,7 @@ from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionLimits
 from .network import EncodedFrame, PairResult, coarse_to_fine, encode_frame, pyramid_level
 from .platforms import platform as platform_named
-from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, ground_plane, preprocess
+from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, ground_plane, preprocess, raw_normal_tree
 from .refine import Refinement, RefinementCloud, motion_at_10m, refine_clouds, refinement_cloud
 from .sessions import GraphSession, InputError, session_options
 from .steps import StepPostprocess, StepRecord
@@ -244,8 +245,10 @@ class Odometry:
     ) -> tuple[Frame, dict[str, float]]:
         """``prepare`` that touches no state of the odometry: it may run in another thread while the graphs of the
         previous scan run (``snowlo run`` overlaps the two). With ``motion`` (a step over ``interval_s``) a scan with
-        per-point time is deskewed to its reference instant first (``self.stamp``: which instant; frame.point_times)."""
-        with SINGLE_THREADED_BLAS:  # threads.py
+        per-point time is deskewed to its reference instant first (``self.stamp``: which instant; frame.point_times).
+        The normals' kd-tree and the refinement's cloud are built on a second thread beside the preprocessing: all of
+        it is mostly serial code."""
+        with SINGLE_THREADED_BLAS, ThreadPoolExecutor(max_workers=1) as beside:  # threads.py
             t_deskew = time.perf_counter()
             how, raw, moved, sweep = None, scan, False, None
             if self.deskew and scan.time is not None:  # times read for every scan that has them: its reference instant
@@ -254,18 +257,27 @@ class Odometry:
                     scan, moved = deskewed(scan, seconds, motion, interval_s), True
                     sweep = (raw, seconds, interval_s)
             t0 = time.perf_counter()
-            pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config)
+            # beside: first the normals' kd-tree (preprocess waits for it), then the refinement's cloud
+            normal_tree = beside.submit(raw_normal_tree, scan, self.preprocess_config)
+            cloud = beside.submit(self._timed_refinement_cloud, scan) if self.refinement is not None else None
+            pre = preprocess(scan, self.config.points_per_level[0], self.preprocess_config, normal_tree)
             t1 = time.perf_counter()
             frame = frame_from_scan(scan, self.config, preprocessed=pre)
             t2 = time.perf_counter()
-            if self.refinement is not None:  # the scan's own cloud for refine.py, with the model's mask rule
-                mask_ratio = self.config.mask_ratio if self.config.use_mask else None
-                frame.refinement_cloud = refinement_cloud(scan.xyz, scan.intensity, self.refinement, mask_ratio)
+            timings = {"deskew": (t0 - t_deskew) * 1e3, "preprocess": (t1 - t0) * 1e3, "pyramid": (t2 - t1) * 1e3}
+            if cloud is not None:
+                frame.refinement_cloud, timings["refine_cloud"] = cloud.result()
+                timings["refine_cloud_wait"] = (time.perf_counter() - t2) * 1e3  # what the cloud added to prepare
             frame.point_times, frame.deskewed, frame.sweep = how, moved, sweep
             frame.undeskewed = (raw, interval_s, stamp_s) if how is not None and not moved else None
-        timings = {"deskew": (t0 - t_deskew) * 1e3, "preprocess": (t1 - t0) * 1e3, "pyramid": (t2 - t1) * 1e3}
-        timings["refine_cloud"] = (time.perf_counter() - t2) * 1e3
         return frame, timings
+
+    def _timed_refinement_cloud(self, scan: Scan) -> tuple[RefinementCloud, float]:
+        """The scan's own cloud for refine.py, with the model's mask rule, and the ms it took."""
+        t0 = time.perf_counter()
+        mask_ratio = self.config.mask_ratio if self.config.use_mask else None
+        cloud = refinement_cloud(scan.xyz, scan.intensity, self.refinement, mask_ratio)
+        return cloud, (time.perf_counter() - t0) * 1e3
 
     def encode(self, frame: Frame) -> EncodedFrame:
         t0 = time.perf_counter()

@@ -12,6 +12,7 @@ cloud. Open3D's ``estimate_normals`` computes them for every raw point, which is
 from __future__ import annotations
 
 import time
+from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -22,7 +23,7 @@ from .errors import SnowloError
 from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
-from .normals import estimate_normals_at
+from .normals import CloudTree, estimate_normals_at
 from .voxels import voxel_downsample
 
 
@@ -87,7 +88,30 @@ def ground_plane(xyz: np.ndarray, cfg: PreprocessConfig = PreprocessConfig(), ra
     return fit_ground(xyz[(range2 >= cfg.min_range**2) & (range2 <= cfg.max_range**2)], cfg.ground_fit)
 
 
-def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessConfig()) -> Preprocessed:
+def _usable(scan: Scan, cfg: PreprocessConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Which points preprocessing uses (finite, intensity too, beyond min_range), and every point's squared range."""
+    range2 = np.einsum("ij,ij->i", scan.xyz, scan.xyz)  # NaN or inf where a coordinate is
+    usable = np.isfinite(range2) & (range2 >= cfg.min_range**2)
+    if scan.intensity is not None:
+        usable &= np.isfinite(scan.intensity)
+    return usable, range2
+
+
+def _normal_reach(range2: np.ndarray, cfg: PreprocessConfig) -> np.ndarray:
+    return range2 <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
+
+
+def raw_normal_tree(scan: Scan, cfg: PreprocessConfig = PreprocessConfig()) -> CloudTree | None:
+    """The raw cloud that ``preprocess`` searches for the normals' neighbours (normal_source "raw"), with its
+    kd-tree: built on another thread beside the rest of preprocessing (Odometry.prepare_timed). None otherwise."""
+    if cfg.normal_source != "raw":
+        return None
+    usable, range2 = _usable(scan, cfg)
+    return CloudTree(scan.xyz[usable & _normal_reach(range2, cfg)])
+
+
+def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessConfig(), normal_tree: Future | None = None) -> Preprocessed:
+    """``normal_tree``: a Future of ``raw_normal_tree(scan, cfg)`` being built beside (None: built here)."""
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
 
@@ -98,10 +122,7 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
         t0 = now
 
     xyz = scan.xyz
-    range2 = np.einsum("ij,ij->i", xyz, xyz)  # NaN or inf where a coordinate is
-    usable = np.isfinite(range2) & (range2 >= cfg.min_range**2)
-    if scan.intensity is not None:
-        usable &= np.isfinite(scan.intensity)
+    usable, range2 = _usable(scan, cfg)
     if not usable.any():
         raise UnusableScan(f"{scan.name}: the scan has no finite points beyond {cfg.min_range:g} m (empty, all NaN, or all at the sensor)")
     every = usable.all()
@@ -148,8 +169,8 @@ def preprocess(scan: Scan, num_points: int, cfg: PreprocessConfig = PreprocessCo
     if cfg.normal_source == "voxels":  # the frame's own voxels (the kept surfaces), not the raw cloud around them
         normals = estimate_normals_at(vox, pts, cfg.normal_radius, cfg.voxel_normal_nn)
     else:
-        near = range2 <= (cfg.max_range + cfg.normal_radius) ** 2  # all that a kept point can reach
-        normals = estimate_normals_at(raw[near], pts, cfg.normal_radius, cfg.normal_max_nn)
+        cloud = normal_tree.result() if normal_tree is not None else raw[_normal_reach(range2, cfg)]
+        normals = estimate_normals_at(cloud, pts, cfg.normal_radius, cfg.normal_max_nn)
     lap("normals")
     return Preprocessed(
         xyz=pts.astype(np.float32),

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import open3d as o3d
@@ -10,7 +11,7 @@ import pytest
 
 from snowlo.runtime.io import Scan, ScanError, list_scans, read_scan
 from snowlo.runtime.poses import PoseFileError, format_kitti, format_tum, read_poses
-from snowlo.runtime.preprocess import PreprocessConfig, PreprocessError, preprocess
+from snowlo.runtime.preprocess import PreprocessConfig, PreprocessError, preprocess, raw_normal_tree
 from snowlo.runtime.sources import DatasetError, open_sequence
 from snowlo.sim.synthetic import scene_points, se3
 
@@ -190,6 +191,12 @@ def test_preprocess_follows_the_paper(rng):
     again = preprocess(scan, 4096)
     np.testing.assert_array_equal(out.xyz, again.xyz)  # deterministic
     np.testing.assert_array_equal(out.normals, again.normals)
+    # the normals' kd-tree built on another thread (as Odometry.prepare_timed builds it): the same frame
+    with ThreadPoolExecutor(max_workers=1) as beside:
+        threaded = preprocess(scan, 4096, PreprocessConfig(), beside.submit(raw_normal_tree, scan, PreprocessConfig()))
+    np.testing.assert_array_equal(out.xyz, threaded.xyz)
+    np.testing.assert_array_equal(out.normals, threaded.normals)
+    assert raw_normal_tree(scan, PreprocessConfig(normal_source="voxels")) is None  # voxel normals need no raw tree
 
 
 def test_preprocess_fills_up_small_scans_and_rejects_empty_ones(rng):

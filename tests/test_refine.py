@@ -196,6 +196,10 @@ def test_odometry_refines_each_streamed_step_toward_the_simulated_motion(exporte
     assert err["network"] > 4 * err["refined"], err
     # the pair API refines too: estimate() is the first streamed step, ground-aligned
     np.testing.assert_allclose(refined.estimate(scans[1], scans[0]), steps["refined"][0], atol=1e-9)
+    # the cloud that prepare() builds on its second thread is the scan's own refinement cloud
+    mask_ratio = refined.config.mask_ratio if refined.config.use_mask else None
+    built, direct = refined.prepare(scans[2]).refinement_cloud, refinement_cloud(scans[2].xyz, scans[2].intensity, refined.refinement, mask_ratio)
+    np.testing.assert_array_equal(built.xyz, direct.xyz), np.testing.assert_array_equal(built.normals, direct.normals)
 
 
 def test_motion_at_10m_is_translation_plus_the_arc_at_10m():

@@ -204,6 +204,16 @@ def test_an_ignored_sigint_stays_ignored(sequence, exported_small, tmp_path):
         signal.signal(signal.SIGINT, outer)
 
 
+def test_the_bench_times_each_method_in_turn_with_the_others():
+    from snowlo.evaluation.bench import interleaved_medians
+
+    calls = []
+    passes = {name: (lambda name=name: calls.append(name) or [float(len(calls)), 0.0]) for name in "abc"}
+    medians = interleaved_medians(passes, repeat=8, rounds=3)
+    assert "".join(calls) == "abcbcacababc"  # 4 rounds (8 frames each), the order rotated every round
+    assert medians == {name: float(np.median([v for i, c in enumerate(calls) for v in (i + 1.0, 0.0) if c == name])) for name in "abc"}
+
+
 def test_bench_times_the_same_graphs_at_other_point_counts_and_the_scan_sources(sequence, exported_small):
     _, model_dir = exported_small
     scaled = run("bench", "points", "256,1024", "--model-dir", str(model_dir), "--data", str(sequence), "--scans", "3", "--repeat", "1", "--json")
