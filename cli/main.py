@@ -150,7 +150,7 @@ def run(
     finest_level: int = typer.Option(0, "--finest-level", min=0, max=3, help="The finest level the network runs (0: all four flow heads)."),
     platform: str = typer.Option("car", "--platform", help="What carries the sensor: car | robot | handheld (the guard's limits, the ground alignment)."),
     deskew: bool = typer.Option(True, "--deskew/--no-deskew", help="Move each point of a scan with per-point time to the scan's reference instant."),
-    stamp: str = typer.Option("auto", "--stamp", help="That instant: auto (the stamp's, time 0; else the start) | start | end | middle."),
+    stamp: str = typer.Option("middle", "--stamp", help="That instant, each pose's: middle | start | end of the sweep | auto (the stamp's; else the start)."),
     rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of data without timestamps (default 10)."),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while this one's graphs run (same poses)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),

@@ -20,6 +20,7 @@ SNOWLO_VARIANTS = {
     "snowlo, no prior": DeploymentOptions(prior=False),
     "snowlo, no deskewing": DeploymentOptions(deskew=False),
     "snowlo, deskewed again": DeploymentOptions(deskew_again=True),
+    "snowlo, deskewed to the stamp": DeploymentOptions(stamp="auto"),  # the default before 2026-12-21
     "snowlo, car platform": DeploymentOptions(platform="car"),
     "network + ground alignment": DeploymentOptions(guard=False, prior=False, refinement=None),
     "network only": DeploymentOptions(ground_alignment=False, guard=False, prior=False, refinement=None),
@@ -28,13 +29,14 @@ SNOWLO_VARIANTS = {
 BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity")  # KISS-ICP where installed
 METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "network only", "ICP-po2pl (Open3D)", "constant velocity")
 CAR_BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
-REPORT_METHODS = (*(k for k in SNOWLO_VARIANTS if k not in ("snowlo, no deskewing", "snowlo, deskewed again", "snowlo, car platform")), *CAR_BASELINES)
+DESKEW_VARIANTS = ("snowlo, deskewed again", "snowlo, deskewed to the stamp", "snowlo, no deskewing")
+REPORT_METHODS = (*(k for k in SNOWLO_VARIANTS if k not in (*DESKEW_VARIANTS, "snowlo, car platform")), *CAR_BASELINES)
 HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement from the prior", "snowlo, mask off", "network only", *CAR_BASELINES)
 # a handheld or indoor set: the platform's deployment beside a car's limits and ground alignment
 PLATFORM_METHODS = ("snowlo (runtime)", "snowlo, car platform", "snowlo, no refinement", "network only", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
 # a skewed set: snowlo and KISS-ICP each with and without deskewing
 SKEW_METHODS = (
-    "snowlo (runtime)", "snowlo, deskewed again", "snowlo, no deskewing", "network only",
+    "snowlo (runtime)", *DESKEW_VARIANTS, "network only",
     "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity",
 )  # fmt: skip
 UNSKEWED_METHODS = tuple(m for m in SKEW_METHODS if "deskew" not in m)  # nothing to deskew
@@ -49,6 +51,7 @@ class MethodResult:
     ate: float = float("nan")
     replaced: int | None = None  # steps the motion guard replaced (None: no guard)
     aligned: int | None = None  # steps whose z, roll, pitch came from the ground planes (None: off)
+    offsets_s: np.ndarray | None = None  # each pose's instant after its scan's stamp (deskewing's reference; None: 0)
 
 
 def compare_methods(
@@ -60,7 +63,7 @@ def compare_methods(
 
     from snowlo.evaluation.baselines import IcpPointToPlane, KissIcp, constant_velocity
     from snowlo.runtime.metrics import evaluate_trajectory, fitting_lengths, segments_label
-    from snowlo.runtime.poses import compose_steps
+    from snowlo.runtime.poses import compose_steps, truth_at_instants
     from snowlo.runtime.sources import open_sequence
     from snowlo.runtime.steps import StepPostprocess
 
@@ -83,24 +86,28 @@ def compare_methods(
             t0 = time.perf_counter()
             poses = np.stack([method.register(s) for s in scans])
             results[name] = MethodResult(poses, (time.perf_counter() - t0) / len(scans) * 1e3)
+            if getattr(method, "deskew", False):  # KISS-ICP deskews to the middle of each sweep: its poses are for then
+                results[name].offsets_s = np.array([sweep_middle_s(s, stamps, i) for i, s in enumerate(scans)])
         else:
             v = SNOWLO_VARIANTS[name]
             v = v if name == "snowlo, car platform" else replace(v, platform=platform)
             if v.streamed:  # a streaming run of its own, as snowlo run does it
-                steps, ms = _stream(v.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
+                steps, ms, offsets = _stream(v.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
             else:  # the network's steps from the identity, run once per mask and level setting; this row's post-processing replayed
                 if (v.mask, v.finest_level) not in network:
                     alone = replace(NETWORK_ONLY, mask=v.mask, finest_level=v.finest_level)
                     network[v.mask, v.finest_level] = _stream(alone.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
-                records, ms = network[v.mask, v.finest_level]
+                records, ms, offsets = network[v.mask, v.finest_level]
                 steps = _replayed(StepPostprocess(v.ground(), v.motion_limits(seq.frame_rate_hz)), records)
             results[name] = MethodResult(
                 compose_steps([s.step for s in steps]), ms,
                 replaced=sum(s.replaced is not None for s in steps) if v.guard else None,
                 aligned=sum(s.ground_aligned for s in steps) if v.ground_alignment else None,
+                offsets_s=offsets,
             )  # fmt: skip
-    for r in results.values():
-        m = evaluate_trajectory(gt, r.poses)
+    for r in results.values():  # each held against the truth at its poses' own instants
+        truth = gt if r.offsets_s is None else truth_at_instants(gt, stamps, np.arange(len(gt)), r.offsets_s)
+        m = evaluate_trajectory(truth, r.poses)
         r.t_rel, r.r_rel, r.ate = m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
     return gt, results, segments_label(fitting_lengths(gt))
 
@@ -122,13 +129,23 @@ def _replayed(post, records: list) -> list:
     return steps
 
 
-def _stream(odometry, scans, stamps) -> tuple[list, float]:
-    """The StepRecord of every pair of a streaming run over ``scans`` (at their ``stamps``), and its ms per frame."""
-    t0, records = time.perf_counter(), []
+def _stream(odometry, scans, stamps) -> tuple[list, float, np.ndarray]:
+    """The StepRecord of every pair of a streaming run over ``scans`` (at their ``stamps``), its ms per frame, and
+    each pose's instant after its scan's stamp (Odometry.pose_offset_s)."""
+    t0, records, offsets = time.perf_counter(), [], []
     for scan, stamp in zip(scans, stamps):
         odometry.register(scan, float(stamp))
         records.append(odometry.last)
-    return records[1:], (time.perf_counter() - t0) / len(scans) * 1e3
+        offsets.append(odometry.pose_offset_s)
+    return records[1:], (time.perf_counter() - t0) / len(scans) * 1e3, np.array(offsets)
+
+
+def sweep_middle_s(scan, stamps: np.ndarray, index: int) -> float:
+    """The middle of a scan's sweep after its stamp (0 without per-point time): KISS-ICP's deskewing reference."""
+    from snowlo.runtime.deskew import point_times
+
+    interval = float(stamps[index] - stamps[index - 1]) if index > 0 else float(stamps[1] - stamps[0]) if len(stamps) > 1 else 0.1
+    return point_times(scan, interval, "middle", float(stamps[index]))[1].offset_s if scan.time is not None else 0.0
 
 
 def plotted(results: dict[str, MethodResult]) -> dict[str, np.ndarray]:

@@ -54,7 +54,7 @@ class Odometry:
         finest_level: int = 0,
         platform: str = "car",
         deskew: bool = True,
-        stamp: str = "auto",
+        stamp: str = "middle",
         deskew_again: bool = False,
     ):
         """``use_mask=False``: an all-ones intensity mask (the paper's mask ablation) without re-export.
@@ -66,8 +66,9 @@ class Odometry:
         coarse-to-fine network ``register`` and ``estimate`` run (0: all four, as parity compares). ``platform``
         (platforms.py): what carries the sensor; "platform" and "auto" take its guard limits (at 10 Hz) and its
         ground alignment (none for a handheld sensor). ``deskew``: a scan with per-point time is moved to its
-        reference instant (``stamp``: auto | start | end | middle, deskew.py) by the previous steps; False: as it is;
-        ``deskew_again``: each refined step deskews its scan once more and is refined again (refinement on)."""
+        reference instant (``stamp``: middle | start | end | auto, deskew.py; ``pose_offset_s`` says where that lies
+        after the scan's stamp) by the previous steps; False: as it is; ``deskew_again``: each refined step deskews
+        its scan once more and is refined again (refinement on)."""
         if stamp not in STAMPS:
             raise UsageError(f"--stamp {stamp!r}: choose one of {', '.join(STAMPS)}")
         self.deskew, self.stamp, self.deskew_again = deskew, stamp, deskew_again
@@ -111,6 +112,7 @@ class Odometry:
         self._world = np.eye(4)
         self._coasted: np.ndarray | None = None  # the steps coasted over since the previous frame (coast)
         self.last = StepRecord()
+        self.pose_offset_s = 0.0  # the last pose's instant after its scan's stamp: the reference instant deskewing chose
         self.postprocess.reset()
         if self.local_map is not None:
             self.local_map.reset()
@@ -143,6 +145,7 @@ class Odometry:
         self._coasted = step if self._coasted is None else self._coasted @ step
         self._world = self._world @ step
         self.last = StepRecord(step=step, skipped=reason)
+        self.pose_offset_s = 0.0
         return self._world.copy()
 
     def register_frame(self, frame: Frame) -> np.ndarray:
@@ -180,6 +183,7 @@ class Odometry:
         self._previous = current  # its encoder outputs serve again when it is the target
         if self.local_map is not None:
             self.local_map.add(current.frame.refinement_cloud, self._world, current.frame.ground_plane)
+        self.pose_offset_s = frame.point_times.offset_s if frame.point_times is not None else 0.0
         return self._world.copy()
 
     def _refine_deskewed_again(self, current: EncodedFrame, refined, coasted: np.ndarray | None):

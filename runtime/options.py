@@ -28,7 +28,7 @@ class DeploymentOptions:
     finest_level: int = 0  # the finest level of the coarse-to-fine network (0: all four)
     platform: str = "car"  # what carries the sensor (platforms.py): the guard's limits, whether the ground aligns
     deskew: bool = True  # scans with per-point time moved to their reference instant by the previous step (deskew.py)
-    stamp: str = "auto"  # which instant of the sweep that is: auto (time 0, else the start) | start | end | middle
+    stamp: str = "middle"  # which instant of the sweep that is: middle | start | end | auto (time 0, else the start)
     deskew_again: bool = False  # each refined step deskews its scan once more, refined again (measured: docs/accuracy.md)
 
     def __post_init__(self) -> None:

@@ -21,6 +21,7 @@ from .io import Scan, ScanError
 from .metrics import evaluate_trajectory
 from .odometry import DEFAULT_INTERVAL_S, Odometry
 from .options import DeploymentOptions
+from .poses import truth_at_instants
 from .preprocess import PreprocessError, UnusableScan
 from .process import resident_mb, stop_requests
 from .run_folder import TIMING_COLUMNS, RunResult, write_run
@@ -112,8 +113,10 @@ def run_sequence(
         result.interrupted, result.stopped_by = len(lidar_poses) < len(frames), stopped_by
         result.frames = frames = frames[: len(lidar_poses)]
         result.poses = poses = sequence.to_gt_frame(np.stack(lidar_poses))
-        if sequence.gt_poses is not None:
-            result.metrics = evaluate_trajectory(sequence.gt_poses[frames], poses).to_dict()
+        if sequence.gt_poses is not None:  # held against the truth at each pose's own instant (deskewing's reference)
+            offsets = np.array([result.stamp_offsets_s.get(int(f), 0.0) for f in frames])
+            truth = truth_at_instants(sequence.gt_poses, sequence.stamps(np.arange(len(sequence))), frames, offsets)
+            result.metrics = evaluate_trajectory(truth, poses).to_dict()
         result.run_dir = write_run(Path(out_root), result, model_dir, threads, odometry)
     return result
 

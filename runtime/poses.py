@@ -22,6 +22,33 @@ def compose_steps(steps) -> np.ndarray:
     return np.stack(poses)
 
 
+def poses_at(poses: np.ndarray, stamps: np.ndarray, instants: np.ndarray) -> np.ndarray:
+    """(M, 4, 4) the trajectory ``poses`` (N, 4, 4) at ``stamps`` (N, increasing) evaluated at ``instants`` (M): the
+    position linear and the rotation slerped between the two poses around each instant, as the simulator moves the
+    sensor through a sweep; beyond the first or the last stamp the nearest step goes on. How a run whose poses are
+    for other instants than the scans' stamps (deskewing's reference instant) is held against the ground truth."""
+    poses, stamps, instants = np.asarray(poses, dtype=np.float64), np.asarray(stamps, dtype=np.float64), np.asarray(instants, dtype=np.float64)
+    if len(poses) < 2 or len(stamps) != len(poses) or np.any(np.diff(stamps) <= 0):
+        raise ValueError(f"poses_at: needs >= 2 poses at increasing stamps, got {len(poses)} poses and {len(stamps)} stamps")
+    i = np.clip(np.searchsorted(stamps, instants, side="right") - 1, 0, len(stamps) - 2)
+    fraction = (instants - stamps[i]) / (stamps[i + 1] - stamps[i])
+    start, end = poses[i], poses[i + 1]
+    relative = Rotation.from_matrix(np.transpose(start[:, :3, :3], (0, 2, 1)) @ end[:, :3, :3]).as_rotvec()
+    out = np.tile(np.eye(4), (len(instants), 1, 1))
+    out[:, :3, :3] = start[:, :3, :3] @ Rotation.from_rotvec(fraction[:, None] * relative).as_matrix()
+    out[:, :3, 3] = start[:, :3, 3] + fraction[:, None] * (end[:, :3, 3] - start[:, :3, 3])
+    return out
+
+
+def truth_at_instants(gt_poses: np.ndarray, stamps: np.ndarray, frames: np.ndarray, offsets_s: np.ndarray) -> np.ndarray:
+    """The ground truth of ``frames`` at each one's pose instant: its stamp plus its offset (deskewing's reference
+    instant; ``poses_at``), where any offset is non-zero and the stamps increase; else the ground-truth poses as they are."""
+    frames, offsets_s = np.asarray(frames), np.asarray(offsets_s, dtype=np.float64)
+    if not np.any(offsets_s) or len(gt_poses) < 2 or np.any(np.diff(stamps) <= 0):
+        return np.asarray(gt_poses)[frames]
+    return poses_at(gt_poses, stamps, np.asarray(stamps)[frames] + offsets_s)
+
+
 def format_kitti(poses: np.ndarray) -> str:
     return "".join(" ".join(f"{v:.9e}" for v in p[:3].reshape(-1)) + "\n" for p in poses)
 

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from snowlo.runtime.deskew import deskew, deskewed, point_times, sweep_motion
 from snowlo.runtime.io import Scan, read_scan
-from snowlo.runtime.poses import read_poses
+from snowlo.runtime.poses import poses_at, read_poses
 from snowlo.sim.simulator import SimConfig, Simulator, write_sequence
 
 from .conftest import run_cli
@@ -124,8 +124,8 @@ def test_every_reader_carries_the_time_field(tmp_path, skewed):
     assert read_scan(skewed[1] / "velodyne" / "000003.bin").time is None  # no time field: None
 
 
-@pytest.mark.parametrize("layout, extra", [("ouster", ()), ("velodyne", ("--stamp", "start"))], ids=["ouster-t-ns", "velodyne-time-s"])
-def test_skewed_recordings_give_the_unskewed_drives_poses(exported_small, skewed, tmp_path, layout, extra):
+@pytest.mark.parametrize("layout", ["ouster", "velodyne"], ids=["ouster-t-ns", "velodyne-time-s"])
+def test_skewed_recordings_give_the_unskewed_drives_poses(exported_small, skewed, tmp_path, layout):
     pytest.importorskip("rosbags")
     from snowlo.sim.recordings import write_recording
 
@@ -133,20 +133,25 @@ def test_skewed_recordings_give_the_unskewed_drives_poses(exported_small, skewed
     bag = write_recording(tmp_path / "bag", scans, np.arange(len(scans)) / 10, kind="ros2", layout=layout)
     model = exported_small[1]
     plain = run_cli("run", str(model), str(skewed[1]), "--out", str(tmp_path / "plain"), "--json")
-    ran = run_cli("run", str(model), str(bag), "--out", str(tmp_path / "bag-runs"), "--json", *extra)
-    raw = run_cli("run", str(model), str(bag), "--out", str(tmp_path / "raw-runs"), "--json", "--no-deskew", *extra)
+    ran = run_cli("run", str(model), str(bag), "--out", str(tmp_path / "bag-runs"), "--json")
+    raw = run_cli("run", str(model), str(bag), "--out", str(tmp_path / "raw-runs"), "--json", "--no-deskew")
     assert plain.returncode == ran.returncode == raw.returncode == 0, ran.stderr
-    reference = read_poses(tmp_path / "plain" / "latest" / "poses_kitti.txt")
+    reference = read_poses(tmp_path / "plain" / "latest" / "poses_kitti.txt")  # the unskewed drive, at the scans' starts
     metadata = json.loads((tmp_path / "bag-runs" / "latest" / "metadata.json").read_text())
     assert metadata["deskewing"]["point_times"]["unit"] == ("ns" if layout == "ouster" else "s")
     assert metadata["deskewing"]["scans"] >= len(scans) - 3
+    tum = np.loadtxt(tmp_path / "bag-runs" / "latest" / "poses_tum.txt")[:, 0]
+    # each deskewed pose is for the middle of its sweep (whichever instant the header stamp names)
+    assert np.allclose(tum[1:], np.arange(1, len(scans)) / 10 + 0.05, atol=2e-3)
     error = {}
     for name in ("bag-runs", "raw-runs"):
         poses = read_poses(tmp_path / name / "latest" / "poses_kitti.txt")
-        error[name] = np.linalg.norm(poses[:, :3, 3] - reference[:, :3, 3], axis=1).max()
-    assert error["bag-runs"] < 0.15  # the stated tolerance: 15 cm over a 40 m drive at 20 m/s
-    tum = np.loadtxt(tmp_path / "bag-runs" / "latest" / "poses_tum.txt")[:, 0]
-    assert np.allclose(tum, np.arange(len(scans)) / 10, atol=1e-6)  # each pose at its scan's start
+        instants = np.loadtxt(tmp_path / name / "latest" / "poses_tum.txt")[:, 0]
+        # the unskewed drive at the same instants: its poses are the simulator's sweep starts, 0.1 s apart
+        there = poses_at(reference, np.arange(len(scans)) / 10, instants)
+        there = np.linalg.inv(there[0]) @ there
+        error[name] = np.linalg.norm(poses[:, :3, 3] - there[:, :3, 3], axis=1).max()
+    assert error["bag-runs"] < min(0.06, error["raw-runs"]), error  # the stated tolerance: 6 cm over a 40 m drive at 20 m/s
 
 
 def test_a_skewed_scan_with_a_dropped_time_field_is_used_as_it_is(exported_small, skewed, tmp_path):

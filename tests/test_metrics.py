@@ -96,3 +96,23 @@ def test_ate_after_se3_alignment(rng):
     shifted = est.copy()
     shifted[:, 2, 3] += np.where(np.arange(200) % 2, 0.1, -0.1)  # +-10 cm alternating in z
     assert absolute_trajectory_error(gt, shifted) == pytest.approx(0.1, rel=1e-3)
+
+
+def test_poses_between_stamps_move_as_the_simulator_sweeps_and_the_truth_follows_each_poses_instant():
+    from snowlo.runtime.poses import poses_at, truth_at_instants
+
+    # a sensor turning at 30 deg/s about z while it moves along a straight line at 20 m/s: positions linear in time
+    # and the rotation a constant rate, so any instant's pose is known exactly
+    def pose(t):
+        return se3(rz=math.radians(30.0) * t, t=(20.0 * t, 3.0 * t, 0.1 * t))
+
+    stamps = np.array([0.0, 0.1, 0.2, 0.3])
+    poses = np.stack([pose(t) for t in stamps])
+    instants = np.array([0.0, 0.05, 0.17, 0.3, 0.35])  # the last one past the end: the last step goes on
+    np.testing.assert_allclose(poses_at(poses, stamps, instants), np.stack([pose(t) for t in instants]), atol=1e-12)
+    truth = truth_at_instants(poses, stamps, np.arange(4), np.array([0.05, 0.05, 0.05, 0.05]))
+    np.testing.assert_allclose(truth, np.stack([pose(t + 0.05) for t in stamps]), atol=1e-12)
+    assert truth_at_instants(poses, stamps, np.arange(1, 3), np.zeros(2)) is not poses  # no offset: the poses as they are
+    np.testing.assert_array_equal(truth_at_instants(poses, stamps, np.arange(1, 3), np.zeros(2)), poses[1:3])
+    with pytest.raises(ValueError, match="increasing stamps"):
+        poses_at(poses, stamps[::-1], instants)
