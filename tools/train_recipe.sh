@@ -4,12 +4,15 @@
 # Epoch checkpoints go to data/epochs/ (ignored), prepared frames to data/cache/.
 #   bash tools/train_recipe.sh                   stage 1, configs/recipe.toml (N0 = 4096): start or resume
 #   bash tools/train_recipe.sh recipe-finetune   stage 2, configs/recipe-finetune.toml (N0 = 8192): starts from
-#                                                stage 1's final state (commit STAGE1_COMMIT), or resumes
+#                                                stage 1's final state (commit 7afe157), or resumes
+#   bash tools/train_recipe.sh recipe-identity   stage 3, configs/recipe-identity.toml: starts from stage 2's final
+#                                                state (commit 8cf1b79), or resumes
 set -euo pipefail
 cd "$(dirname "$0")/.."
 stage=${1:-recipe}
-STAGE1_COMMIT=7afe157  # training-run/ after stage 1's 30th epoch
-[ -f "configs/$stage.toml" ] || { echo "train_recipe.sh: no configs/$stage.toml (stages: recipe, recipe-finetune)" >&2; exit 2; }
+declare -A FROM=([recipe-finetune]=7afe157 [recipe-identity]=8cf1b79)  # training-run/ after the stage before's last epoch
+declare -A BEFORE=([recipe-finetune]=stage1 [recipe-identity]=stage2)
+[ -f "configs/$stage.toml" ] || { echo "train_recipe.sh: no configs/$stage.toml (stages: recipe, recipe-finetune, recipe-identity)" >&2; exit 2; }
 D=data/recipe
 train=(); for s in "$D"/sim-1??-* "$D"/*-train; do train+=("$s"); done
 val=(--val "$D/sim-val-200" --val "$D/sim-val-201-rural" --val "$D/kitti-urban-val" --val "$D/radiate-fog-val" --val "$D/snowy-kitti-val")
@@ -17,12 +20,13 @@ cmd=(.venv/bin/snowlo train "${train[@]}" "${val[@]}" --config "configs/$stage.t
 mkdir -p training-run data
 if [ -f training-run/last.pt ] && grep -q -- "--config configs/$stage.toml" training-run/command.txt; then
   cmd+=(--resume)
-elif [ "$stage" = recipe-finetune ]; then
-  # stage 1's state leaves the run folder (its weights stay in the history at STAGE1_COMMIT, its log beside)
-  git show "$STAGE1_COMMIT:training-run/last.pt" > data/recipe-stage1.pt
-  git show "$STAGE1_COMMIT:training-run/train_log.csv" > training-run/stage1_log.csv
+elif [ -n "${FROM[$stage]:-}" ]; then
+  # the stage before's state leaves the run folder (its weights stay in the history at its commit, its log beside)
+  before=${BEFORE[$stage]}
+  git show "${FROM[$stage]}:training-run/last.pt" > "data/recipe-$before.pt"
+  git show "${FROM[$stage]}:training-run/train_log.csv" > "training-run/${before}_log.csv"
   rm -f training-run/last.pt training-run/train_log.csv
-  cmd+=(--init data/recipe-stage1.pt)
+  cmd+=(--init "data/recipe-$before.pt")
 fi
 printf '%q ' "${cmd[@]}" > training-run/command.txt; echo >> training-run/command.txt
 echo "$(date -u +%FT%TZ) $(git rev-parse --short HEAD) ${cmd[*]}" >> training-run/starts.log
