@@ -14,6 +14,7 @@ import numpy as np
 
 from snowlo.runtime.metrics import evaluate_trajectory
 from snowlo.runtime.options import DeploymentOptions
+from snowlo.runtime.poses import truth_at_instants
 from snowlo.runtime.sources import open_sequence
 
 DESKEWED_BY = {
@@ -36,10 +37,11 @@ def run(model_dir: Path, seq_dir: Path, offset: int | None) -> tuple[float, floa
 
         odometry.deskew_motion = true_motion
     stamps = seq.stamps(np.arange(len(seq)))
-    poses = []
+    poses, offsets = [], []
     for frame in range(len(seq)):
         poses.append(odometry.register(seq.read(frame), float(stamps[frame])))
-    m = evaluate_trajectory(gt, np.stack(poses))
+        offsets.append(odometry.pose_offset_s)
+    m = evaluate_trajectory(truth_at_instants(gt, stamps, np.arange(len(seq)), np.array(offsets)), np.stack(poses))  # each pose at its instant
     return m.t_rel_percent, m.r_rel_deg_per_100m, m.ate_m
 
 
