@@ -380,6 +380,62 @@ def grid_knn_kernel(
 
 
 @njit(cache=True, nogil=True)
+def voxel_means_kernel(points: np.ndarray, values: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """The mean of the points (N, 3) and of ``values`` (N of them, or none) in each occupied voxel of Open3D's grid
+    (origin half a voxel below the cloud's minimum), in the order of the voxels' keys (x fastest, voxels.py). One
+    pass over a hash table of the keys, each sum added in point order (as numpy.bincount adds); then only the
+    occupied voxels are sorted."""
+    n = points.shape[0]
+    low, high = np.full(3, np.inf), np.full(3, -np.inf)
+    for i in range(n):
+        for a in range(3):
+            low[a] = min(low[a], np.float64(points[i, a]))
+            high[a] = max(high[a], np.float64(points[i, a]))
+    origin = low - 0.5 * voxel
+    extent_x = np.int64(np.floor((high[0] - origin[0]) / voxel)) + 1  # floor is monotonic: the largest cell's index
+    extent_y = np.int64(np.floor((high[1] - origin[1]) / voxel)) + 1
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    table = np.full(size, -1, np.int32)  # hash slot -> voxel number (first-seen order)
+    keys = np.empty(n, np.int64)
+    sums = np.empty((n, 4))  # rows written as voxels appear: no memory touched for the rest
+    counts = np.empty(n, np.int64)
+    with_values = values.shape[0] == n
+    occupied, last_key, v = 0, -1, -1
+    for i in range(n):
+        cx = np.int64(np.floor((np.float64(points[i, 0]) - origin[0]) / voxel))
+        cy = np.int64(np.floor((np.float64(points[i, 1]) - origin[1]) / voxel))
+        cz = np.int64(np.floor((np.float64(points[i, 2]) - origin[2]) / voxel))
+        key = cx + extent_x * (cy + extent_y * cz)
+        if key != last_key:  # a scan's consecutive points mostly share a voxel: look up only on a change
+            slot = (key * -7046029254386353131) & (size - 1)  # Fibonacci hashing (2^64 / golden ratio), linear probing
+            while table[slot] >= 0 and keys[table[slot]] != key:
+                slot = (slot + 1) & (size - 1)
+            v = table[slot]
+            if v < 0:
+                v, table[slot], keys[occupied] = occupied, occupied, key
+                sums[v, 0], sums[v, 1], sums[v, 2], sums[v, 3], counts[v] = 0.0, 0.0, 0.0, 0.0, 0
+                occupied += 1
+            last_key = key
+        for a in range(3):
+            sums[v, a] += points[i, a]
+        if with_values:
+            sums[v, 3] += values[i]
+        counts[v] += 1
+    order = np.argsort(keys[:occupied])  # the keys are distinct: any sort gives this order
+    means = np.empty((occupied, 3))
+    value_means = np.empty(occupied if with_values else 0)
+    for j in range(occupied):
+        v = order[j]
+        for a in range(3):
+            means[j, a] = sums[v, a] / counts[v]
+        if with_values:
+            value_means[j] = sums[v, 3] / counts[v]
+    return means, value_means
+
+
+@njit(cache=True, nogil=True)
 def deskew_kernel(xyz: np.ndarray, which: np.ndarray, rotations: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """Each point moved by its bin's transform: out[i] = rotations[which[i]] @ xyz[i] + shifts[which[i]] (deskew.py)."""
     out = np.empty_like(xyz)

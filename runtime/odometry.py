@@ -28,7 +28,7 @@ from .motion_guard import MotionLimits
 from .network import EncodedFrame, PairResult, coarse_to_fine, encode_frame, pyramid_level
 from .platforms import platform as platform_named
 from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, ground_plane, preprocess, raw_normal_tree
-from .refine import Refinement, RefinementCloud, motion_at_10m, refine_clouds, refinement_cloud
+from .refine import Refinement, RefinementCloud, motion_at_10m, refine_from_starts, refinement_cloud
 from .sessions import GraphSession, InputError, session_options
 from .steps import StepPostprocess, StepRecord
 from .threads import SINGLE_THREADED_BLAS, kernel_threads, thread_count
@@ -221,8 +221,8 @@ class Odometry:
         return [raw, prior]
 
     def _refine_best(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, starts: list[np.ndarray]):
-        """The refinement from each start; the one with the lowest robust cost (refine.RefinedStep.cost)."""
-        return min((self.refine(source, target, s) for s in starts), key=lambda r: r.cost)
+        """The refinement from each start; the one with the lowest robust cost (refine.refine_from_starts)."""
+        return self.refine(source, target, *starts)
 
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
@@ -289,13 +289,14 @@ class Odometry:
         self.timings_ms["encoder"] = (time.perf_counter() - t0) * 1e3
         return encoded
 
-    def refine(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, start: np.ndarray):
-        """refine.py: the source scan's cloud into the target's (a frame's, or the local map), from ``start``."""
+    def refine(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, start: np.ndarray, *more_starts: np.ndarray):
+        """refine.py: the source scan's cloud into the target's (a frame's, or the local map), from ``start`` (and
+        ``more_starts``: the end of lowest cost)."""
         target_cloud = target if isinstance(target, RefinementCloud) else target.frame.refinement_cloud
         if source.frame.refinement_cloud is None or target_cloud is None:
             raise ValueError("refine: a frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         with SINGLE_THREADED_BLAS, kernel_threads(self.threads):  # threads.py
-            return refine_clouds(source.frame.refinement_cloud, target_cloud, start, self.refinement or Refinement())
+            return refine_from_starts(source.frame.refinement_cloud, target_cloud, [start, *more_starts], self.refinement or Refinement())
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None, finest_level: int = 0) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by

@@ -45,6 +45,10 @@ class Refinement:
     coarse_distance_m: float | None = 2.0
     coarse_kernel_m: float = 0.6
     coarse_iterations: int = 15
+    # with several starts (Odometry's network step and prior), a start whose fine pass ends where an earlier start's
+    # did (within same_start_m) gets no coarse pass of its own: the basin is known. True: every start gets one
+    # (one pass more on most steps, as before 2026-12-21; docs/paper-silent.md has what each costs and finds)
+    coarse_from_known_basins: bool = False
     # streaming, the target is the previous scan's cloud plus, where it has no point, the ground (within
     # map_ground_band_m of each scan's own ground plane) of the map_scans - 1 scans before it (local_map.py); 1: the previous scan alone
     map_scans: int = 5
@@ -161,25 +165,45 @@ def motion_at_10m(transform: np.ndarray) -> float:
 
 
 def refine_clouds(source: RefinementCloud, target: RefinementCloud, initial: np.ndarray, config: Refinement = Refinement()) -> RefinedStep:
-    """One scan's cloud into the previous one's, every voxel weighted alike: the fine
-    pass from ``initial``, and with ``coarse_distance_m`` the fine pass from the coarse pass's end where
-    that ends elsewhere (beyond ``same_start_m``); the lower cost is kept, its iterations counting all passes."""
+    """One scan's cloud into the previous one's from ``initial``: ``refine_from_starts`` with one start."""
+    return refine_from_starts(source, target, [initial], config)
+
+
+def refine_from_starts(source: RefinementCloud, target: RefinementCloud, starts: list[np.ndarray], config: Refinement = Refinement()) -> RefinedStep:
+    """One scan's cloud into the previous one's, every voxel weighted alike, from each of ``starts`` in turn: the
+    fine pass from the start; with ``coarse_distance_m``, where that fine pass found a basin no earlier pass did
+    (or ``coarse_from_known_basins``), the coarse pass from the start, and the fine pass from the coarse pass's end
+    where that lies in no known basin. Two ends closer than ``same_start_m`` are one basin. The end with the
+    lowest cost is kept, its iterations counting all passes."""
     if target.index is None or len(target.xyz) == 0 or len(source.xyz) == 0:
-        return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
+        return RefinedStep(np.asarray(starts[0], dtype=np.float64).copy(), 0, 0.0)
     weights = np.ones(len(source.xyz))
+    coarse = config.coarse_distance_m is not None
+    wide_reach = {"max_distance_m": config.coarse_distance_m, "kernel_m": config.coarse_kernel_m, "max_iterations": config.coarse_iterations}
+    coarse_config = replace(config, **wide_reach) if coarse else None
+    ends: list[RefinedStep] = []  # every fine pass's end
 
     def run(start: np.ndarray, pass_config: Refinement) -> RefinedStep:
         return refine_step(source.xyz, weights, target.xyz, target.normals, target.index, start, pass_config)
 
-    fine = run(initial, config)
-    if config.coarse_distance_m is None:
-        return fine
-    coarse = run(initial, replace(config, max_distance_m=config.coarse_distance_m, kernel_m=config.coarse_kernel_m, max_iterations=config.coarse_iterations))
-    if motion_at_10m(np.linalg.inv(fine.pose) @ coarse.pose) < config.same_start_m:  # the same basin
-        return replace(fine, iterations=fine.iterations + coarse.iterations)
-    from_coarse = run(coarse.pose, config)
-    best = min(fine, from_coarse, key=lambda r: r.cost)
-    return replace(best, iterations=fine.iterations + coarse.iterations + from_coarse.iterations)
+    def known(step: RefinedStep) -> bool:
+        return any(motion_at_10m(np.linalg.inv(end.pose) @ step.pose) < config.same_start_m for end in ends)
+
+    iterations = 0
+    for start in starts:
+        fine = run(start, config)
+        iterations += fine.iterations
+        new_basin = not known(fine)
+        ends.append(fine)
+        if not coarse or not (new_basin or config.coarse_from_known_basins):
+            continue
+        wide = run(start, coarse_config)
+        iterations += wide.iterations
+        if not known(wide):
+            from_coarse = run(wide.pose, config)
+            iterations += from_coarse.iterations
+            ends.append(from_coarse)
+    return replace(min(ends, key=lambda r: r.cost), iterations=iterations)
 
 
-__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "motion_at_10m", "refine_clouds", "refine_step", "refinement_cloud"]
+__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "motion_at_10m", "refine_clouds", "refine_from_starts", "refine_step", "refinement_cloud"]

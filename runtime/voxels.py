@@ -2,16 +2,16 @@
 
 The grid is Open3D's (``voxel_down_sample``): origin half a voxel below the cloud's minimum, so the
 voxels and their means are the same; the order differs: ours is sorted by voxel index (x fastest),
-which is deterministic on any install, where Open3D's follows a hash map. numpy only, so the vehicle
-runtime needs no Open3D.
+which is deterministic on any install, where Open3D's follows a hash map. The runtime needs no Open3D:
+one pass of a numba kernel over a hash table (_kernels.voxel_means_kernel), then only the occupied voxels
+are sorted (numpy's unique sorted every point: 2-3.5x the time on a 209k-point scan).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-# a grid with at most this many cells per point is counted densely (bincount) instead of sorted
-_DENSE_CELLS_PER_POINT = 4
+from ._kernels import voxel_means_kernel
 
 
 def cell_keys(cell: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -24,25 +24,9 @@ def voxel_downsample(points: np.ndarray, voxel: float, values: np.ndarray | None
     """(V, 3) float64 voxel means of ``points`` (N, 3), and of ``values`` (N,) when given."""
     if len(points) == 0:
         return np.empty((0, 3)), (np.empty(0) if values is not None else None)
-    # one contiguous row per axis: numpy's reductions along the short axis of an (N, 3) array are
-    # several times slower than along rows
-    axes = np.ascontiguousarray(np.asarray(points, dtype=np.float64).T)
-    origin = axes.min(axis=1) - 0.5 * voxel
-    cell = np.floor((axes - origin[:, None]) / voxel).astype(np.int64)
-    key, extent = cell_keys(cell)
-    cells = int(np.prod(extent))
-    values = np.asarray(values, dtype=np.float64) if values is not None else None
-    if cells <= _DENSE_CELLS_PER_POINT * len(key):
-        # few cells (a coarse grid): count into every cell and keep the occupied ones, no sort; the same
-        # voxels in the same (key) order as below, each mean summed in the same point order
-        counts = np.bincount(key, minlength=cells)
-        occupied = np.flatnonzero(counts)
-        counts = counts[occupied]
-        mean = lambda w: np.bincount(key, weights=w, minlength=cells)[occupied] / counts  # noqa: E731
-    else:
-        if cells < 2**31:
-            key = key.astype(np.int32)  # sorts in ~2/3 of the time
-        _, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)  # voxels in key order
-        mean = lambda w: np.bincount(inverse, weights=w, minlength=len(counts)) / counts  # noqa: E731
-    means = np.stack([mean(axes[a]) for a in range(3)], axis=1)
-    return means, (mean(values) if values is not None else None)
+    points = np.asarray(points)
+    if points.dtype not in (np.float32, np.float64):
+        points = points.astype(np.float64)
+    given = np.ascontiguousarray(values, dtype=np.float64) if values is not None else np.empty(0)
+    means, value_means = voxel_means_kernel(np.ascontiguousarray(points), given, float(voxel))
+    return means, (value_means if values is not None else None)

@@ -13,12 +13,14 @@ from ._kernels import (
     pca_normals,
     refine_equations_kernel,
     smallest_eigenvector,
+    voxel_means_kernel,
 )  # fmt: skip
 from .deskew import deskew
 from .geometry import farthest_point_sample, knn, spherical_morans_i
 from .nearest import NearestIndex
 from .normals import estimate_normals_at, normals_and_spread_at
 from .refine import refine_clouds, refinement_cloud
+from .voxels import voxel_downsample
 
 
 def compile_kernels() -> list[str]:
@@ -34,9 +36,13 @@ def compile_kernels() -> list[str]:
     normals_and_spread_at(xyz, xyz[:8], 1.0, 16, search="grid")  # pca_normals again, with the grid's int64 indices
     NearestIndex(xyz, 1.0).nearest(xyz[:8], 1.0)
     deskew(xyz, np.linspace(0.0, 0.1, len(xyz)), np.eye(4), 0.1)
+    for points in (xyz, xyz.astype(np.float64)):  # scans come as float32, clouds built here as float64
+        voxel_downsample(points, 0.5)
+        voxel_downsample(points, 0.5, np.ones(len(points)))
     cloud = refinement_cloud(rng.normal(size=(400, 3)) * 3, None)
     refine_clouds(cloud, cloud, np.eye(4))
-    kernels = (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel, deskew_kernel, refine_equations_kernel)
+    kernels = (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel, deskew_kernel)
+    kernels += (refine_equations_kernel, voxel_means_kernel)
     return [kernel.__name__ for kernel in kernels]
 
 

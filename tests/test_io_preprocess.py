@@ -110,16 +110,13 @@ def test_point_file_headers_are_checked_against_the_file_size(tmp_path):
 
 
 @pytest.mark.parametrize("voxel", [0.2, 1.0])
-@pytest.mark.parametrize("dense", [False, True])
-def test_voxel_means_equal_open3d(rng, monkeypatch, voxel, dense):
-    # the numpy voxel grid against Open3D's voxel_down_sample (an independent implementation): the
-    # same voxels, positions and averaged values; only the order differs (ours: sorted by voxel).
-    # Both ways of finding the occupied voxels (dense counting for coarse grids, sorting otherwise)
-    from snowlo.runtime import voxels
+def test_voxel_means_equal_open3d(rng, voxel):
+    # the voxel grid against Open3D's voxel_down_sample (an independent implementation): the same voxels,
+    # positions and averaged values; only the order differs (ours: sorted by voxel, x fastest)
+    from snowlo.runtime.voxels import voxel_downsample
 
-    monkeypatch.setattr(voxels, "_DENSE_CELLS_PER_POINT", 10**9 if dense else 0)
     xyz, i = _cloud(rng, 20000)
-    ours, ours_i = voxels.voxel_downsample(xyz, voxel, i)
+    ours, ours_i = voxel_downsample(xyz, voxel, i)
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(xyz.astype(np.float64)))
     cloud.colors = o3d.utility.Vector3dVector(np.repeat(i[:, None].astype(np.float64) / 255, 3, axis=1))
     ref = cloud.voxel_down_sample(voxel)
@@ -128,10 +125,30 @@ def test_voxel_means_equal_open3d(rng, monkeypatch, voxel, dense):
     a, b = np.lexsort(ours.T[::-1]), np.lexsort(ref_xyz.T[::-1])
     np.testing.assert_allclose(ours[a], ref_xyz[b], atol=1e-9)
     np.testing.assert_allclose(ours_i[a], ref_i[b], atol=1e-6)
-    assert np.array_equal(voxels.voxel_downsample(xyz, voxel, i)[0], ours)  # deterministic
-    monkeypatch.setattr(voxels, "_DENSE_CELLS_PER_POINT", 0 if dense else 10**9)
-    other, other_i = voxels.voxel_downsample(xyz, voxel, i)  # the other way: the very same numbers, same order
-    assert np.array_equal(other, ours) and np.array_equal(other_i, ours_i)
+    assert np.array_equal(voxel_downsample(xyz, voxel, i)[0], ours)  # deterministic
+    again, none = voxel_downsample(xyz.astype(np.float64), voxel)  # float64 in: the same means; no values, none out
+    assert np.array_equal(again, ours) and none is None
+
+
+def test_voxel_means_are_sorted_by_voxel_and_summed_in_point_order(rng):
+    """Against a literal dictionary of voxels: each mean is the sum of its points in their order over their
+    count (the same float64 numbers to the bit), the voxels ordered by key, x fastest."""
+    from snowlo.runtime.voxels import voxel_downsample
+
+    xyz = (rng.normal(size=(3000, 3)) * [8.0, 5.0, 1.0]).astype(np.float32)
+    xyz = np.concatenate([xyz, xyz[:500] + 0.01])  # many voxels with several points, not next to each other
+    voxel = 0.7
+    origin = xyz.astype(np.float64).min(axis=0) - 0.5 * voxel
+    cells = np.floor((xyz.astype(np.float64) - origin) / voxel).astype(np.int64)
+    extent = cells.max(axis=0) + 1
+    sums: dict[int, list] = {}
+    for p, c in zip(xyz.astype(np.float64), cells, strict=True):
+        key = int(c[0] + extent[0] * (c[1] + extent[1] * c[2]))
+        entry = sums.setdefault(key, [np.zeros(3), 0])
+        entry[0] = entry[0] + p
+        entry[1] += 1
+    literal = np.array([sums[k][0] / sums[k][1] for k in sorted(sums)])
+    assert np.array_equal(voxel_downsample(xyz, voxel)[0], literal)
 
 
 def test_preprocess_drops_nan_and_inf_points_and_keeps_the_rest(rng):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from snowlo.runtime.nearest import NearestIndex
-from snowlo.runtime.refine import Refinement, motion_at_10m, refine_clouds, refine_step, refinement_cloud
+from snowlo.runtime.refine import Refinement, motion_at_10m, refine_clouds, refine_from_starts, refine_step, refinement_cloud
 from snowlo.runtime.solver import rotation_angle, transform_points
 
 from .conftest import se3
@@ -133,6 +133,30 @@ def test_refinement_cloud_keeps_planar_voxels_and_drops_lines_masked_far_and_nan
     start = se3(t=(1.0, 0.0, 0.0))
     kept = refine_clouds(empty, cloud, start)
     assert kept.iterations == 0 and np.array_equal(kept.pose, start)
+
+
+def test_a_second_start_that_ends_in_a_known_basin_gets_no_coarse_pass():
+    """Two starts near the truth end in one basin: the second's fine pass is run, its coarse pass is not (the first
+    start's found that basin), and the pose is the one every start's coarse pass gives. A second start far off
+    (the identity, 1.65 m short: its fine pass settles elsewhere) still gets its coarse pass."""
+    from snowlo.sim.simulator import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(frames=3, seed=6, snow="heavy"))
+    (a, _), (b, _) = sim.scan(0), sim.scan(2)
+    truth = np.linalg.inv(sim.poses[0]) @ sim.poses[2]
+    source, target = (refinement_cloud(s[:, :3], s[:, 3], Refinement(), mask_ratio=0.01) for s in (b, a))
+    near, nearer = se3(rz=0.005, t=(0.1, 0.05, 0.0)) @ truth, se3(rz=-0.003, t=(-0.08, 0.0, 0.02)) @ truth
+    known = refine_from_starts(source, target, [near, nearer], Refinement())
+    every = refine_from_starts(source, target, [near, nearer], Refinement(coarse_from_known_basins=True))
+    first, second_fine = refine_clouds(source, target, near), refine_clouds(source, target, nearer, Refinement(coarse_distance_m=None))
+    assert known.iterations == first.iterations + second_fine.iterations < every.iterations
+    assert known.pose == pytest.approx(every.pose, abs=1e-3)
+    assert errors(known.pose, truth)[0] < 0.03
+    lost_fine = refine_clouds(source, target, np.eye(4), Refinement(coarse_distance_m=None))
+    assert errors(lost_fine.pose, truth)[0] > 0.5  # the identity's fine pass alone: another basin
+    with_lost = refine_from_starts(source, target, [near, np.eye(4)], Refinement())
+    assert with_lost.iterations > first.iterations + lost_fine.iterations  # its coarse pass ran
+    assert errors(with_lost.pose, truth)[0] < 0.03
 
 
 def test_refine_clouds_recovers_the_simulated_motion_between_two_scans():

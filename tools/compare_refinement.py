@@ -4,7 +4,7 @@
 
 Prints t_rel, r_rel and the guard's replacements of "snowlo (runtime)" with the defaults and with
 ``Refinement(FIELD=VALUE, ...)`` (``--set``) and ``MotionLimits`` fields (``--guard``), one line per simulated
-sequence with ground truth; ``--finest-level`` stops the changed row's network early; ``--time N`` also times
+sequence with ground truth (``--platform``: what carries the sensor); ``--finest-level`` stops the changed row's network early; ``--time N`` also times
 both on the first N scans, interleaved in one process. How the refinement's settings were chosen on
 development seeds (docs/paper-silent.md).
 """
@@ -45,6 +45,7 @@ def main() -> None:
     parser.add_argument("--set", dest="settings", action="append", default=[], type=setting_parser("--set", Refinement), metavar="FIELD=VALUE")
     parser.add_argument("--guard", action="append", default=[], type=setting_parser("--guard", MotionLimits), metavar="FIELD=VALUE")
     parser.add_argument("--finest-level", type=int, default=0, choices=range(4), help="the changed row's network stops at this level (Odometry's finest_level)")
+    parser.add_argument("--platform", default="car", help="what carries the sensor in every sequence (platforms.py): car, robot, handheld")
     parser.add_argument("--time", type=int, default=0, metavar="N", help="also time both on the first N scans, interleaved")
     args = parser.parse_args()
     changed = Refinement(**dict(args.settings))
@@ -54,7 +55,7 @@ def main() -> None:
         cells = []
         for label, variant in rows.items():
             methods.SNOWLO_VARIANTS[label] = variant  # compare_methods looks a snowlo row up by name
-            r = methods.compare_methods(args.model_dir, seq, methods=(label,))[1][label]
+            r = methods.compare_methods(args.model_dir, seq, methods=(label,), platform=args.platform)[1][label]
             cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d}")
         print(f"{seq.name:40s} " + " | ".join(cells), flush=True)
         if args.time:
