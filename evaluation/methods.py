@@ -24,6 +24,8 @@ SNOWLO_VARIANTS = {
     "snowlo, car platform": DeploymentOptions(platform="car"),
     "network + ground alignment": DeploymentOptions(guard=False, prior=False, refinement=None),
     "network only": DeploymentOptions(ground_alignment=False, guard=False, prior=False, refinement=None),
+    # the network as deployed (from the constant-velocity prior), nothing after it: snowlo run --no-refine --no-ground-alignment --no-guard
+    "network only, from the prior": DeploymentOptions(ground_alignment=False, guard=False, refinement=None),
     "network only, mask off": DeploymentOptions(mask=False, ground_alignment=False, guard=False, prior=False, refinement=None),
 }
 BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity")  # KISS-ICP where installed

@@ -380,6 +380,37 @@ def grid_knn_kernel(
 
 
 @njit(cache=True, nogil=True)
+def grid_count_within_kernel(
+    query: np.ndarray, points: np.ndarray, cell_start: np.ndarray, origin: np.ndarray, cell: float, dims: np.ndarray, max_distance: float, enough: int
+) -> np.ndarray:
+    """Each query point's count of points nearer than max_distance (float32 squared distances, as pykdtree's
+    bound), counted up to ``enough``: the search stops there."""
+    count = query.shape[0]
+    found = np.zeros(count, np.int64)
+    reach = int(np.ceil(max_distance / cell))
+    run_begin, run_end = _run_buffers(cell_start, dims, reach)
+    bound2 = np.float32(max_distance * max_distance)
+    for i in range(count):
+        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+        _, _, _, cx, cy, cz, first, last = _grid_cell(query, i, origin, cell, dims, reach)
+        n = 0
+        for r in range(first, last + 1):
+            runs = _shell_runs(cx, cy, cz, r, first, dims, cell_start, run_begin, run_end)
+            for t in range(runs):
+                for j in range(run_begin[t], run_end[t]):
+                    if _squared_distance(points, j, qx, qy, qz) < bound2:
+                        n += 1
+                        if n >= enough:
+                            break
+                if n >= enough:
+                    break
+            if n >= enough:
+                break
+        found[i] = n
+    return found
+
+
+@njit(cache=True, nogil=True)
 def voxel_means_kernel(points: np.ndarray, values: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
     """The mean of the points (N, 3) and of ``values`` (N of them, or none) in each occupied voxel of Open3D's grid
     (origin half a voxel below the cloud's minimum), in the order of the voxels' keys (x fastest, voxels.py). One

@@ -1,5 +1,5 @@
-"""The refinement's neighbour searches in a uniform grid: each warped voxel's nearest target voxel within a
-reach, and each voxel's neighbours for its normal.
+"""The neighbour searches in a uniform grid: each warped voxel's nearest target voxel within a reach and each
+voxel's neighbours for its normal (the refinement), and each voxel's count of neighbours (the isolated-voxel test).
 
 Cells are the size of the reach, so a query looks at the 27 cells around it (``_kernels.grid_nearest_kernel``,
 ``grid_knn_kernel`` for k neighbours), on the calling thread. It gives the kd-tree's answers with the same
@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernels import grid_knn_kernel, grid_nearest_kernel
+from ._kernels import grid_count_within_kernel, grid_knn_kernel, grid_nearest_kernel
 
 # at most this many cells per point (and 2^24 in all): a sparse cloud spread over a large box gets coarser
 # cells, which changes only the speed (the search looks at more points per cell), never the answer
@@ -68,6 +68,16 @@ class NearestIndex:
             return np.full((len(query), k), np.inf, np.float32), np.zeros((len(query), k), np.int64)
         distance, position = grid_knn_kernel(query, self.points, self.cell_start, self.origin, self.cell, self.dims, int(k), float(max_distance))
         return distance, self._indices(position)
+
+    def count_within(self, query: np.ndarray, max_distance: float, enough: int) -> np.ndarray:
+        """(Q,) int64: how many points lie nearer than ``max_distance`` to each query point, counted up to
+        ``enough`` (a point that is one of them counts too): the isolated-voxel test, without the neighbours."""
+        query = self._checked(query, max_distance)
+        if enough < 1:
+            raise ValueError(f"NearestIndex.count_within: enough must be >= 1, got {enough}")
+        if self.size == 0:
+            return np.zeros(len(query), np.int64)
+        return grid_count_within_kernel(query, self.points, self.cell_start, self.origin, self.cell, self.dims, float(max_distance), int(enough))
 
     def _checked(self, query: np.ndarray, max_distance: float) -> np.ndarray:
         query = np.ascontiguousarray(query, dtype=np.float32)

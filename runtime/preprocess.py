@@ -16,13 +16,13 @@ from concurrent.futures import Future
 from dataclasses import dataclass, field
 
 import numpy as np
-from pykdtree.kdtree import KDTree
 
 from .config import ModelConfig
 from .errors import SnowloError
 from .geometry import Frame, prepare_frame
 from .ground import GroundFit, fit_ground
 from .io import Scan
+from .nearest import NearestIndex
 from .normals import CloudTree, estimate_normals_at
 from .voxels import voxel_downsample
 
@@ -195,8 +195,8 @@ def _surface_voxels(raw, intensity, keep, cfg: PreprocessConfig, lap) -> tuple[n
     lap("voxel")
     if cfg.isolated_radius is not None and len(vox) > cfg.isolated_neighbours:
         vox32 = np.ascontiguousarray(vox, dtype=np.float32)
-        dist, _ = KDTree(vox32, leafsize=16).query(vox32, k=cfg.isolated_neighbours + 1, distance_upper_bound=cfg.isolated_radius)
-        connected = np.isfinite(dist[:, -1])  # the first neighbour is the voxel itself
+        near = NearestIndex(vox32, cfg.isolated_radius).count_within(vox32, cfg.isolated_radius, cfg.isolated_neighbours + 1)
+        connected = near > cfg.isolated_neighbours  # the voxel itself is one of them
         vox, vox_i = vox[connected], (vox_i[connected] if vox_i is not None else None)
     lap("isolated")
     return keep, vox, vox_i

@@ -7,6 +7,7 @@ import numpy as np
 from ._kernels import (
     _fps_kernel,
     deskew_kernel,
+    grid_count_within_kernel,
     grid_knn_kernel,
     grid_nearest_kernel,
     morans_i_kernel,
@@ -35,6 +36,7 @@ def compile_kernels() -> list[str]:
     estimate_normals_at(xyz, xyz[:8], 4.0, 16)
     normals_and_spread_at(xyz, xyz[:8], 1.0, 16, search="grid")  # pca_normals again, with the grid's int64 indices
     NearestIndex(xyz, 1.0).nearest(xyz[:8], 1.0)
+    NearestIndex(xyz, 1.0).count_within(xyz[:8], 1.0, 3)  # the isolated-voxel test
     deskew(xyz, np.linspace(0.0, 0.1, len(xyz)), np.eye(4), 0.1)
     for points in (xyz, xyz.astype(np.float64)):  # scans come as float32, clouds built here as float64
         voxel_downsample(points, 0.5)
@@ -42,7 +44,7 @@ def compile_kernels() -> list[str]:
     cloud = refinement_cloud(rng.normal(size=(400, 3)) * 3, None)
     refine_clouds(cloud, cloud, np.eye(4))
     kernels = (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel, deskew_kernel)
-    kernels += (refine_equations_kernel, voxel_means_kernel)
+    kernels += (refine_equations_kernel, voxel_means_kernel, grid_count_within_kernel)
     return [kernel.__name__ for kernel in kernels]
 
 

@@ -176,6 +176,7 @@ def test_snowlo_compile_fills_the_kernel_cache_that_a_later_process_loads(tmp_pa
         "deskew_kernel",
         "refine_equations_kernel",
         "voxel_means_kernel",
+        "grid_count_within_kernel",
     }
     assert "compiled _fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel" in done.stdout
     assert {f.name.split(".")[1].split("-")[0] for f in (tmp_path / "cache").rglob("*.nbi")} == kernels
@@ -192,7 +193,8 @@ def test_snowlo_compile_fills_the_kernel_cache_that_a_later_process_loads(tmp_pa
         frame_from_scan(Scan(xyz.astype(np.float32), np.ones(len(xyz), np.float32)), ModelConfig.small())
         cloud = refinement_cloud(xyz.astype(np.float32), None)  # its normals and its index: the grid search
         cloud.index.nearest(cloud.xyz, 1.0)
-        for f in (k._fps_kernel, k.pca_normals, k.smallest_eigenvector, k.morans_i_kernel, k.grid_nearest_kernel, k.grid_knn_kernel, k.voxel_means_kernel):
+        kernels = (k._fps_kernel, k.pca_normals, k.smallest_eigenvector, k.morans_i_kernel, k.grid_nearest_kernel, k.grid_knn_kernel)
+        for f in (*kernels, k.voxel_means_kernel, k.grid_count_within_kernel):
             print(f.__name__, sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))
         """
     )

@@ -37,6 +37,12 @@ def check(points, query, cell, max_distance, k=1):
     np.testing.assert_array_equal(distance[found], want_distance[found])
     d2 = ((points[found_index[found]].astype(np.float64) - np.repeat(query[:, None], k, axis=1)[found]) ** 2).sum(axis=1)
     np.testing.assert_allclose(np.sqrt(d2), want_distance[found], rtol=1e-6)
+    # the count of points within the bound, up to enough: the brute force's
+    diff = points[None, :, :] - query[:, None, :]
+    d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1] + diff[..., 2] * diff[..., 2]
+    within = (d2 < np.float32(max_distance * max_distance)).sum(axis=1)
+    for enough in (1, 3, len(points) + 1):
+        np.testing.assert_array_equal(index.count_within(query, max_distance, enough), np.minimum(within, enough))
     if k == 1:
         nearest_distance, nearest_index = index.nearest(query, max_distance)
         np.testing.assert_array_equal(nearest_distance, distance[:, 0])

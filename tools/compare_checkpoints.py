@@ -22,7 +22,7 @@ from snowlo.evaluation.report import EVALUATION_SETS, evaluation_sequence
 from snowlo.export.exporter import export_model
 from snowlo.runtime.manifest import MANIFEST_NAME, sha256_file
 
-ROWS = ("snowlo (runtime)", "network only")
+ROWS = ("snowlo (runtime)", "network only", "network only, from the prior")
 DEPLOYED_SLACK = 0.005  # t_rel percentage points: "no worse" allows the last printed digit's rounding
 GATE_SEED, GATE_FRAMES = 909, 300  # the report's
 
