@@ -30,7 +30,7 @@ def test_each_checkpoint_is_exported_once_and_scored_on_every_sequence(tmp_path,
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if "snowlo (runtime)" in line]
     assert [line.split()[1] for line in rows] == ["drive44", "drive45"]
-    assert all(re.search(r"guard \d+ \| network only +[\d.]+ / +[\d.]+$", line) for line in rows)
+    assert all(re.search(r"guard \d+ \| network only +[\d.]+ / +[\d.]+ \| network only, from the prior +[\d.]+ / +[\d.]+$", line) for line in rows)
     deployed = [float(re.search(r"snowlo \(runtime\) +([\d.]+) /", line).group(1)) for line in rows]
     mean = float(re.search(r"mean deployed t_rel ([\d.]+) %", out.stdout).group(1))
     assert abs(mean - statistics.fmean(deployed)) < 0.006  # the rule's figure is the mean of the rows printed
@@ -58,5 +58,8 @@ def test_each_checkpoint_is_exported_once_and_scored_on_every_sequence(tmp_path,
     assert len(verdicts) == 3 and "every weight alive: FAIL (encoder.ppwp.mpwp.w_q2.weight (max |w| 2.8e-37)" in verdicts[0], gated.stdout + gated.stderr
     assert "mpwp.w_k2.weight (0.0e+00 vs median" in verdicts[0] and gated.returncode == 1
     figures = json.loads((tmp_path / "gate.json").read_text())
-    alone = {c: [figures[str(c)][d]["network only"]["t_rel"] for d in ("drive44", "drive45")] for c in (checkpoint, changed)}
+    alone = {c: [figures[str(c)][d]["network only, from the prior"]["t_rel"] for d in ("drive44", "drive45")] for c in (checkpoint, changed)}
     assert verdicts[1].endswith("pass") == all(new < old for new, old in zip(alone[changed], alone[checkpoint]))
+    identity = {c: [figures[str(c)][d]["network only"]["t_rel"] for d in ("drive44", "drive45")] for c in (checkpoint, changed)}
+    beside = next(line for line in gated.stdout.splitlines() if line.startswith(f"not a gate, {changed}: "))
+    assert beside.endswith("yes") == all(new < old for new, old in zip(identity[changed], identity[checkpoint]))

@@ -6,7 +6,8 @@ Each CKPT is exported once (into ``--exports``; again when the file's sha256 cha
 network alone on every sequence: ``--seq`` ones the report never uses (seeds 906, 960), ``--held-out DATA`` the
 report's held-out sets (seed 909, simulated into DATA once, each with its platform); t_rel % / r_rel deg/100 m and
 the guard's replacements. ``--gate``: each checkpoint after the first (today's) is held to the shipping gates
-(docs/accuracy.md, "Gates"): every weight alive, the network alone better on every sequence, deployed no worse.
+(docs/accuracy.md, "Gates"): every weight alive, the network alone (as deployed: from the prior) better on every
+sequence, deployed no worse; the network alone from the identity is compared beside them, not gated.
 """
 
 from __future__ import annotations
@@ -23,6 +24,9 @@ from snowlo.export.exporter import export_model
 from snowlo.runtime.manifest import MANIFEST_NAME, sha256_file
 
 ROWS = ("snowlo (runtime)", "network only", "network only, from the prior")
+# the gate's network alone: as deployed (from the constant-velocity prior), nothing after it, i.e. snowlo run
+# --no-refine --no-ground-alignment --no-guard; "network only" (from the identity) is printed beside it
+ALONE = "network only, from the prior"
 DEPLOYED_SLACK = 0.005  # t_rel percentage points: "no worse" allows the last printed digit's rounding
 GATE_SEED, GATE_FRAMES = 909, 300  # the report's
 
@@ -58,15 +62,21 @@ def gate(today: Path, candidate: Path, table: dict, problems: list[str]) -> bool
     """Print the candidate's gate verdicts against ``today``; True when it passes every one."""
     rows = table[str(candidate)]
     base = table[str(today)]
-    worse_alone = [name for name, r in rows.items() if not r["network only"]["t_rel"] < base[name]["network only"]["t_rel"]]
+
+    def worse(row: str) -> list[str]:
+        return [name for name, r in rows.items() if not r[row]["t_rel"] < base[name][row]["t_rel"]]
+
     worse_deployed = [name for name, r in rows.items() if r["snowlo (runtime)"]["t_rel"] > base[name]["snowlo (runtime)"]["t_rel"] + DEPLOYED_SLACK]
     verdicts = {
         "every weight alive": problems,
-        f"the network alone better than {today.name} on every sequence": worse_alone,
+        f"the network alone (from the prior, as deployed) better than {today.name} on every sequence": worse(ALONE),
         f"deployed no worse than {today.name} on any sequence": worse_deployed,
     }
     for what, failures in verdicts.items():
         print(f"gate {candidate}: {what}: " + ("pass" if not failures else f"FAIL ({', '.join(failures[:6])})"))
+    from_identity = worse("network only")
+    answer = "yes" if not from_identity else f"no ({', '.join(from_identity)})"
+    print(f"not a gate, {candidate}: the network alone from the identity better on every sequence: {answer}")
     return not any(verdicts.values())
 
 
@@ -78,6 +88,7 @@ def main() -> None:
     parser.add_argument("--gate", action="store_true", help="hold every checkpoint after the first to the shipping gates")
     parser.add_argument("--json", type=Path, default=None, help="also write every figure here")
     parser.add_argument("--exports", type=Path, default=Path("training/exports"))
+    parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS), help="run only these rows (the gate needs all three)")
     args = parser.parse_args()
     chosen = sequences(args)
     if not chosen:
@@ -86,13 +97,16 @@ def main() -> None:
     for checkpoint in args.checkpoints:
         model_dir = exported(checkpoint, args.exports)
         for name, seq, platform in chosen:
-            results = methods.compare_methods(model_dir, seq, methods=ROWS, platform=platform)[1]
+            results = methods.compare_methods(model_dir, seq, methods=tuple(args.rows), platform=platform)[1]
             cells = [f"{row} {r.t_rel:6.2f} / {r.r_rel:6.2f}" + (f", guard {r.replaced}" if r.replaced is not None else "") for row, r in results.items()]
             print(f"{str(checkpoint):40s} {name:32s} " + " | ".join(cells), flush=True)
             table.setdefault(str(checkpoint), {})[name] = {row: {"t_rel": r.t_rel, "r_rel": r.r_rel, "replaced": r.replaced} for row, r in results.items()}
     for checkpoint, rows in table.items():
-        print(f"{checkpoint:40s} mean deployed t_rel {statistics.fmean(r[ROWS[0]]['t_rel'] for r in rows.values()):.2f} %")
+        if ROWS[0] in args.rows:
+            print(f"{checkpoint:40s} mean deployed t_rel {statistics.fmean(r[ROWS[0]]['t_rel'] for r in rows.values()):.2f} %")
     passed = True
+    if args.gate and set(args.rows) != set(ROWS):
+        parser.error("--gate needs every row (leave --rows out)")
     if args.gate and len(args.checkpoints) > 1:
         drive = chosen[0][1]
         for candidate in args.checkpoints[1:]:
