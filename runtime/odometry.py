@@ -167,7 +167,7 @@ class Odometry:
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
-                refined = self._refine_best(current, self.local_map.target(), self._starts(raw, prior, planes, coasted))
+                refined = self.refine(current, self.local_map.target(), *self._starts(raw, prior, planes, coasted))
                 if self.deskew_again and frame.sweep is not None:  # the scan deskewed again by its own refined step
                     refined = self._refine_deskewed_again(current, refined, coasted)
                     planes = current.frame.ground_plane, self._previous.frame.ground_plane
@@ -220,17 +220,13 @@ class Odometry:
             return [raw]
         return [raw, prior]
 
-    def _refine_best(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, starts: list[np.ndarray]):
-        """The refinement from each start; the one with the lowest robust cost (refine.refine_from_starts)."""
-        return self.refine(source, target, *starts)
-
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
         """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
         src, tgt = self.encode(self.prepare(source)), self.encode(self.prepare(target))
         pose = self.estimate_encoded(src, tgt, finest_level=self.finest_level).pose
         if self.refinement is not None:  # as register's first pair: from the network's step and the identity
-            pose = self._refine_best(src, tgt, self._starts(pose, None)).pose
+            pose = self.refine(src, tgt, *self._starts(pose, None)).pose
         return self.postprocess.align(pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
 
     # ----- steps -----

@@ -178,9 +178,8 @@ def refine_from_starts(source: RefinementCloud, target: RefinementCloud, starts:
     if target.index is None or len(target.xyz) == 0 or len(source.xyz) == 0:
         return RefinedStep(np.asarray(starts[0], dtype=np.float64).copy(), 0, 0.0)
     weights = np.ones(len(source.xyz))
-    coarse = config.coarse_distance_m is not None
     wide_reach = {"max_distance_m": config.coarse_distance_m, "kernel_m": config.coarse_kernel_m, "max_iterations": config.coarse_iterations}
-    coarse_config = replace(config, **wide_reach) if coarse else None
+    coarse_config = replace(config, **wide_reach) if config.coarse_distance_m is not None else None
     ends: list[RefinedStep] = []  # every fine pass's end
 
     def run(start: np.ndarray, pass_config: Refinement) -> RefinedStep:
@@ -195,7 +194,7 @@ def refine_from_starts(source: RefinementCloud, target: RefinementCloud, starts:
         iterations += fine.iterations
         new_basin = not known(fine)
         ends.append(fine)
-        if not coarse or not (new_basin or config.coarse_from_known_basins):
+        if coarse_config is None or not (new_basin or config.coarse_from_known_basins):
             continue
         wide = run(start, coarse_config)
         iterations += wide.iterations

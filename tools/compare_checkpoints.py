@@ -90,6 +90,8 @@ def main() -> None:
     parser.add_argument("--exports", type=Path, default=Path("training/exports"))
     parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS), help="run only these rows (the gate needs all three)")
     args = parser.parse_args()
+    if args.gate and set(args.rows) != set(ROWS):
+        parser.error("--gate needs every row (leave --rows out)")
     chosen = sequences(args)
     if not chosen:
         parser.error("name sequences: --seq SEQ_DIR or --held-out DATA")
@@ -105,8 +107,6 @@ def main() -> None:
         if ROWS[0] in args.rows:
             print(f"{checkpoint:40s} mean deployed t_rel {statistics.fmean(r[ROWS[0]]['t_rel'] for r in rows.values()):.2f} %")
     passed = True
-    if args.gate and set(args.rows) != set(ROWS):
-        parser.error("--gate needs every row (leave --rows out)")
     if args.gate and len(args.checkpoints) > 1:
         drive = chosen[0][1]
         for candidate in args.checkpoints[1:]:
