@@ -112,6 +112,11 @@ def run_summary(result, summary: dict) -> None:
     console.print(table(title, ("stage", "median ms / frame"), ((name, f"{ms:.1f}") for name, ms in summary["median_ms"].items()), right=(1,)))
     flagged = {
         "motion guard": (result.replaced_steps, lambda k, v: f"{k} ({v})", "replaced {n} implausible steps by the previous one"),
+        "motion guard overruled": (
+            result.overruled_steps,
+            lambda k, v: f"{k} ({v})",
+            "kept {n} steps over a change limit: they fit the scans far better than the previous step",
+        ),
         "unusable scans": (result.skipped_scans, lambda k, v: str(k), "{n} had too little to register ({first}); their steps are the previous one"),
         "ground alignment": (
             result.ground_skipped,

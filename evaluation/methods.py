@@ -52,6 +52,7 @@ class MethodResult:
     r_rel: float = float("nan")
     ate: float = float("nan")
     replaced: int | None = None  # steps the motion guard replaced (None: no guard)
+    overruled: int | None = None  # steps over a change limit the guard kept by their fit (None: no guard)
     aligned: int | None = None  # steps whose z, roll, pitch came from the ground planes (None: off)
     offsets_s: np.ndarray | None = None  # each pose's instant after its scan's stamp (deskewing's reference; None: 0)
 
@@ -104,6 +105,7 @@ def compare_methods(
             results[name] = MethodResult(
                 compose_steps([s.step for s in steps]), ms,
                 replaced=sum(s.replaced is not None for s in steps) if v.guard else None,
+                overruled=sum(s.overruled is not None for s in steps) if v.guard else None,
                 aligned=sum(s.ground_aligned for s in steps) if v.ground_alignment else None,
                 offsets_s=offsets,
             )  # fmt: skip

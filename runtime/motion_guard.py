@@ -4,18 +4,24 @@ A learned estimator can fail badly on a rare frame, and one such step ruins the 
 vehicle cannot jump: a step outside the motion limits, or too far from the previous accepted step, is
 replaced by the previous accepted step (constant velocity) and flagged. After ``max_consecutive``
 replacements the absolute limits alone decide, so a real change of motion cannot lock the guard. The change
-limits apply once a step has agreed with the one before it (``confirmed_reference``). The limits are per
+limits apply once a step has agreed with the one before it (``confirmed_reference``), and the scans can overrule
+the translation change limit: a step that fits them ``overrule_fit_ratio`` times better than its replacement and
+matches no fewer of their points is kept, so a wrong speed accepted earlier cannot hold out the steps that find the
+true one. The limits are per
 frame at 10 Hz, scaled to the data's frame rate (``MotionLimits.for_frame_rate``); docs/paper-silent.md.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
 
 from .solver import rotation_angle
+
+PoseFit = Callable[[np.ndarray], tuple[float, float]]  # pose -> (robust cost, fraction of points matched): refine.fit_at
 
 
 @dataclass(frozen=True)
@@ -29,10 +35,19 @@ class MotionLimits:
     # confirmed step (one that agreed with the step before it), then any; "never": any; "always": only a confirmed
     # step, so also none after a streak of max_consecutive replacements ends (failed the held-out gate, module docstring)
     confirmed_reference: Literal["first", "never", "always"] = "first"
+    # a step over the translation change limit alone (not the rotation change, not an absolute limit) is kept where
+    # its replacement fits the scans this many times worse (the refinement's robust cost) and matches no more of their
+    # points (refine.fit_at; Odometry measures): on development rural roads the refinement found the true speed after
+    # a run of wrong steps, 2-5x better and matching more, while every wrong refined step the guard rightly replaced
+    # matched fewer points than its replacement, some 2-3x better in cost (the zero-motion basin); no rotation change
+    # it replaced was a right step (docs/history.md, 2026-12-21). None: the limits alone decide
+    overrule_fit_ratio: float | None = 1.5
 
     def __post_init__(self):
         if self.confirmed_reference not in ("first", "never", "always"):
             raise ValueError(f"MotionLimits: confirmed_reference must be 'first', 'never' or 'always', got {self.confirmed_reference!r}")
+        if self.overrule_fit_ratio is not None and not self.overrule_fit_ratio >= 1.0:
+            raise ValueError(f"MotionLimits: overrule_fit_ratio must be at least 1 (or None), got {self.overrule_fit_ratio}")
 
     @classmethod
     def for_frame_rate(cls, hz: float | None, reference_hz: float = 10.0) -> MotionLimits:
@@ -58,7 +73,8 @@ class MotionLimits:
 
 
 class MotionGuard:
-    """``guard.check(step)`` -> (the step to use, why it was replaced or None)."""
+    """``guard.check(step)`` -> (the step to use, why it was replaced or None); ``guard.overruled``: the change limit
+    that the last checked step broke and kept by its fit, or None."""
 
     def __init__(self, limits: MotionLimits = MotionLimits()):
         self.limits = limits
@@ -69,6 +85,7 @@ class MotionGuard:
         self._confirmed = False  # whether the previous accepted step agreed with the one before it
         self._any_confirmed = False  # whether any accepted step of this stream did
         self._replaced_in_a_row = 0
+        self.overruled: str | None = None
 
     def violation(self, step: np.ndarray) -> str | None:
         """Why ``step`` is implausible against the previous accepted step, confirmed or not, or None
@@ -94,16 +111,21 @@ class MotionGuard:
 
     def _change(self, step: np.ndarray) -> str | None:
         """Why ``step`` is too far from the previous accepted step, or None."""
+        translation, rotation = self._changes(step)
+        return translation or rotation
+
+    def _changes(self, step: np.ndarray) -> tuple[str | None, str | None]:
+        """(why ``step``'s translation, why its rotation is too far from the previous accepted step's); None where not."""
         lim = self.limits
         change = np.linalg.inv(self._previous) @ step
         dt, dr = np.linalg.norm(step[:3, 3] - self._previous[:3, 3]), np.degrees(rotation_angle(change[:3, :3]))
-        if dt > lim.max_translation_change_m:
-            return f"translation change {dt:.3g} m > {lim.max_translation_change_m:g} m"
-        if dr > lim.max_rotation_change_deg:
-            return f"rotation change {dr:.3g} deg > {lim.max_rotation_change_deg:g} deg"
-        return None
+        translation = f"translation change {dt:.3g} m > {lim.max_translation_change_m:g} m" if dt > lim.max_translation_change_m else None
+        rotation = f"rotation change {dr:.3g} deg > {lim.max_rotation_change_deg:g} deg" if dr > lim.max_rotation_change_deg else None
+        return translation, rotation
 
-    def check(self, step: np.ndarray) -> tuple[np.ndarray, str | None]:
+    def check(self, step: np.ndarray, fit: PoseFit | None = None) -> tuple[np.ndarray, str | None]:
+        """``fit(pose)``: how a step fits the scans, (robust cost, fraction of points matched) (refine.fit_at; None:
+        unknown, the limits alone decide); asked only for a step that breaks the translation change limit alone."""
         lim = self.limits
         absolute, change = self._reasons(step)
         # the change counts against a previous step that is judged: not after max_consecutive replacements, and
@@ -111,14 +133,20 @@ class MotionGuard:
         judge_unconfirmed = {"first": self._any_confirmed, "never": True, "always": False}[lim.confirmed_reference]
         judged = self._replaced_in_a_row < lim.max_consecutive and (self._confirmed or judge_unconfirmed)
         reason = absolute or (change if judged else None)
+        fallback = np.eye(4) if self._previous is None else self._previous  # constant velocity
+        self.overruled = None
+        speed_alone = reason is not None and absolute is None and self._changes(step)[1] is None  # the speed changed, not the turn
+        if speed_alone and fit is not None and lim.overrule_fit_ratio is not None:
+            (cost, matched), (fallback_cost, fallback_matched) = fit(step), fit(fallback)
+            if fallback_cost >= lim.overrule_fit_ratio * cost and matched >= fallback_matched:  # the scans say the step
+                self.overruled, reason = reason, None
         if reason is None:
             self._confirmed = self._previous is not None and change is None
             self._any_confirmed |= self._confirmed
             self._previous, self._replaced_in_a_row = step, 0
             return step, None
         self._replaced_in_a_row += 1
-        fallback = np.eye(4) if self._previous is None else self._previous  # constant velocity
         return fallback.copy(), reason
 
 
-__all__ = ["MotionGuard", "MotionLimits"]
+__all__ = ["MotionGuard", "MotionLimits", "PoseFit"]

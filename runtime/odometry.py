@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Literal
 
@@ -28,7 +29,7 @@ from .motion_guard import MotionLimits
 from .network import EncodedFrame, PairResult, coarse_to_fine, encode_frame, pyramid_level
 from .platforms import platform as platform_named
 from .preprocess import PreprocessConfig, UnusableScan, frame_from_scan, ground_plane, preprocess, raw_normal_tree
-from .refine import Refinement, RefinementCloud, motion_at_10m, refine_from_starts, refinement_cloud
+from .refine import Refinement, RefinementCloud, fit_at, motion_at_10m, refine_from_starts, refinement_cloud
 from .sessions import GraphSession, InputError, session_options
 from .steps import StepPostprocess, StepRecord
 from .threads import SINGLE_THREADED_BLAS, kernel_threads, thread_count
@@ -172,7 +173,8 @@ class Odometry:
                     refined = self._refine_deskewed_again(current, refined, coasted)
                     planes = current.frame.ground_plane, self._previous.frame.ground_plane
             t2 = time.perf_counter()
-            record = self.postprocess(raw if refined is None else refined.pose, *planes, coasted=coasted)
+            pair_fit = None if refined is None else partial(self.fit, current, self.local_map.target())  # for the guard
+            record = self.postprocess(raw if refined is None else refined.pose, *planes, coasted=coasted, pair_fit=pair_fit)
             if refined is not None:
                 record = dataclasses.replace(record, raw=raw, refined=refined.pose, refine_iterations=refined.iterations)
             self.last = record
@@ -293,6 +295,12 @@ class Odometry:
             raise ValueError("refine: a frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         with SINGLE_THREADED_BLAS, kernel_threads(self.threads):  # threads.py
             return refine_from_starts(source.frame.refinement_cloud, target_cloud, [start, *more_starts], self.refinement or Refinement())
+
+    def fit(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, pose: np.ndarray) -> tuple[float, float]:
+        """How ``pose`` fits the source scan's cloud to the target's (refine.fit_at): (robust cost, fraction matched)."""
+        target_cloud = target if isinstance(target, RefinementCloud) else target.frame.refinement_cloud
+        with kernel_threads(self.threads):
+            return fit_at(source.frame.refinement_cloud, target_cloud, pose, self.refinement or Refinement())
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None, finest_level: int = 0) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by

@@ -144,6 +144,8 @@ def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: 
                 result.stamp_offsets_s[int(index)] = frame.point_times.offset_s
     if odometry.last.replaced:
         result.replaced_steps[int(index)] = odometry.last.replaced
+    if odometry.last.overruled:
+        result.overruled_steps[int(index)] = odometry.last.overruled
     result.ground_aligned_steps += odometry.last.ground_aligned
     if odometry.last.ground_skipped:
         result.ground_skipped[int(index)] = odometry.last.ground_skipped

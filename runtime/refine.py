@@ -140,11 +140,10 @@ def refine_step(
     if not mean > 0 or not np.isfinite(mean):  # nothing to refine on: keep the start
         return RefinedStep(np.asarray(initial, dtype=np.float64).copy(), 0, 0.0)
     base = base / mean  # scale-free: the solve is, but the mean-1 weights keep pinv's rtol meaningful
-    k2 = config.kernel_m**2
-    grid, normals = target_index, np.ascontiguousarray(np.asarray(target_normals, dtype=np.float32)[target_index.order])
+    normals = np.ascontiguousarray(np.asarray(target_normals, dtype=np.float32)[target_index.order])
 
-    def equations(pose):  # warp, nearest target voxel, residual, Geman-McClure weight, normal equations: one kernel pass
-        return refine_equations_kernel(src, base, pose, grid.points, normals, grid.cell_start, grid.origin, grid.cell, grid.dims, config.max_distance_m, k2)
+    def equations(pose):
+        return _equations(src, base, target_index, normals, pose, config)
 
     pose, iterations = np.asarray(initial, dtype=np.float64).copy(), 0
     for iterations in range(1, config.max_iterations + 1):  # noqa: B007 (the count is returned)
@@ -157,6 +156,24 @@ def refine_step(
             break
     _, _, cost, near = equations(pose)  # at the pose returned
     return RefinedStep(pose, iterations, near / np.count_nonzero(used), cost / float(np.sum(base)))
+
+
+def _equations(src: np.ndarray, weights: np.ndarray, grid: NearestIndex, sorted_normals: np.ndarray, pose: np.ndarray, config: Refinement):
+    """Warp, nearest target voxel, residual, Geman-McClure weight, normal equations: one kernel pass. Returns
+    (A, b, the weighted kernel loss summed, the count of points with a neighbour)."""
+    cell = (grid.points, sorted_normals, grid.cell_start, grid.origin, grid.cell, grid.dims)
+    return refine_equations_kernel(src, weights, pose, *cell, config.max_distance_m, config.kernel_m**2)
+
+
+def fit_at(source: RefinementCloud, target: RefinementCloud, pose: np.ndarray, config: Refinement = Refinement()) -> tuple[float, float]:
+    """How ``pose`` fits ``source`` into ``target``, scored as refine_from_starts scores an end: (the robust cost,
+    RefinedStep.cost; the fraction of source voxels with a neighbour within reach, RefinedStep.inlier_fraction)."""
+    if target.index is None or len(source.xyz) == 0:
+        return 1.0, 0.0
+    normals = np.ascontiguousarray(target.normals[target.index.order])
+    weights = np.ones(len(source.xyz))
+    _, _, cost, near = _equations(source.xyz.astype(np.float64), weights, target.index, normals, np.asarray(pose, dtype=np.float64), config)
+    return float(cost) / len(weights), near / len(weights)
 
 
 def motion_at_10m(transform: np.ndarray) -> float:
@@ -205,4 +222,4 @@ def refine_from_starts(source: RefinementCloud, target: RefinementCloud, starts:
     return replace(min(ends, key=lambda r: r.cost), iterations=iterations)
 
 
-__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "motion_at_10m", "refine_clouds", "refine_from_starts", "refine_step", "refinement_cloud"]
+__all__ = ["RefinedStep", "Refinement", "RefinementCloud", "fit_at", "motion_at_10m", "refine_clouds", "refine_from_starts", "refine_step", "refinement_cloud"]

@@ -32,6 +32,7 @@ class RunResult:
     poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
     timings_ms: list[dict[str, float]] = field(default_factory=list)
     replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
+    overruled_steps: dict[int, str] = field(default_factory=dict)  # frame -> the change limit its step broke, kept by its fit
     skipped_scans: dict[int, str] = field(default_factory=dict)  # frame -> why it had nothing to register (coasted over)
     missing_scans: dict[int, int] = field(default_factory=dict)  # frame -> scans missing before it by the timestamps (bridged)
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
@@ -62,6 +63,7 @@ class RunResult:
             "ground_skipped_steps": {str(k): v for k, v in self.ground_skipped.items()},
             "deskewed_scans": self.deskewed_scans,
             "replaced_steps": {str(k): v for k, v in self.replaced_steps.items()},
+            "overruled_steps": {str(k): v for k, v in self.overruled_steps.items()},
             "skipped_scans": {str(k): v for k, v in self.skipped_scans.items()},
             "missing_scans": {str(k): v for k, v in self.missing_scans.items()},
             "metrics": self.metrics,
@@ -147,6 +149,7 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "tum_stamps": "each pose's instant: the scan's stamp plus its reference instant's offset (deskewing)" if r.stamp_offsets_s else "the scans' stamps",
         "motion_guard": dataclasses.asdict(post.guard.limits) if post.guard else "off",
         "replaced_steps": {str(k): v for k, v in r.replaced_steps.items()},
+        "overruled_steps": {str(k): v for k, v in r.overruled_steps.items()},
         "skipped_scans": {str(k): v for k, v in r.skipped_scans.items()},
         "missing_scans": {str(k): v for k, v in r.missing_scans.items()},
         "metrics": r.metrics,

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .ground import GroundAlignment, align_to_ground
-from .motion_guard import MotionGuard, MotionLimits
+from .motion_guard import MotionGuard, MotionLimits, PoseFit
 
 
 @dataclass
@@ -21,6 +21,7 @@ class StepRecord:
     ground_aligned: bool = False
     ground_skipped: str | None = None  # why the ground alignment (on) left this step as it was, or None
     replaced: str | None = None  # why the motion guard replaced the step, or None
+    overruled: str | None = None  # the change limit the step broke and was kept by its fit (MotionLimits.overrule_fit_ratio), or None
     refined: np.ndarray | None = None  # after refine.py (None: refinement off), before the ground alignment
     refine_iterations: int = 0
     skipped: str | None = None  # why the scan had no frame (Odometry.coast): its step is the previous step used
@@ -57,20 +58,28 @@ class StepPostprocess:
         """Would the guard accept ``raw`` now (after the ground alignment)? Changes no state."""
         return self.guard is None or self.guard.violation(self._one_step(self.align(raw, source_plane, target_plane)[0], coasted)) is None
 
-    def __call__(self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None) -> StepRecord:
+    def __call__(self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None, pair_fit: PoseFit | None = None) -> StepRecord:
         """``coasted``: the steps of scans coasted over since the target (StepRecord.coasted): the guard
-        judges, and the record keeps, the one step from the last of them."""
+        judges, and the record keeps, the one step from the last of them. ``pair_fit(pose)``: how a pose of the pair
+        fits its scans (refine.fit_at; None: unknown): the guard may keep a step that fits far better than its
+        replacement (MotionLimits.overrule_fit_ratio)."""
         step, aligned = self.align(raw, source_plane, target_plane)
         step = self._one_step(step, coasted)
-        replaced = None
-        if self.guard is not None:  # an implausible step becomes the previous one
-            step, replaced = self.guard.check(step)
+        replaced = overruled = None
+        if self.guard is not None:  # an implausible step becomes the previous one, unless the scans say otherwise
+            fit = None if pair_fit is None else lambda one_step: pair_fit(self._pair_step(one_step, coasted))  # noqa: E731
+            step, replaced = self.guard.check(step, fit)
+            overruled = self.guard.overruled
         skipped = self.ground_skipped(aligned, source_plane, target_plane)
-        return StepRecord(raw, step, (source_plane, target_plane), aligned, skipped, replaced, coasted=coasted)
+        return StepRecord(raw, step, (source_plane, target_plane), aligned, skipped, replaced, overruled, coasted=coasted)
 
     @staticmethod
     def _one_step(pair_step: np.ndarray, coasted: np.ndarray | None) -> np.ndarray:
         return pair_step if coasted is None else np.linalg.inv(coasted) @ pair_step
+
+    @staticmethod
+    def _pair_step(one_step: np.ndarray, coasted: np.ndarray | None) -> np.ndarray:
+        return one_step if coasted is None else coasted @ one_step
 
 
 __all__ = ["StepPostprocess", "StepRecord"]

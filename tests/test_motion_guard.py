@@ -152,3 +152,72 @@ def test_replaying_the_network_steps_gives_the_streamed_poses(exported_small):
     for pose, record in zip(poses[1:], records[1:]):
         world = world @ post(record.raw, *record.planes).step
         np.testing.assert_allclose(world, pose, atol=1e-12)
+
+
+def test_the_scans_can_overrule_a_change_limit_but_not_an_absolute_one():
+    """A step over the translation change limit is kept where its replacement (the previous accepted step) fits the
+    scans ``overrule_fit_ratio`` times worse and matches no more of their points; a rotation change or an absolute
+    limit holds regardless."""
+    asked = []
+
+    def scans(fits: dict[float, tuple[float, float]]):  # (cost, fraction matched) by the step's translation
+        def fit(pose):
+            asked.append(pose[0, 3])
+            return fits[pose[0, 3]]
+
+        return fit
+
+    guard = MotionGuard()
+    guard.check(step(1.0))
+    guard.check(step(1.0))  # confirmed
+    for worse_fit in ({2.5: (0.04, 0.95), 1.0: (0.05, 0.90)}, {2.5: (0.04, 0.90), 1.0: (0.09, 0.95)}):  # not 1.5x; fewer matched
+        used, reason = guard.check(step(2.5), scans(worse_fit))
+        assert reason == "translation change 1.5 m > 1 m" and used[0, 3] == 1.0 and guard.overruled is None
+    used, reason = guard.check(step(2.5), scans({2.5: (0.04, 0.95), 1.0: (0.06, 0.95)}))
+    assert reason is None and used[0, 3] == 2.5 and guard.overruled == "translation change 1.5 m > 1 m"
+    assert sorted(set(asked)) == [1.0, 2.5]  # the step and its replacement
+    assert guard.check(step(2.6))[1] is None and guard.overruled is None  # judged against the kept step
+    turn = step(2.6, 4.0)  # a rotation change is never overruled
+    used, reason = guard.check(turn, lambda pose: (0.0, 1.0) if pose is turn else (1.0, 0.0))
+    assert reason == "rotation change 4 deg > 3 deg" and guard.overruled is None
+    asked.clear()
+    used, reason = guard.check(step(7700.0), scans({}))
+    assert reason.startswith("translation 7.7e+03") and not asked and guard.overruled is None
+    never = MotionGuard(MotionLimits(overrule_fit_ratio=None))
+    never.check(step(1.0))
+    never.check(step(1.0))
+    assert never.check(step(2.5), scans({2.5: (0.0, 1.0), 1.0: (1.0, 0.0)}))[1] == "translation change 1.5 m > 1 m"
+    with pytest.raises(ValueError, match="overrule_fit_ratio"):
+        MotionLimits(overrule_fit_ratio=0.5)
+
+
+def test_a_true_step_that_fits_outweighs_a_wrong_speed_and_a_wrong_step_does_not():
+    """Two simulated scans 1.65 m apart, their refinement clouds and refine.fit_at as the fit: after a wrong speed
+    (0.3 m steps) the true step breaks the change limit and is kept by its fit; after the true speed a step 1.2 m
+    off breaks it and is replaced."""
+    from functools import partial
+
+    from snowlo.runtime.refine import Refinement, fit_at, refinement_cloud
+    from snowlo.runtime.steps import StepPostprocess
+    from snowlo.sim.simulator import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(frames=3, seed=6, snow="heavy"))
+    (a, _), (b, _) = sim.scan(0), sim.scan(2)
+    truth = np.linalg.inv(sim.poses[0]) @ sim.poses[2]
+    source, target = (refinement_cloud(s[:, :3], s[:, 3], Refinement(), mask_ratio=0.01) for s in (b, a))
+    fit = partial(fit_at, source, target)
+    wrong_speed = truth.copy()
+    wrong_speed[:3, 3] *= 0.3 / np.linalg.norm(truth[:3, 3])
+    post = StepPostprocess(ground_alignment=None)
+    for _ in range(2):
+        post(wrong_speed, None, None)
+    kept = post(truth, None, None, pair_fit=fit)
+    assert kept.replaced is None and kept.overruled.startswith("translation change") and np.array_equal(kept.step, truth)
+    post.reset()
+    for _ in range(2):
+        post(truth, None, None)
+    off = truth.copy()
+    off[1, 3] += 1.2  # sideways
+    replaced = post(off, None, None, pair_fit=fit)
+    assert replaced.replaced.startswith("translation change") and replaced.overruled is None
+    np.testing.assert_array_equal(replaced.step, truth)

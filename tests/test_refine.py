@@ -278,3 +278,22 @@ def test_the_kernel_sums_the_literal_equations_the_same_on_any_number_of_threads
     np.testing.assert_allclose(a, literal_a, rtol=1e-5, atol=1e-6 * np.abs(literal_a).max())
     np.testing.assert_allclose(b, literal_b, rtol=1e-5, atol=1e-6 * np.abs(literal_b).max())
     assert cost == pytest.approx((~near).sum() + np.sum(residual**2 / (k2 + residual**2)), rel=1e-6)
+
+
+def test_fit_at_scores_a_pose_as_the_refinement_scores_its_end():
+    """refine.fit_at at a refined end is that end's cost and inlier fraction; the true step of two simulated scans
+    costs less than the step 1 m short; no target: cost 1, nothing matched."""
+    from snowlo.runtime.refine import RefinementCloud, fit_at
+    from snowlo.sim.simulator import SimConfig, Simulator
+
+    sim = Simulator(SimConfig(frames=3, seed=5, snow="heavy"))
+    (a, _), (b, _) = sim.scan(0), sim.scan(2)
+    truth = np.linalg.inv(sim.poses[0]) @ sim.poses[2]
+    source, target = (refinement_cloud(s[:, :3], s[:, 3], Refinement(), mask_ratio=0.01) for s in (b, a))
+    end = refine_clouds(source, target, se3(rz=0.01, t=(0.3, -0.2, 0.05)) @ truth)
+    assert fit_at(source, target, end.pose) == pytest.approx((end.cost, end.inlier_fraction), rel=1e-12)
+    short = truth.copy()
+    short[:3, 3] -= truth[:3, 3] / np.linalg.norm(truth[:3, 3])
+    assert 2 * fit_at(source, target, truth)[0] < fit_at(source, target, short)[0] < 1.0
+    nothing = RefinementCloud(np.empty((0, 3), np.float32), np.empty((0, 3), np.float32), None)
+    assert fit_at(source, nothing, truth) == (1.0, 0.0)

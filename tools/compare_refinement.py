@@ -56,7 +56,7 @@ def main() -> None:
         for label, variant in rows.items():
             methods.SNOWLO_VARIANTS[label] = variant  # compare_methods looks a snowlo row up by name
             r = methods.compare_methods(args.model_dir, seq, methods=(label,), platform=args.platform)[1][label]
-            cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d}")
+            cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d} (kept by fit {r.overruled})")
         print(f"{seq.name:40s} " + " | ".join(cells), flush=True)
         if args.time:
             print(" " * 41 + interleaved_timing(args.model_dir, seq, rows, args.time), flush=True)

@@ -69,6 +69,7 @@ def main() -> None:
             line = f"{i:4d} true {np.linalg.norm(true_step[:3, 3]):5.2f} m"
             line += f" | off: network {off(rec.raw):7.2f}, refined {off(rec.refined):6.2f}, used {off(rec.step):6.2f}"
             line += f" | {rec.refine_iterations:2d} iterations" + (f" | guard: {rec.replaced}" if rec.replaced else "")
+            line += f" | kept by its fit: {rec.overruled}" if rec.overruled else ""
             if args.costs:
                 line += " | " + costs(current, previous, true_step, odometry.refinement or Refinement())
             print(line, flush=True)
