@@ -1,14 +1,12 @@
 """Plausibility check of each frame-to-frame step in streaming odometry (paper silent).
 
-A learned estimator can fail badly on a rare frame, and one such step ruins the rest of the trajectory. A
-vehicle cannot jump: a step outside the motion limits, or too far from the previous accepted step, is
-replaced by the previous accepted step (constant velocity) and flagged. After ``max_consecutive``
-replacements the absolute limits alone decide, so a real change of motion cannot lock the guard. The change
-limits apply once a step has agreed with the one before it (``confirmed_reference``), and the scans can overrule
-the translation change limit: a step that fits them ``overrule_fit_ratio`` times better than its replacement and
-matches no fewer of their points is kept, so a wrong speed accepted earlier cannot hold out the steps that find the
-true one. The limits are per
-frame at 10 Hz, scaled to the data's frame rate (``MotionLimits.for_frame_rate``); docs/paper-silent.md.
+A learned estimator can fail badly on a rare frame, and one such step ruins the rest of the trajectory. A vehicle
+cannot jump: a step outside the motion limits, or too far from the previous accepted step, is replaced by the previous
+accepted step (constant velocity) and flagged. After ``max_consecutive`` replacements the absolute limits alone
+decide, so a real change of motion cannot lock the guard. The change limits apply once a step has agreed with the one
+before it (``confirmed_reference``); the scans can overrule the translation change limit (``overrule_fit_ratio``), so
+a wrong speed accepted earlier cannot hold out the steps that find the true one. The limits are per frame at 10 Hz,
+scaled to the data's frame rate (``MotionLimits.for_frame_rate``); docs/paper-silent.md.
 """
 
 from __future__ import annotations
