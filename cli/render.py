@@ -115,7 +115,7 @@ def run_summary(result, summary: dict) -> None:
         "motion guard overruled": (
             result.overruled_steps,
             lambda k, v: f"{k} ({v})",
-            "kept {n} steps over a change limit: they fit the scans far better than the previous step",
+            "kept {n} steps over the translation change limit: they fit the scans far better than the previous step",
         ),
         "unusable scans": (result.skipped_scans, lambda k, v: str(k), "{n} had too little to register ({first}); their steps are the previous one"),
         "ground alignment": (

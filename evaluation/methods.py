@@ -52,7 +52,7 @@ class MethodResult:
     r_rel: float = float("nan")
     ate: float = float("nan")
     replaced: int | None = None  # steps the motion guard replaced (None: no guard)
-    overruled: int | None = None  # steps over a change limit the guard kept by their fit (None: no guard)
+    overruled: int | None = None  # steps over the translation change limit the guard kept by their fit (None: no guard)
     aligned: int | None = None  # steps whose z, roll, pitch came from the ground planes (None: off)
     offsets_s: np.ndarray | None = None  # each pose's instant after its scan's stamp (deskewing's reference; None: 0)
 

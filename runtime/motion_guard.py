@@ -71,8 +71,8 @@ class MotionLimits:
 
 
 class MotionGuard:
-    """``guard.check(step)`` -> (the step to use, why it was replaced or None); ``guard.overruled``: the change limit
-    that the last checked step broke and kept by its fit, or None."""
+    """``guard.check(step)`` -> (the step to use, why it was replaced or None); ``guard.overruled``: the translation
+    change limit that the last checked step broke and was kept by its fit, or None."""
 
     def __init__(self, limits: MotionLimits = MotionLimits()):
         self.limits = limits

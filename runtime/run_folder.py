@@ -32,7 +32,7 @@ class RunResult:
     poses: np.ndarray  # (N, 4, 4) in the ground-truth frame (LiDAR frame without calib)
     timings_ms: list[dict[str, float]] = field(default_factory=list)
     replaced_steps: dict[int, str] = field(default_factory=dict)  # frame -> why the motion guard replaced its step
-    overruled_steps: dict[int, str] = field(default_factory=dict)  # frame -> the change limit its step broke, kept by its fit
+    overruled_steps: dict[int, str] = field(default_factory=dict)  # frame -> the translation change limit its step broke, kept by its fit
     skipped_scans: dict[int, str] = field(default_factory=dict)  # frame -> why it had nothing to register (coasted over)
     missing_scans: dict[int, int] = field(default_factory=dict)  # frame -> scans missing before it by the timestamps (bridged)
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes

@@ -21,7 +21,7 @@ class StepRecord:
     ground_aligned: bool = False
     ground_skipped: str | None = None  # why the ground alignment (on) left this step as it was, or None
     replaced: str | None = None  # why the motion guard replaced the step, or None
-    overruled: str | None = None  # the change limit the step broke and was kept by its fit (MotionLimits.overrule_fit_ratio), or None
+    overruled: str | None = None  # the translation change limit the step broke, kept by its fit (MotionLimits.overrule_fit_ratio), or None
     refined: np.ndarray | None = None  # after refine.py (None: refinement off), before the ground alignment
     refine_iterations: int = 0
     skipped: str | None = None  # why the scan had no frame (Odometry.coast): its step is the previous step used
