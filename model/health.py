@@ -18,7 +18,11 @@ from .network import SnowLO
 from .pairs import PairDataset
 
 ALIVE = 1e-4  # a weight matrix whose largest |w| is below this does nothing
-VANISHING = 1e-5  # a gradient this many times smaller than the model's median gradient carries no signal
+# "non-zero" in float32: a gradient below float32's rounding of the model's median gradient (eps 1.2e-7 times it) is
+# indistinguishable from none. The dead attention's were 1e-11..1e-15 times the median; no scale is absolute (the
+# default model's median gradient is 3e-6 at initialisation, ~1e-2 trained)
+NO_SIGNAL = float(torch.finfo(torch.float32).eps)
+WEAK = 1e-5  # below this times the median gradient: alive, but learning from a weak signal (reported, not gated)
 
 
 def dead_weights(model: SnowLO) -> list[str]:
@@ -36,10 +40,12 @@ def gradient_rms(model: SnowLO, drive: Path) -> dict[str, float]:
     return {name: (p.grad.pow(2).mean().sqrt().item() if p.grad is not None else 0.0) for name, p in model.named_parameters()}
 
 
-def weak_gradients(rms: dict[str, float]) -> list[str]:
-    """The parameters whose RMS gradient is not above VANISHING times the median's."""
+def weak_gradients(rms: dict[str, float], below: str = "no signal") -> list[str]:
+    """The parameters whose RMS gradient is not above NO_SIGNAL (``below="no signal"``: the gate) or WEAK
+    (``below="weak"``) times the median's."""
     median = torch.tensor(list(rms.values())).median().item()
-    return [f"{name} ({value:.1e} vs median {median:.1e})" for name, value in rms.items() if not value > VANISHING * median]
+    floor = (NO_SIGNAL if below == "no signal" else WEAK) * median
+    return [f"{name} ({value:.1e} vs median {median:.1e})" for name, value in rms.items() if not value > floor]
 
 
-__all__ = ["ALIVE", "VANISHING", "dead_weights", "gradient_rms", "weak_gradients"]
+__all__ = ["ALIVE", "NO_SIGNAL", "WEAK", "dead_weights", "gradient_rms", "weak_gradients"]

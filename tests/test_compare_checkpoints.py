@@ -30,7 +30,8 @@ def test_each_checkpoint_is_exported_once_and_scored_on_every_sequence(tmp_path,
     assert out.returncode == 0, out.stderr
     rows = [line for line in out.stdout.splitlines() if "snowlo (runtime)" in line]
     assert [line.split()[1] for line in rows] == ["drive44", "drive45"]
-    assert all(re.search(r"guard \d+ \| network only +[\d.]+ / +[\d.]+ \| network only, from the prior +[\d.]+ / +[\d.]+$", line) for line in rows)
+    cell = r"+[\d.]+ / +[\d.]+ / ATE [\d.]+"
+    assert all(re.search(rf"guard \d+ \| network only {cell} \| network only, from the prior {cell}$", line) for line in rows)
     deployed = [float(re.search(r"snowlo \(runtime\) +([\d.]+) /", line).group(1)) for line in rows]
     mean = float(re.search(r"mean deployed t_rel ([\d.]+) %", out.stdout).group(1))
     assert abs(mean - statistics.fmean(deployed)) < 0.006  # the rule's figure is the mean of the rows printed
@@ -63,3 +64,7 @@ def test_each_checkpoint_is_exported_once_and_scored_on_every_sequence(tmp_path,
     identity = {c: [figures[str(c)][d]["network only"]["t_rel"] for d in ("drive44", "drive45")] for c in (checkpoint, changed)}
     beside = next(line for line in gated.stdout.splitlines() if line.startswith(f"not a gate, {changed}: "))
     assert beside.endswith("yes") == all(new < old for new, old in zip(identity[changed], identity[checkpoint]))
+    # six scans are a path under 100 m: deployed "no worse" is held in ATE, within half the last digit snowlo run prints
+    assert all(figures[str(c)][d]["short_path"] for c in (checkpoint, changed) for d in ("drive44", "drive45"))
+    ate = {c: [figures[str(c)][d]["snowlo (runtime)"]["ate"] for d in ("drive44", "drive45")] for c in (checkpoint, changed)}
+    assert verdicts[2].endswith("pass") == all(new <= old + 0.0005 for new, old in zip(ate[changed], ate[checkpoint]))

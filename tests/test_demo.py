@@ -8,24 +8,37 @@ from pathlib import Path
 import pytest
 
 from snowlo.data import bundled_checkpoint
-from snowlo.model import ModelConfig, read_checkpoint
+from snowlo.model import ModelConfig, load_checkpoint, read_checkpoint
+from snowlo.model.health import dead_weights, gradient_rms, weak_gradients
+from snowlo.sim.simulator import SimConfig, write_sequence
 
 from .conftest import run_cli as run
 
 WADS = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "wads-10"  # real scans beside the checkout
 
 
-def test_bundled_checkpoint_is_the_default_architecture_with_the_superpoint_non_local_block():
+def test_bundled_checkpoint_is_the_recipes_architecture_and_every_weight_matrix_is_alive():
     ckpt = bundled_checkpoint()
     if ckpt is None:
         pytest.skip("this checkout ships no trained checkpoint")
     assert ckpt.stat().st_size <= 20 * 2**20
     payload = read_checkpoint(ckpt)
-    # the default architecture as it was trained (before attention_prenorm, the MPWP fix, existed),
-    # switched to the superpoint non-local block with the same weights (scripts/superpoint_checkpoint.py)
-    assert ModelConfig.from_saved(payload["config"]) == ModelConfig(attention_prenorm=False, nonlocal_variant="superpoint")
+    # the default architecture with the two choices that make a deployed frame cheaper trained in (configs/recipe*.toml)
+    assert ModelConfig.from_saved(payload["config"]) == ModelConfig(nonlocal_variant="superpoint", normal_source="voxels")
     assert "training" not in payload["meta"]  # shipped without optimiser state
-    assert {"recipe", "epochs", "nonlocal_variant_switched"} <= set(payload["meta"])
+    assert {"recipe", "selected_by", "epochs", "history"} <= set(payload["meta"])
+    assert not dead_weights(load_checkpoint(ckpt))  # every weight matrix has max |w| > 1e-4 (the first one's MPWP: 2.8e-37)
+
+
+@pytest.mark.slow
+def test_every_parameter_of_the_bundled_checkpoint_gets_a_gradient_on_a_real_layout_pair(tmp_path):
+    ckpt = bundled_checkpoint()
+    if ckpt is None:
+        pytest.skip("this checkout ships no trained checkpoint")
+    drive = write_sequence(tmp_path / "drive", SimConfig(frames=3, snow="heavy", seed=41))  # hdl64: 8192 points at l0
+    rms = gradient_rms(load_checkpoint(ckpt), drive)
+    assert not weak_gradients(rms), weak_gradients(rms)
+    assert rms["encoder.ppwp.mpwp.w_q2.weight"] > 0 and rms["encoder.ppwp.mpwp.w_o.weight"] > 0  # MPWP's attention learns
 
 
 @pytest.mark.slow

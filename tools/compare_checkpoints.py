@@ -6,8 +6,8 @@ Each CKPT is exported once (into ``--exports``; again when the file's sha256 cha
 network alone on every sequence: ``--seq`` ones the report never uses (seeds 906, 960), ``--held-out DATA`` the
 report's held-out sets (seed 909, simulated into DATA once, each with its platform); t_rel % / r_rel deg/100 m and
 the guard's replacements. ``--gate``: each checkpoint after the first (today's) is held to the shipping gates
-(docs/accuracy.md, "Gates"): every weight alive, the network alone (as deployed: from the prior) better on every
-sequence, deployed no worse; the network alone from the identity is compared beside them, not gated.
+(docs/accuracy.md, "Gates"): every weight alive, the network alone (from the prior, as deployed) better everywhere,
+deployed no worse (t_rel; ATE on a path under 100 m); the network alone from the identity is printed beside, not gated.
 """
 
 from __future__ import annotations
@@ -22,12 +22,15 @@ from snowlo.evaluation import methods
 from snowlo.evaluation.report import EVALUATION_SETS, evaluation_sequence
 from snowlo.export.exporter import export_model
 from snowlo.runtime.manifest import MANIFEST_NAME, sha256_file
+from snowlo.runtime.metrics import KITTI_LENGTHS, fitting_lengths
 
 ROWS = ("snowlo (runtime)", "network only", "network only, from the prior")
 # the gate's network alone: as deployed (from the constant-velocity prior), nothing after it, i.e. snowlo run
 # --no-refine --no-ground-alignment --no-guard; "network only" (from the identity) is printed beside it
 ALONE = "network only, from the prior"
-DEPLOYED_SLACK = 0.005  # t_rel percentage points: "no worse" allows the last printed digit's rounding
+# "no worse" allows the rounding of the last digit that snowlo run prints: t_rel percentage points on a KITTI-length
+# path; ATE metres on a path under 100 m, where t_rel's segments are 2-37 m and the docs read ATE (docs/accuracy.md)
+DEPLOYED_SLACK = {"t_rel": 0.005, "ate": 0.0005}
 GATE_SEED, GATE_FRAMES = 909, 300  # the report's
 
 
@@ -49,16 +52,18 @@ def sequences(args) -> list[tuple[str, Path, str]]:
     return chosen
 
 
-def weights_alive(checkpoint: Path, drive: Path) -> list[str]:
-    """What the gate's weight check finds wrong with ``checkpoint`` (model/health.py): empty when all is alive."""
+def weights_alive(checkpoint: Path, drive: Path) -> tuple[list[str], list[str]]:
+    """What the gate's weight check finds wrong with ``checkpoint`` (model/health.py): empty when all is alive;
+    and the parameters that learn from a weak gradient (printed, not gated)."""
     from snowlo.model import load_checkpoint
     from snowlo.model.health import dead_weights, gradient_rms, weak_gradients
 
     model = load_checkpoint(checkpoint)
-    return dead_weights(model) + weak_gradients(gradient_rms(model, drive))
+    rms = gradient_rms(model, drive)
+    return dead_weights(model) + weak_gradients(rms), weak_gradients(rms, below="weak")
 
 
-def gate(today: Path, candidate: Path, table: dict, problems: list[str]) -> bool:
+def gate(today: Path, candidate: Path, table: dict, health: tuple[list[str], list[str]]) -> bool:
     """Print the candidate's gate verdicts against ``today``; True when it passes every one."""
     rows = table[str(candidate)]
     base = table[str(today)]
@@ -66,17 +71,22 @@ def gate(today: Path, candidate: Path, table: dict, problems: list[str]) -> bool
     def worse(row: str) -> list[str]:
         return [name for name, r in rows.items() if not r[row]["t_rel"] < base[name][row]["t_rel"]]
 
-    worse_deployed = [name for name, r in rows.items() if r["snowlo (runtime)"]["t_rel"] > base[name]["snowlo (runtime)"]["t_rel"] + DEPLOYED_SLACK]
+    def worse_deployed(name: str) -> bool:
+        figure = "ate" if rows[name]["short_path"] else "t_rel"
+        return rows[name]["snowlo (runtime)"][figure] > base[name]["snowlo (runtime)"][figure] + DEPLOYED_SLACK[figure]
+
+    problems, weak = health
     verdicts = {
         "every weight alive": problems,
         f"the network alone (from the prior, as deployed) better than {today.name} on every sequence": worse(ALONE),
-        f"deployed no worse than {today.name} on any sequence": worse_deployed,
+        f"deployed no worse than {today.name} on any sequence": [name for name in rows if worse_deployed(name)],
     }
     for what, failures in verdicts.items():
         print(f"gate {candidate}: {what}: " + ("pass" if not failures else f"FAIL ({', '.join(failures[:6])})"))
     from_identity = worse("network only")
     answer = "yes" if not from_identity else f"no ({', '.join(from_identity)})"
     print(f"not a gate, {candidate}: the network alone from the identity better on every sequence: {answer}")
+    print(f"not a gate, {candidate}: gradients under 1e-5 x the median: " + (", ".join(weak[:6]) or "none"))
     return not any(verdicts.values())
 
 
@@ -99,10 +109,12 @@ def main() -> None:
     for checkpoint in args.checkpoints:
         model_dir = exported(checkpoint, args.exports)
         for name, seq, platform in chosen:
-            results = methods.compare_methods(model_dir, seq, methods=tuple(args.rows), platform=platform)[1]
-            cells = [f"{row} {r.t_rel:6.2f} / {r.r_rel:6.2f}" + (f", guard {r.replaced}" if r.replaced is not None else "") for row, r in results.items()]
+            gt, results, _ = methods.compare_methods(model_dir, seq, methods=tuple(args.rows), platform=platform)
+            guard = {row: f", guard {r.replaced}" if r.replaced is not None else "" for row, r in results.items()}
+            cells = [f"{row} {r.t_rel:6.2f} / {r.r_rel:6.2f} / ATE {r.ate:.4f}{guard[row]}" for row, r in results.items()]
             print(f"{str(checkpoint):40s} {name:32s} " + " | ".join(cells), flush=True)
-            table.setdefault(str(checkpoint), {})[name] = {row: {"t_rel": r.t_rel, "r_rel": r.r_rel, "replaced": r.replaced} for row, r in results.items()}
+            row_figures = {row: {"t_rel": r.t_rel, "r_rel": r.r_rel, "ate": r.ate, "replaced": r.replaced} for row, r in results.items()}
+            table.setdefault(str(checkpoint), {})[name] = {**row_figures, "short_path": tuple(fitting_lengths(gt)) != KITTI_LENGTHS}
     for checkpoint, rows in table.items():
         if ROWS[0] in args.rows:
             print(f"{checkpoint:40s} mean deployed t_rel {statistics.fmean(r[ROWS[0]]['t_rel'] for r in rows.values()):.2f} %")
