@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,6 +102,8 @@ def open_model_dir(path: str | Path) -> ModelDir:
         for key in ("file", "sha256"):
             if not isinstance(entry.get(key), str) or not entry[key]:
                 raise ModelDirError(f"{manifest_path}: graph {name!r} has no {key!r} (a non-empty string)")
+        if not re.fullmatch("[0-9a-f]{64}", entry["sha256"]):
+            raise ModelDirError(f"{manifest_path}: graph {name!r} sha256 {entry['sha256'][:70]!r} is not 64 lowercase hex digits")
         file = _graph_file(path, manifest_path, name, entry["file"])
         blob = file.read_bytes()  # hashed and loaded from these very bytes: no swap in between
         digest = hashlib.sha256(blob).hexdigest()
@@ -146,7 +149,7 @@ def _check_tolerances(path: Path, tolerances) -> None:
 def _graph_file(folder: Path, manifest_path: Path, name: str, file: str) -> Path:
     """A graph's file: a plain file name inside the model directory, refused before anything is read
     if it is absolute, climbs out with '..', names a subfolder or is a link out of the folder."""
-    if "\x00" in file or Path(file).name != file or file in (".", ".."):
+    if not file.isprintable() or Path(file).name != file or file in (".", ".."):
         raise ModelDirError(f"{manifest_path}: graph {name!r} file {file!r} must be a plain file name inside {folder}")
     resolved = (folder / file).resolve()
     if resolved.parent != folder.resolve():

@@ -52,6 +52,15 @@ def test_graph_files_outside_the_folder_are_refused_before_reading(model_copy, s
     assert out.returncode == 2 and "plain file name" in out.stderr
 
 
+@pytest.mark.parametrize(("key", "value", "says"), [("file", "\x1e", "plain file name"), ("sha256", "\x1e" + "0" * 63, "64 lowercase hex")])
+def test_a_control_character_in_a_manifest_value_is_refused_on_one_line(model_copy, key, value, says):
+    # a record separator is a line break to str.splitlines: the error would spill onto a second line (hypothesis found it)
+    edit_manifest(model_copy, lambda m: m["graphs"]["encoder"].update({key: value}))
+    with pytest.raises(ModelDirError, match=says) as refused:
+        open_model_dir(model_copy)
+    assert len(str(refused.value).splitlines()) == 1 and "\\x1e" in str(refused.value)
+
+
 def test_a_link_out_of_the_folder_is_refused(model_copy, tmp_path):
     outside = tmp_path / "outside.onnx"
     shutil.copy(model_copy / "encoder.onnx", outside)
