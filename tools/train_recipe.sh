@@ -9,12 +9,14 @@
 #                                                state (commit 8cf1b79), or resumes
 #   bash tools/train_recipe.sh recipe-identity-only   stage 4, configs/recipe-identity-only.toml: starts from stage 3's
 #                                                final state (commit ba2b26b), or resumes
+#   bash tools/train_recipe.sh recipe-wide-prior stage 5, configs/recipe-wide-prior.toml: starts from stage 4's final
+#                                                state (commit 15c76ed), or resumes
 set -euo pipefail
 cd "$(dirname "$0")/.."
 stage=${1:-recipe}
-declare -A FROM=([recipe-finetune]=7afe157 [recipe-identity]=8cf1b79 [recipe-identity-only]=ba2b26b)  # training-run/ after the stage before's last epoch
-declare -A BEFORE=([recipe-finetune]=stage1 [recipe-identity]=stage2 [recipe-identity-only]=stage3)
-[ -f "configs/$stage.toml" ] || { echo "train_recipe.sh: no configs/$stage.toml (stages: recipe, recipe-finetune, recipe-identity, recipe-identity-only)" >&2; exit 2; }
+declare -A FROM=([recipe-finetune]=7afe157 [recipe-identity]=8cf1b79 [recipe-identity-only]=ba2b26b [recipe-wide-prior]=15c76ed)  # training-run/ after the stage before's last epoch
+declare -A BEFORE=([recipe-finetune]=stage1 [recipe-identity]=stage2 [recipe-identity-only]=stage3 [recipe-wide-prior]=stage4)
+[ -f "configs/$stage.toml" ] || { echo "train_recipe.sh: no configs/$stage.toml (stages: recipe, recipe-finetune, recipe-identity, recipe-identity-only, recipe-wide-prior)" >&2; exit 2; }
 D=data/recipe
 train=(); for s in "$D"/sim-1??-* "$D"/*-train; do train+=("$s"); done
 val=(--val "$D/sim-val-200" --val "$D/sim-val-201-rural" --val "$D/kitti-urban-val" --val "$D/radiate-fog-val" --val "$D/snowy-kitti-val")
