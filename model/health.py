@@ -40,12 +40,10 @@ def gradient_rms(model: SnowLO, drive: Path) -> dict[str, float]:
     return {name: (p.grad.pow(2).mean().sqrt().item() if p.grad is not None else 0.0) for name, p in model.named_parameters()}
 
 
-def weak_gradients(rms: dict[str, float], below: str = "no signal") -> list[str]:
-    """The parameters whose RMS gradient is not above NO_SIGNAL (``below="no signal"``: the gate) or WEAK
-    (``below="weak"``) times the median's."""
+def weak_gradients(rms: dict[str, float], ratio: float = NO_SIGNAL) -> list[str]:
+    """The parameters whose RMS gradient is not above ``ratio`` times the median's (NO_SIGNAL: the gate; WEAK)."""
     median = torch.tensor(list(rms.values())).median().item()
-    floor = (NO_SIGNAL if below == "no signal" else WEAK) * median
-    return [f"{name} ({value:.1e} vs median {median:.1e})" for name, value in rms.items() if not value > floor]
+    return [f"{name} ({value:.1e} vs median {median:.1e})" for name, value in rms.items() if not value > ratio * median]
 
 
 __all__ = ["ALIVE", "NO_SIGNAL", "WEAK", "dead_weights", "gradient_rms", "weak_gradients"]

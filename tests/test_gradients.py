@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from snowlo.model import ModelConfig, SnowLO
-from snowlo.model.health import gradient_rms, weak_gradients
+from snowlo.model.health import WEAK, gradient_rms, weak_gradients
 from snowlo.model.train import TrainConfig, train
 from snowlo.sim.simulator import SimConfig, write_sequence
 
@@ -27,7 +27,7 @@ def gradients_of(config: ModelConfig, drive) -> dict[str, float]:
 @pytest.mark.slow
 def test_every_parameter_of_the_default_model_gets_a_gradient_on_a_real_layout_pair(drive):
     rms = gradients_of(ModelConfig(), drive)  # a full hdl64-layout scan, 8192 points at l0
-    assert not weak_gradients(rms, below="weak"), weak_gradients(rms, below="weak")  # nor even a weak one, at initialisation
+    assert not weak_gradients(rms, WEAK), weak_gradients(rms, WEAK)  # nor even a weak one, at initialisation
     assert any(name.startswith("encoder.ppwp.mpwp.w_q2") for name in rms)  # MPWP's attention is among them
 
 
@@ -58,4 +58,4 @@ def test_no_weight_collapses_in_a_short_run_with_decoupled_weight_decay(drive, t
 def test_the_gate_holds_a_gradient_at_float32_rounding_of_the_median_as_none_and_reports_weak_ones_beside():
     rms = {"a": 1e-2, "b": 2e-2, "c": 1e-2, "weak": 5e-8, "none": 1e-10}  # median 1e-2
     assert [line.split()[0] for line in weak_gradients(rms)] == ["none"]  # 1e-8 x the median: below float32 eps
-    assert [line.split()[0] for line in weak_gradients(rms, below="weak")] == ["weak", "none"]  # 5e-6 x: weak, alive
+    assert [line.split()[0] for line in weak_gradients(rms, WEAK)] == ["weak", "none"]  # 5e-6 x: weak, alive

@@ -56,15 +56,17 @@ def weights_alive(checkpoint: Path, drive: Path) -> tuple[list[str], list[str]]:
     """What the gate's weight check finds wrong with ``checkpoint`` (model/health.py): empty when all is alive;
     and the parameters that learn from a weak gradient (printed, not gated)."""
     from snowlo.model import load_checkpoint
-    from snowlo.model.health import dead_weights, gradient_rms, weak_gradients
+    from snowlo.model.health import WEAK, dead_weights, gradient_rms, weak_gradients
 
     model = load_checkpoint(checkpoint)
     rms = gradient_rms(model, drive)
-    return dead_weights(model) + weak_gradients(rms), weak_gradients(rms, below="weak")
+    return dead_weights(model) + weak_gradients(rms), weak_gradients(rms, WEAK)
 
 
 def gate(today: Path, candidate: Path, table: dict, health: tuple[list[str], list[str]]) -> bool:
     """Print the candidate's gate verdicts against ``today``; True when it passes every one."""
+    from snowlo.model.health import WEAK
+
     rows = table[str(candidate)]
     base = table[str(today)]
 
@@ -86,7 +88,7 @@ def gate(today: Path, candidate: Path, table: dict, health: tuple[list[str], lis
     from_identity = worse("network only")
     answer = "yes" if not from_identity else f"no ({', '.join(from_identity)})"
     print(f"not a gate, {candidate}: the network alone from the identity better on every sequence: {answer}")
-    print(f"not a gate, {candidate}: gradients under 1e-5 x the median: " + (", ".join(weak[:6]) or "none"))
+    print(f"not a gate, {candidate}: gradients under {WEAK:.0e} x the median: " + (", ".join(weak[:6]) or "none"))
     return not any(verdicts.values())
 
 
