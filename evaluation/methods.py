@@ -33,12 +33,13 @@ METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, mask off", "net
 CAR_BASELINES = ("ICP-po2pl (Open3D)", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
 DESKEW_VARIANTS = ("snowlo, deskewed again", "snowlo, deskewed to the stamp", "snowlo, no deskewing")
 REPORT_METHODS = (*(k for k in SNOWLO_VARIANTS if k not in (*DESKEW_VARIANTS, "snowlo, car platform")), *CAR_BASELINES)
-HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement from the prior", "snowlo, mask off", "network only", *CAR_BASELINES)
+NETWORK_ALONE = ("network only", "network only, from the prior")  # from the identity; as deployed (the gate's)
+HELD_OUT_METHODS = ("snowlo (runtime)", "snowlo, no refinement", "snowlo, refinement from the prior", "snowlo, mask off", *NETWORK_ALONE, *CAR_BASELINES)
 # a handheld or indoor set: the platform's deployment beside a car's limits and ground alignment
-PLATFORM_METHODS = ("snowlo (runtime)", "snowlo, car platform", "snowlo, no refinement", "network only", "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
+PLATFORM_METHODS = ("snowlo (runtime)", "snowlo, car platform", "snowlo, no refinement", *NETWORK_ALONE, "ICP-po2pl + mask", "KISS-ICP", "constant velocity")
 # a skewed set: snowlo and KISS-ICP each with and without deskewing
 SKEW_METHODS = (
-    "snowlo (runtime)", *DESKEW_VARIANTS, "network only",
+    "snowlo (runtime)", *DESKEW_VARIANTS, *NETWORK_ALONE,
     "ICP-po2pl + mask", "KISS-ICP", "KISS-ICP (deskew)", "constant velocity",
 )  # fmt: skip
 UNSKEWED_METHODS = tuple(m for m in SKEW_METHODS if "deskew" not in m)  # nothing to deskew

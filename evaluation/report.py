@@ -38,6 +38,7 @@ EVALUATION_SETS = (
     EvaluationSet("vlp32-none", "clear, vlp32 (held-out sensor)", "none", "vlp32", 150, held_out=True),
     EvaluationSet("vlp32-heavy", "heavy snow, vlp32 (held-out sensor)", "heavy", "vlp32", 150, held_out=True),
     EvaluationSet("heavy-step3", "heavy snow, every 3rd scan (3.3 Hz, 3x the motion; held out)", "heavy", frames=450, step=3, held_out=True),
+    EvaluationSet("heavy-step5", "heavy snow, every 5th scan (2 Hz, 5x the motion; held out)", "heavy", frames=450, step=5, held_out=True),
     EvaluationSet("rural-none", "clear, rural road at 12-25 m/s (held-out scene family)", "none", scene="rural", frames=150, held_out=True),
     EvaluationSet("rural-heavy", "heavy snow, rural road at 12-25 m/s (held-out scene family)", "heavy", scene="rural", frames=150, held_out=True),
     EvaluationSet("parking-heavy", "heavy snow, parking lot (held-out scene family)", "heavy", scene="parking", frames=150, held_out=True),

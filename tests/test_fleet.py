@@ -31,6 +31,7 @@ def _summary(out) -> dict:
     return json.loads(out.stdout)
 
 
+@pytest.mark.slow  # two fleet runs on a local Ray, each starting it: ~90 s
 def test_a_fleet_runs_every_log_keeps_a_bad_one_apart_and_resumes(exported_small, logs, tmp_path):
     checkpoint, model = exported_small
     bad = tmp_path / "damaged"

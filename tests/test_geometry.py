@@ -155,6 +155,7 @@ def test_pyramid_rejects_wrong_point_count(rng):
         build_pyramid(rng.normal(size=(100, 3)), ModelConfig())
 
 
+@pytest.mark.slow  # every kernel compiled cold in a fresh cache: ~40 s
 def test_snowlo_compile_fills_the_kernel_cache_that_a_later_process_loads(tmp_path):
     # cold start: the kernels compile once (snowlo compile, run by scripts/setup.sh) into numba's
     # on-disk cache; a new process preparing a frame then compiles nothing

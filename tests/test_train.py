@@ -286,3 +286,33 @@ def test_every_config_file_states_every_field_it_relies_on(path):
     assert set(tables["train"]) == {f.name for f in dataclasses.fields(TrainConfig)}
     model, train_config = config_tables(path)  # and every value is valid
     assert model is not None and train_config is not None
+
+
+def test_every_recipe_config_and_ablation_variant_builds_the_network_it_names(tmp_path):
+    # the configs the recipe's stages and the ablation train with: a renamed field fails here, not an hour into a run
+    import importlib.util
+
+    from snowlo.model import SnowLO
+    from snowlo.model.train import config_tables
+
+    root = Path(__file__).resolve().parents[1]
+    stages = sorted((root / "configs").glob("recipe*.toml"))
+    assert len(stages) == 5
+    for path in stages:
+        model_cfg, train_cfg = config_tables(path)
+        assert model_cfg.nonlocal_variant == "superpoint" and train_cfg.epochs >= 1
+    sys.path.insert(0, str(root / "tools"))  # tools/ablation.py imports its neighbour compare_checkpoints
+    try:
+        spec = importlib.util.spec_from_file_location("ablation", root / "tools" / "ablation.py")
+        ablation = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(ablation)
+    finally:
+        sys.path.remove(str(root / "tools"))
+    assert len({ablation.folder_name(v) for v in ablation.VARIANTS}) == 4
+    for variant, switches in ablation.VARIANTS.items():
+        path = tmp_path / f"{ablation.folder_name(variant)}.json"
+        path.write_text(json.dumps(ablation.variant_config(variant, epochs=2)))  # as the tool hands it to snowlo train
+        model_cfg, train_cfg = config_tables(path)
+        assert train_cfg.epochs == 2 and model_cfg.points_per_level[0] == 4096
+        ppwp = SnowLO(model_cfg).encoder.ppwp
+        assert (ppwp.psm is not None, ppwp.mpwp is not None, model_cfg.use_mask) == (switches["use_psm"], switches["use_mpwp"], switches["use_mask"])

@@ -10,7 +10,9 @@
 #   bash tools/train_recipe.sh recipe-identity-only   stage 4, configs/recipe-identity-only.toml: starts from stage 3's
 #                                                final state (commit ba2b26b), or resumes
 #   bash tools/train_recipe.sh recipe-wide-prior stage 5, configs/recipe-wide-prior.toml: starts from stage 4's final
-#                                                state (commit 15c76ed), or resumes
+#                                                state (commit 15c76ed), or resumes (stopped after epoch 5: its state
+#                                                is training-run/ at commit d5c709a)
+# Each stage's log is kept in docs/training/ once it ends.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 stage=${1:-recipe}
@@ -25,10 +27,9 @@ mkdir -p training-run data
 if [ -f training-run/last.pt ] && grep -q -- "--config configs/$stage.toml" training-run/command.txt; then
   cmd+=(--resume)
 elif [ -n "${FROM[$stage]:-}" ]; then
-  # the stage before's state leaves the run folder (its weights stay in the history at its commit, its log beside)
+  # the stage before's state leaves the run folder (its weights stay in the history at its commit, its log in docs/training/)
   before=${BEFORE[$stage]}
   git show "${FROM[$stage]}:training-run/last.pt" > "data/recipe-$before.pt"
-  git show "${FROM[$stage]}:training-run/train_log.csv" > "training-run/${before}_log.csv"
   rm -f training-run/last.pt training-run/train_log.csv
   cmd+=(--init "data/recipe-$before.pt")
 fi
