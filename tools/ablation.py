@@ -3,7 +3,7 @@
 
 Each variant is configs/recipe.toml (stage 1: N0 = 4096, from scratch, the same seed and so the same pairs) with
 the paper's switches set, trained for ``--epochs`` epochs of its 300 pairs on the recipe's training sets. Its last
-epoch (no selection), and the one before it to show a run's epoch-to-epoch noise, then run as the network alone,
+epoch (no selection), and the two before it to show a run's epoch-to-epoch noise, then run as the network alone,
 from the prior as deployed and from the identity, on the report's held-out snow sets (docs/accuracy.md,
 "Ablation"). A finished variant is not trained again, an interrupted one resumes. The figures go to
 ``--log``/ablation.json and each variant's train_log.csv beside it (tracked); the weights stay under ``--out``.
@@ -15,6 +15,7 @@ import argparse
 import json
 import os
 import shutil
+import statistics
 import subprocess
 import sys
 import tomllib
@@ -98,8 +99,9 @@ def main() -> int:
     args.log.mkdir(parents=True, exist_ok=True)
     table_file = args.log / "ablation.json"
     table = json.loads(table_file.read_text()) if table_file.is_file() else {}
-    # the last epoch is the variant's figure; the one before it shows how far one epoch moves it (a run's noise)
-    evaluated = (args.epochs - 1, args.epochs)
+    # the last epoch is the variant's figure; the median of the last three (and their spread) shows how far one
+    # epoch moves it, the run's noise
+    evaluated = tuple(range(max(1, args.epochs - 2), args.epochs + 1))
     for variant in VARIANTS:
         run = args.out / folder_name(variant)
         train(variant, run, args.epochs)
@@ -116,10 +118,14 @@ def main() -> int:
         tmp.replace(table_file)
     sets = [s.key for s in held_out_snow()]
     for row in ROWS:
-        print(f"\n{row}: t_rel % at epoch {evaluated[1]} (epoch {evaluated[0]})\n| variant | " + " | ".join(sets) + " |")
+        print(f"\n{row}: t_rel % at epoch {evaluated[-1]} (median, min-max of epochs {evaluated[0]}-{evaluated[-1]})")
+        print("| variant | " + " | ".join(sets) + " |\n|---|" + "---:|" * len(sets))
         for variant, entry in table.items():
-            last, before = (entry["by_epoch"][str(e)] for e in reversed(evaluated))
-            print(f"| {variant} | " + " | ".join(f"{last[k][row]['t_rel']:.2f} ({before[k][row]['t_rel']:.2f})" for k in sets) + " |")
+            cells = []
+            for k in sets:
+                t_rel = [entry["by_epoch"][str(e)][k][row]["t_rel"] for e in evaluated]
+                cells.append(f"{t_rel[-1]:.2f} ({statistics.median(t_rel):.2f}, {min(t_rel):.2f}-{max(t_rel):.2f})")
+            print(f"| {variant} | " + " | ".join(cells) + " |")
     return 0
 
 
