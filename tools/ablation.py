@@ -34,6 +34,8 @@ VARIANTS = {
     "+PSM+MPWP+M": dict(use_psm=True, use_mpwp=True, use_mask=True),
 }
 ROWS = methods.NETWORK_ALONE  # from the identity, and from the prior as deployed
+# the report's held-out sets in heavy snow as the run began (a set added later would leave earlier variants' rows short)
+SNOW_SETS = ("vlp32-heavy", "heavy-step3", "rural-heavy", "parking-heavy")
 ROOT = Path(__file__).resolve().parent.parent
 RECIPE = ROOT / "configs" / "recipe.toml"
 DATA = Path("data/recipe")
@@ -51,11 +53,10 @@ def variant_config(variant: str, epochs: int) -> dict:
     return config
 
 
-def train(variant: str, run: Path, epochs: int) -> Path:
-    """Train (or resume) one variant; its last epoch's checkpoint."""
-    last_epoch = run / f"epoch_{epochs:03d}.pt"
-    if last_epoch.is_file():
-        return last_epoch
+def train(variant: str, run: Path, epochs: int) -> None:
+    """Train (or resume) one variant, unless its last epoch is there."""
+    if (run / f"epoch_{epochs:03d}.pt").is_file():
+        return
     run.mkdir(parents=True, exist_ok=True)
     (run / "config.json").write_text(json.dumps(variant_config(variant, epochs), indent=1) + "\n")
     data = sorted(DATA.glob("sim-1??-*")) + sorted(DATA.glob("*-train"))
@@ -64,11 +65,6 @@ def train(variant: str, run: Path, epochs: int) -> Path:
         cmd.append("--resume")
     print(f"{variant}: {' '.join(cmd[:2])} ... {' '.join(cmd[-8:])}", flush=True)
     subprocess.run(["nice", "-n", "10", *cmd], check=True)
-    return last_epoch
-
-
-# the report's held-out sets in heavy snow as the run began (a set added later would leave earlier variants' rows short)
-SNOW_SETS = ("vlp32-heavy", "heavy-step3", "rural-heavy", "parking-heavy")
 
 
 def held_out_snow() -> list:
