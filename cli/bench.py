@@ -11,7 +11,7 @@ import typer
 from snowlo.runtime.files import json_text
 
 from . import render
-from .common import THREADS_HELP, console, err_console, fail, installed, need, need_export_extra
+from .common import THREADS_HELP, console, err_console, fail, installed, need, need_export_extra, status
 
 bench_app = typer.Typer(help="Benchmarks: medians of repeated runs on the same scans, figures measured in the same run.", no_args_is_help=True)
 
@@ -50,7 +50,7 @@ def stages(
     if not has_open3d:
         err_console.print("[yellow]open3d not installed: no ICP-po2pl row (pip install 'snowlo[sim]')[/yellow]")
     checkpoint = bundled_checkpoint() if torch_model or model_dir is None else None
-    with tempfile.TemporaryDirectory() as tmp, console.status("timing (medians)..."):
+    with tempfile.TemporaryDirectory() as tmp, status("timing (medians)..."):
         chosen = _scans(data, scans, "bench stages")
         source = f"{len(chosen)} scans of {data}" if data else f"{len(chosen)} simulated hdl64 scans"
         if model_dir is None and checkpoint is not None and has_torch:
@@ -60,6 +60,20 @@ def stages(
         print(json_text(report.to_dict()), end="")
         return
     render.bench_stages(report, source, repeat)
+
+
+def _patch_size(model_dir: Path | None) -> int:
+    """The patch size of the model a bench runs: the directory's, or the bundled checkpoint's."""
+    if model_dir is not None:
+        from snowlo.runtime.manifest import open_model_dir
+
+        return open_model_dir(model_dir).config.patch_size
+    need_export_extra("bench points without --model-dir")
+    from snowlo.data import bundled_checkpoint
+    from snowlo.model.checkpoint import read_checkpoint
+    from snowlo.runtime.config import ModelConfig
+
+    return ModelConfig.from_saved(read_checkpoint(bundled_checkpoint())["config"]).patch_size
 
 
 @bench_app.command()
@@ -80,7 +94,10 @@ def points(
         chosen_counts = [int(p) for p in counts.split(",")]
     except ValueError:
         raise fail(f"points {counts!r}: expected point counts separated by commas, e.g. 4096,8192,16384") from None
-    with tempfile.TemporaryDirectory() as tmp, console.status("timing each N0 in a process of its own (medians)..."):
+    patch = _patch_size(model_dir)
+    if min(chosen_counts) < patch:  # before any export or timing
+        raise fail(f"points {counts!r}: every N0 must be at least the model's patch size {patch} (the PSM's patches), got {min(chosen_counts)}")
+    with tempfile.TemporaryDirectory() as tmp, status("timing each N0 in a process of its own (medians)..."):
         if model_dir is None:
             need_export_extra("bench points without --model-dir")
             model_dir = export_in_child(bundled_checkpoint(), Path(tmp) / "model")
@@ -98,7 +115,7 @@ def sources(repeat: int = REPEAT, data: Path = DATA, scans: int = SCANS, as_json
     from snowlo.evaluation.bench import source_read_rates
 
     need("bench sources", "bags", "rosbags")
-    with tempfile.TemporaryDirectory() as tmp, console.status("writing the scans as each source, then timing reads (medians)..."):
+    with tempfile.TemporaryDirectory() as tmp, status("writing the scans as each source, then timing reads (medians)..."):
         chosen = _scans(data, scans, "bench sources")
         rows = source_read_rates(chosen, Path(tmp), repeat)
     if as_json:
@@ -121,7 +138,7 @@ def fleet_throughput(
     from snowlo.data import bundled_checkpoint
     from snowlo.evaluation.bench import export_in_child, fleet_against_sequential
 
-    with tempfile.TemporaryDirectory() as tmp, console.status(f"simulating {drives} drives, then running them one after another and on Ray..."):
+    with tempfile.TemporaryDirectory() as tmp, status(f"simulating {drives} drives, then running them one after another and on Ray..."):
         if model_dir is None:
             need_export_extra("bench fleet without --model-dir")
             model_dir = export_in_child(bundled_checkpoint(), Path(tmp) / "model")

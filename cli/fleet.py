@@ -10,7 +10,7 @@ import typer
 from snowlo.runtime.files import json_text
 
 from . import render
-from .common import err_console, fail, need
+from .common import fail, need, progress
 
 
 def fleet(
@@ -30,7 +30,9 @@ def fleet(
 ) -> None:
     """Run a model (and the one it replaces) over many recordings on Ray; one table, one exit code (0 / 1 / 2)."""
     need("fleet", "fleet", "ray")
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    if parity is not None:
+        need("fleet --parity", "export", "torch", "onnx")
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeElapsedColumn
 
     from snowlo.evaluation.fleet import FleetOptions, discover_logs, plot_t_rel, rollup, run_fleet, verdict
     from snowlo.runtime.files import writable_folder
@@ -40,17 +42,19 @@ def fleet(
     logs = discover_logs(data)
     options = FleetOptions(threads, retries, parity, parity_frames, DeploymentOptions(platform=platform), address, cpus)
     columns = (TextColumn("[bold]fleet"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeElapsedColumn())
-    with Progress(*columns, console=err_console, transient=True, disable=as_json) as progress:
-        task, t0, frames = progress.add_task("fleet", total=len(logs) * (2 if compare else 1), fps="-"), time.perf_counter(), [0]
+    with progress(*columns, disable=as_json) as bar:
+        task, t0, frames = bar.add_task("fleet", total=len(logs) * (2 if compare else 1), fps="-"), time.perf_counter(), [0]
 
         def on_result(result) -> None:
-            frames[0] += result.frames
-            progress.update(task, advance=1, fps=f"{frames[0] / max(time.perf_counter() - t0, 1e-9):.1f}")
+            frames[0] += 0 if result.reused else result.frames
+            bar.update(task, advance=1, fps=f"{frames[0] / max(time.perf_counter() - t0, 1e-9):.1f}")
 
         run = run_fleet(model_dir, logs, out, options, compare, on_result)
     judged, plot = verdict(run, max_regression), plot_t_rel(run, out / "fleet_t_rel.png") if run.results else None
-    summary = {"logs": len(logs), "frames": run.frames, "wall_s": run.wall_s, "interrupted": run.interrupted, "exit": judged.code}
-    summary.update(reasons=judged.reasons, rollup=rollup(run), results=[r.__dict__ for r in run.results], plot=str(plot) if plot else None)
+    summary = {"logs": len(logs), "frames": run.frames, "frames_run": run.frames_run, "wall_s": run.wall_s, "interrupted": run.interrupted}
+    summary["frames_per_second"] = run.frames_run / run.wall_s if run.frames_run and run.wall_s > 0 else None  # of the frames run now
+    summary.update(reused=sum(r.reused for r in run.results), exit=judged.code, reasons=judged.reasons, notes=run.notes)
+    summary.update(rollup=rollup(run), results=[r.__dict__ for r in run.results], plot=str(plot) if plot else None)
     if as_json:
         print(json_text(summary), end="")
     else:

@@ -19,7 +19,7 @@ from snowlo.runtime.files import json_text
 
 from . import render
 from .bench import bench_app
-from .common import THREADS_HELP, TOPIC_HELP, console, err_console, fail, need, need_export_extra, print_error, refuse_existing
+from .common import THREADS_HELP, TOPIC_HELP, console, fail, need, need_export_extra, print_error, progress, refuse_existing, say, status
 from .fleet import fleet
 
 
@@ -99,7 +99,7 @@ def export(
     from snowlo.export import export_model
 
     t0 = time.perf_counter()
-    with console.status(f"exporting {checkpoint} (tracing, checking, validating each graph)..."):
+    with status(f"exporting {checkpoint} (tracing, checking, validating each graph)..."):
         out = export_model(checkpoint, out_dir, overwrite=force, attention=attention)
     manifest = json.loads((out / "manifest.json").read_text())
     rows = [(name, g["file"], g["sha256"][:16], str(len(g["inputs"])), ", ".join(o["name"] for o in g["outputs"])) for name, g in manifest["graphs"].items()]
@@ -125,7 +125,7 @@ def parity(
     from snowlo.runtime.files import atomic_write_text
 
     refuse_existing(json_file, force)
-    with console.status("running torch and the runtime on the same frames..."):
+    with status("running torch and the runtime on the same frames..."):
         report = check_parity(checkpoint, model_dir, frames=frames, threads=threads, data=data, topic=topic)
     render.parity_report(report)
     if json_file is not None:
@@ -156,7 +156,7 @@ def run(
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
 
     from snowlo.runtime.options import DeploymentOptions
     from snowlo.runtime.pipeline import RunOptions, run_sequence
@@ -168,15 +168,15 @@ def run(
     )  # fmt: skip
     options = RunOptions(threads=threads, start=start, max_frames=max_frames, topic=topic, rate_hz=rate, overlap=overlap)
     columns = (TextColumn("[bold]odometry"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeRemainingColumn())
-    with Progress(*columns, console=err_console, transient=True, disable=as_json) as progress:
-        task, t0 = progress.add_task("run", total=None, fps="-"), time.perf_counter()
+    with progress(*columns, disable=as_json) as bar:
+        task, t0 = bar.add_task("run", total=None, fps="-"), time.perf_counter()
 
         def on_frame(done: int, total: int) -> None:
-            progress.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
+            bar.update(task, completed=done, total=total, fps=f"{done / (time.perf_counter() - t0):.1f}")
 
         result = run_sequence(model_dir, data, out, deployment, options, on_frame=on_frame)
     if result.sequence.times is None:
-        err_console.print(f"[yellow]note:[/yellow] {data} has no timestamps: TUM stamps and the motion guard's limits assume 10 Hz (--rate HZ for another)")
+        say("note:", "yellow", f"{data} has no timestamps: TUM stamps and the motion guard's limits assume 10 Hz (--rate HZ for another)")
     if as_json:
         print(json_text(result.summary()), end="")
     else:
@@ -236,7 +236,7 @@ def simulate(
 ) -> None:
     """Simulate a LiDAR sequence (a city, a rural road, a parking lot, a building's floor) with snow, exact poses and labels."""
     need("simulate", "sim", "open3d")
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn
 
     from snowlo.sim.simulator import SimConfig, write_sequence
 
@@ -253,9 +253,9 @@ def simulate(
         sensor_height=height, sensor_tilt_deg=tilt, intensity_scale=intensity_scale, motion=motion, skew=skew,
     )  # fmt: skip
     t0 = time.perf_counter()
-    with Progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn(), console=err_console, transient=True) as progress:
-        task = progress.add_task("sim", total=frames)
-        write_sequence(out, cfg, overwrite=force, on_frame=lambda done, total: progress.update(task, completed=done), recording=recording, layout=layout)
+    with progress(TextColumn("[bold]simulate"), BarColumn(), MofNCompleteColumn()) as bar:
+        task = bar.add_task("sim", total=frames)
+        write_sequence(out, cfg, overwrite=force, on_frame=lambda done, total: bar.update(task, completed=done), recording=recording, layout=layout)
     wall = time.perf_counter() - t0
     console.print(f"{out}: {frames} scans ({scene}, {sensor}, snow {snow}, seed {seed}) in {wall:.1f} s = {frames / wall:.1f} frames/s")
 
@@ -377,7 +377,7 @@ def main() -> None:
     """Console entry point (``snowlo``). Warnings (a scan without intensity, a recording cut short) are one line each."""
     import warnings
 
-    warnings.showwarning = lambda message, category, *_, **__: err_console.print(f"[yellow]warning:[/yellow] {message}", highlight=False)
+    warnings.showwarning = lambda message, category, *_, **__: say("warning:", "yellow", message)
     app()
 
 

@@ -5,14 +5,16 @@ from __future__ import annotations
 import math
 import os
 
+from rich.markup import escape
 from rich.table import Table
+from rich.text import Text
 
-from .common import console, err_console
+from .common import console, err_console, say
 
 
 def table(title: str, columns: tuple[str, ...], rows, right: tuple[int, ...] = (), caption: str | None = None) -> Table:
     """A rich table; the columns whose index is in ``right`` are right-aligned (numbers)."""
-    out = Table(title=title, caption=caption)
+    out = Table(title=Text(title, style="table.title"), caption=caption)  # titles name user files: never markup
     for i, col in enumerate(columns):
         out.add_column(col, justify="right" if i in right else "left")
     for row in rows:
@@ -84,9 +86,9 @@ def bench_sources(rows, scans: list, repeat: int) -> None:
 def parity_report(report) -> None:
     tol = report.tolerances
     for note in report.notes:
-        console.print(f"[yellow]note:[/yellow] {note}")
+        say("note:", "yellow", note, console)
     for problem in report.problems:
-        console.print(f"[bold red]FAIL:[/bold red] {problem}")
+        say("FAIL:", "bold red", problem, console)
     if report.outputs:
         outputs = [
             (d.name, str(d.shape), d.dtype, f"{d.max_abs:.2e}", f"{d.max_rel:.2e}", f"[red]{d.problem}" if d.problem else mark(d.ok)) for d in report.outputs
@@ -133,20 +135,20 @@ def run_summary(result, summary: dict) -> None:
         if frames:
             values = list(frames.values())
             what = text.format(n=len(frames), first=values[0], total=sum(v for v in values if isinstance(v, int)))
-            console.print(f"[yellow]{label}:[/yellow] {what}: frames {first_five([show(k, v) for k, v in frames.items()])} (metadata.json lists all)")
+            say(f"{label}:", "yellow", f"{what}: frames {first_five([show(k, v) for k, v in frames.items()])} (metadata.json lists all)", console)
     if result.metrics:
         console.print(metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
-    console.print(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)")
+    console.print(Text(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)"))
 
 
 def run_ending(result) -> int:
     """The exit code of a run (0 done, 2 a scan that cannot be read, 130 interrupted), said on stderr."""
     if result.stopped_by not in (None, "signal"):  # a scan that cannot be read: what came before it is kept
-        err_console.print(f"[bold red]error:[/bold red] {result.stopped_by}")
-        err_console.print(f"the {len(result.frames)} frames before it are in {result.run_dir} (latest not moved)")
+        say("error:", "bold red", result.stopped_by)
+        err_console.print(Text(f"the {len(result.frames)} frames before it are in {result.run_dir} (latest not moved)"))
         return 2
     if result.interrupted:
-        err_console.print(f"[yellow]interrupted:[/yellow] stopped after {len(result.frames)} frames; their results are in {result.run_dir} (latest not moved)")
+        say("interrupted:", "yellow", f"stopped after {len(result.frames)} frames; their results are in {result.run_dir} (latest not moved)")
         return 130
     return 0
 
@@ -165,7 +167,8 @@ def fleet_summary(run, summary: dict, compared: bool) -> None:
             return (r.status, *("-",) * 6)
         f = lambda v, d=2: "-" if v is None else f"{v:.{d}f}"  # noqa: E731
         parity = "-" if r.parity is None else mark(r.parity)
-        return str(r.frames), f(r.t_rel), f(r.r_rel), f(r.ate), f(r.fps, 1), f"{r.replaced}/{r.skipped}", parity
+        fps = f(r.fps, 1) + (" (earlier run)" if r.reused else "")
+        return str(r.frames), f(r.t_rel), f(r.r_rel), f(r.ate), fps, f"{r.replaced}/{r.skipped}", parity
 
     columns = ["log", "frames", "t_rel %", "r_rel", "ATE m", "fps", "replaced/skipped", "parity"]
     if compared:
@@ -173,20 +176,25 @@ def fleet_summary(run, summary: dict, compared: bool) -> None:
     rows = []
     for key, pair in sorted(by_log.items()):
         new, old = pair.get("new"), pair.get("old")
-        row = [key, *figures(new)]
+        row = [escape(key), *figures(new)]  # a folder's name, never markup
         if compared:
             diff = new.t_rel - old.t_rel if new and old and new.t_rel is not None and old.t_rel is not None else None
             row += ["-" if not old or old.t_rel is None else f"{old.t_rel:.2f}", "-" if diff is None else f"{diff:+.2f}"]
         rows.append(row)
-    rate = summary["frames"] / max(summary["wall_s"], 1e-9)
-    title = f"fleet: {summary['logs']} logs, {summary['frames']} frames in {summary['wall_s']:.0f} s ({rate:.1f} frames/s)"
+    title = f"fleet: {summary['logs']} logs, {summary['frames']} frames"
+    if summary["frames_run"]:  # the rate of what ran now; reused results took no time of this run
+        title += f", {summary['frames_run']} run in {summary['wall_s']:.0f} s ({summary['frames_per_second']:.1f} frames/s)"
+    if summary["reused"]:
+        title += f"; {summary['reused']} results reused from an earlier run (the same model, options and logs)"
     console.print(table(title, tuple(columns), rows, right=tuple(range(1, len(columns)))))
     roll = [
         (name, str(v["logs"]), str(v["frames"]), "-" if v["mean_t_rel"] is None else f"{v['mean_t_rel']:.2f}", str(v["failed"]))
         for name, v in summary["rollup"].items()
     ]
     console.print(table("per folder", ("folder (model)", "logs", "frames", "mean t_rel %", "failed"), roll, right=(1, 2, 3, 4)))
+    for note in summary["notes"]:
+        say("note:", "yellow", note)
     for reason in summary["reasons"]:
-        err_console.print(f"[yellow]{reason}[/yellow]", highlight=False)
+        say("", "yellow", reason)
     if summary["plot"]:
-        console.print(f"plot: {summary['plot']}")
+        console.print(Text(f"plot: {summary['plot']}"))

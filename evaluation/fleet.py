@@ -1,23 +1,29 @@
 """``snowlo fleet``: one model (and the one it replaces) over many recordings at once, on Ray.
 
-    logs (folders, bags, globs, list files) -> one Ray task per log and model: the verified model directory's bytes
-    shipped once, re-verified by sha256 in the worker -> ``run_sequence`` into OUT/<log>/<model>/ -> a result file
-    written atomically (a rerun skips the logs that have one) -> optional parity on the log's first frames
+    logs (folders, bags, globs, list files) -> checks before any work (parity checkpoint, CPUs, address) -> one Ray
+    task per log and model: the verified model's bytes shipped once, re-verified in the worker -> ``run_sequence``
+    into OUT/<log>/<model>/ -> a result file, written atomically with what made it -> optional parity
 
-Without an address Ray starts on this machine; ``address`` joins a running cluster. A log whose run raises is retried
-(``retries``; a worker that dies is retried by Ray), then reported failed with its error; it never stops the others.
+A rerun into the same OUT reuses a result only where the model's manifest, the options, the parity checkpoint,
+snowlo's version and the log itself (its files' sizes and times) are all the same; any other is run again, said so.
+A log whose run raises is retried (``retries``), then reported failed with its error; it never stops the others.
 """
 
 from __future__ import annotations
 
 import glob
 import hashlib
+import importlib.util
 import json
+import os
+import socket
 import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+
+import snowlo
 
 from ..runtime.errors import SnowloError, UsageError
 from ..runtime.files import atomic_write_text, json_text
@@ -55,41 +61,70 @@ class LogResult:
     parity: bool | None = None  # None: not checked
     error: str | None = None
     attempts: int = 1
+    reused: bool = False  # from an earlier run of the same fleet (the same model, options and log), not run now
 
 
 def discover_logs(inputs: list[str]) -> list[Path]:
     """Every recording or sequence the inputs name: a recording or sequence itself, a folder of them, a glob, or a
     text file listing them (one per line, relative to the file; # comments). In the order given, each once. A log
-    is taken by what it looks like, not opened: a damaged one is run, and reported failed, beside the others."""
+    is taken by what it looks like, not opened: a damaged one is run, and reported failed, beside the others.
+
+    A ``.txt`` file is a list only where it is named (an argument, a line of a list, or a glob that asks for
+    ``.txt``); a glob over a folder takes the logs in it and passes over its other files (notes, READMEs)."""
     found: list[Path] = []
-
-    def add(path: Path) -> None:
-        if path.suffix.lower() == ".txt" and path.is_file():
-            for line in path.read_text().splitlines():
-                line = line.split("#", 1)[0].strip()
-                if line:
-                    add((path.parent / line) if not Path(line).is_absolute() else Path(line))
-            return
-        if not path.exists():
-            raise UsageError(f"{path}: no such recording or sequence")
-        if _looks_like_log(path):
-            found.append(path.resolve())
-            return
-        children = sorted(p for p in path.iterdir() if _looks_like_log(p)) if path.is_dir() else []
-        if not children:
-            raise UsageError(f"{path}: neither a recording or sequence nor a folder of them")
-        found.extend(p.resolve() for p in children)
-
     for item in inputs:
-        matches = sorted(glob.glob(item)) if any(c in item for c in "*?[") else [item]
-        if not matches:
-            raise UsageError(f"{item}: matches nothing")
-        for match in matches:
-            add(Path(match))
+        if not any(c in item for c in "*?["):
+            found += _logs_at(Path(item))
+            continue
+        lists = item.lower().endswith(".txt")
+        matches = [Path(m) for m in sorted(glob.glob(item))]
+        taken = [m for m in matches if (lists and m.suffix.lower() == ".txt" and m.is_file()) or _looks_like_log(m) or _holds_logs(m)]
+        if not taken:
+            raise UsageError(f"{item}: matches nothing" if not matches else f"{item}: matches no recording or sequence ({len(matches)} other paths)")
+        for match in taken:
+            found += _logs_at(match)
     unique = list(dict.fromkeys(found))
     if not unique:
         raise UsageError("no recordings or sequences to run")
     return unique
+
+
+def _logs_at(path: Path, reading: tuple[Path, ...] = (), where: str = "") -> list[Path]:
+    """The logs ``path`` names (``reading``: the list files that led here; ``where``: the list line, for errors)."""
+    if path.suffix.lower() == ".txt" and path.is_file():
+        here = (*reading, path.resolve())
+        return [log for entry, line in _list_entries(path, reading) for log in _logs_at(entry, here, f"{path}:{line}: ")]
+    if not path.exists():
+        raise UsageError(f"{where}{path}: no such recording or sequence")
+    if _looks_like_log(path):
+        return [path.resolve()]
+    if not _holds_logs(path):
+        raise UsageError(f"{where}{path}: neither a recording or sequence nor a folder of them")
+    return [p.resolve() for p in sorted(path.iterdir()) if _looks_like_log(p)]
+
+
+def _list_entries(path: Path, reading: tuple[Path, ...]) -> list[tuple[Path, int]]:
+    """(path, line number) of each entry of a list file, resolved against its folder. A list that names itself, or a
+    list that led to it, is a loop; a list must be UTF-8 text."""
+    if path.resolve() in reading:
+        chain = " -> ".join(p.name for p in (*reading, path.resolve()))
+        raise UsageError(f"{reading[-1]}: names {path}, a list that leads back to it ({chain}): a loop of lists")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise UsageError(f"{path}: not a UTF-8 text list of recordings (byte {exc.start} is 0x{exc.object[exc.start]:02x})") from None
+    if "\0" in text:
+        raise UsageError(f"{path}: not a text list of recordings (it holds NUL bytes)")
+    entries = []
+    for number, line in enumerate(text.splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            entries.append((Path(line) if Path(line).is_absolute() else path.parent / line, number))
+    return entries
+
+
+def _holds_logs(path: Path) -> bool:
+    return path.is_dir() and any(_looks_like_log(p) for p in path.iterdir())
 
 
 def _looks_like_log(path: Path) -> bool:
@@ -111,6 +146,54 @@ def packed_model(model_dir: Path) -> dict[str, bytes]:
     """The verified model directory's files, as bytes (open_model_dir checks every sha256 first)."""
     opened = open_model_dir(model_dir)
     return {MANIFEST_NAME: (Path(model_dir) / MANIFEST_NAME).read_bytes(), **{opened.graph_path(n).name: b for n, b in opened.graph_bytes.items()}}
+
+
+def log_identity(log: Path) -> dict:
+    """What makes a log the same recording on a rerun: its path, and the size and modification time of each of its
+    files (every file in a folder), hashed. Reading the bytes would cost as much as the run on a large bag."""
+    files = [log] if log.is_file() else sorted(p for p in log.rglob("*") if p.is_file())
+    digest = hashlib.sha256()
+    for f in files:
+        stat = f.stat()
+        digest.update(f"{f.relative_to(log) if f != log else f.name}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+    return {"path": str(log), "files": len(files), "sha256": digest.hexdigest()}
+
+
+def result_fingerprint(packed: dict[str, bytes], log: Path, options: FleetOptions, checkpoint_sha256: str | None, model: str) -> dict:
+    """Everything that made a log's result: a stored result is reused only where all of it is the same."""
+    deployment = json.loads(json.dumps(asdict(options.deployment), default=str))
+    return {
+        "snowlo": snowlo.__version__,
+        "model_sha256": hashlib.sha256(packed[MANIFEST_NAME]).hexdigest(),  # the manifest holds every graph's sha256
+        "log": log_identity(log),
+        "options": {"deployment": deployment, "overlap": options.threads > 1},  # the overlap deskews by one step less (pipeline.py)
+        "parity": {"checkpoint_sha256": checkpoint_sha256, "frames": options.parity_frames} if checkpoint_sha256 and model == "new" else None,
+    }
+
+
+_WHAT_DIFFERS = {"model_sha256": "another model", "log": "another recording, or this one changed", "options": "other options",
+                 "parity": "another --parity checkpoint or frame count", "snowlo": "another snowlo version"}  # fmt: skip
+
+
+def stored_result(path: Path, fingerprint: dict) -> tuple[LogResult | None, str | None]:
+    """(the stored result, None) where ``path`` holds one that ``fingerprint`` made; (None, why it is run again)
+    where it holds another or a damaged one; (None, None) where there is none."""
+    if not path.is_file():
+        return None, None
+    try:
+        stored = json.loads(path.read_text(encoding="utf-8"))
+        made_by, result = stored["fingerprint"], LogResult(**stored["result"])
+        if result.status != "done":
+            raise ValueError(f"status {result.status!r}")
+    except (OSError, ValueError, TypeError, KeyError, AttributeError) as exc:  # truncated, edited, another format
+        return None, f"{path}: a damaged result ({type(exc).__name__}); run again"
+    if not isinstance(made_by, dict) or set(made_by) != set(fingerprint):
+        return None, f"{path}: made by another fleet's format; run again"
+    # a result with parity checked serves a fleet that asks for none; every other part must be the same
+    differ = [why for key, why in _WHAT_DIFFERS.items() if made_by[key] != fingerprint[key] and not (key == "parity" and fingerprint[key] is None)]
+    if differ:
+        return None, f"{path}: made by {', '.join(differ)}; run again"
+    return LogResult(**{**asdict(result), "reused": True}), None
 
 
 def run_one(packed: dict[str, bytes], log: str, out_root: str, model: str, key: str, options: FleetOptions, checkpoint_bytes: bytes | None) -> dict:
@@ -139,7 +222,10 @@ def run_one(packed: dict[str, bytes], log: str, out_root: str, model: str, key: 
 
             checkpoint = Path(tmp) / "checkpoint.pt"
             checkpoint.write_bytes(checkpoint_bytes)
-            result.parity = check_parity(checkpoint, model_dir, frames=options.parity_frames, threads=options.threads, data=log).ok
+            try:  # the checkpoint was checked against the manifest before any log ran: what fails here is the log's
+                result.parity = check_parity(checkpoint, model_dir, frames=options.parity_frames, threads=options.threads, data=log).ok
+            except SnowloError as exc:
+                result.parity, result.error = False, f"parity: {str(exc).replace(str(checkpoint), 'the --parity checkpoint')}"
         return asdict(result)
 
 
@@ -148,38 +234,99 @@ class FleetRun:
     results: list[LogResult] = field(default_factory=list)
     wall_s: float = 0.0
     interrupted: bool = False
+    notes: list[str] = field(default_factory=list)  # stored results not reused, and why
 
     @property
     def frames(self) -> int:
         return sum(r.frames for r in self.results if r.status == "done")
 
+    @property
+    def frames_run(self) -> int:
+        """The frames run by this invocation (not reused from an earlier one): what its throughput is of."""
+        return sum(r.frames for r in self.results if r.status == "done" and not r.reused)
+
+
+CONNECT_TIMEOUT_S = 5.0  # a cluster's address that does not answer within this is refused (Ray itself retries without end)
+
+
+def check_before_work(model_dir: Path, options: FleetOptions) -> None:
+    """What can be checked before any log runs: the parity checkpoint against the model directory's manifest, the
+    task size against this machine's CPUs (a local Ray), the cluster's address."""
+    if options.parity_checkpoint is not None:
+        from ..export.parity import checkpoint_for
+
+        checkpoint_for(options.parity_checkpoint, model_dir)
+    if options.address is None:
+        cpus = options.cpus or os.cpu_count() or 1
+        if options.threads > cpus:
+            raise UsageError(f"--threads {options.threads}: a log's task needs that many CPUs, and the local Ray has {cpus} (--cpus); no task could start")
+    else:
+        reachable(options.address)
+
+
+def reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """Refuse, in one line, an address where nothing answers within ``timeout_s``, and the ray:// form where Ray's
+    client is not installed. ``auto`` (the cluster Ray finds on this machine) is left to Ray."""
+    if address == "auto":
+        return
+    client = address.startswith("ray://")
+    if client and importlib.util.find_spec("grpc") is None:
+        raise UsageError(f"--address {address}: the ray:// form needs Ray's client: pip install 'ray[client]' (or give the head's host:port)")
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        host, port = address.removeprefix("ray://"), "10001" if client else "6379"
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        why = "no answer" if isinstance(exc, TimeoutError) else (exc.strerror or type(exc).__name__)
+        raise UsageError(f"--address {address}: nothing answers at {host}:{port} within {timeout_s:g} s ({why}); is the Ray head running?") from None
+
+
+def _check_cluster_cpus(ray, threads: int) -> None:
+    """Refuse a task size no alive node of the cluster has (Ray would queue it forever)."""
+    largest = max((n["Resources"].get("CPU", 0.0) for n in ray.nodes() if n.get("Alive")), default=0.0)
+    if threads > largest:
+        raise UsageError(f"--threads {threads}: a log's task needs that many CPUs, and the largest node of the cluster has {largest:g}; no task could start")
+
 
 def run_fleet(
     model_dir: Path, logs: list[Path], out: Path, options: FleetOptions, compare: Path | None = None, on_result: Callable[[LogResult], None] | None = None
 ) -> FleetRun:
-    """Every log with ``model_dir`` (and ``compare``) on Ray; results already in ``out`` are kept, not run again."""
+    """Every log with ``model_dir`` (and ``compare``) on Ray; results already in ``out`` that the same model, options
+    and log made are kept, not run again (``stored_result``)."""
     import ray
 
+    check_before_work(model_dir, options)
     out.mkdir(parents=True, exist_ok=True)
     models = {"new": packed_model(model_dir), **({"old": packed_model(compare)} if compare is not None else {})}
     checkpoint = Path(options.parity_checkpoint).read_bytes() if options.parity_checkpoint is not None else None
+    checkpoint_sha = hashlib.sha256(checkpoint).hexdigest() if checkpoint is not None else None
     keys, fleet, started = log_keys(logs), FleetRun(), time.perf_counter()
-    todo = []
+    todo, fingerprints = [], {}
     for log in logs:
         for model in models:
-            done = out / keys[log] / f"{model}.json"
-            if done.is_file():  # finished by an earlier run of the same fleet
-                fleet.results.append(LogResult(**json.loads(done.read_text())))
+            fingerprints[log, model] = result_fingerprint(models[model], log, options, checkpoint_sha, model)
+            stored, why = stored_result(out / keys[log] / f"{model}.json", fingerprints[log, model])
+            if why:
+                fleet.notes.append(why)
+            if stored is not None:  # finished by an earlier run of the same fleet
+                fleet.results.append(stored)
                 if on_result:
-                    on_result(fleet.results[-1])
+                    on_result(stored)
             else:
                 todo.append((log, model))
-    if not todo:
-        return fleet
+    if todo:
+        _run_on_ray(ray, models, todo, keys, fingerprints, out, options, checkpoint, fleet, on_result)
+    fleet.wall_s = time.perf_counter() - started
+    return fleet
+
+
+def _run_on_ray(ray, models, todo, keys, fingerprints, out: Path, options: FleetOptions, checkpoint, fleet: FleetRun, on_result) -> None:
     owned = not ray.is_initialized()
     if owned:
         ray.init(address=options.address, num_cpus=options.cpus if options.address is None else None, include_dashboard=False, log_to_driver=False)
     try:
+        _check_cluster_cpus(ray, options.threads)
         task = ray.remote(num_cpus=options.threads, max_retries=options.retries, retry_exceptions=True)(run_one)
         shared = {name: ray.put(blob) for name, blob in models.items()}
         pending = {
@@ -195,8 +342,9 @@ def run_fleet(
                 except Exception as exc:  # retried as often as allowed (a crash, a killed worker): reported, not raised
                     last = str(exc).strip().splitlines()[-1] if str(exc).strip() else type(exc).__name__
                     result = LogResult(str(log), keys[log], model, "failed", error=last, attempts=options.retries + 1)
-                if result.status == "done":
-                    atomic_write_text(out / keys[log] / f"{model}.json", json_text(asdict(result)), overwrite=True)
+                if result.status == "done":  # with what made it: a later fleet reuses it only where that is the same
+                    record = {"fingerprint": fingerprints[log, model], "result": asdict(result)}
+                    atomic_write_text(out / keys[log] / f"{model}.json", json_text(record), overwrite=True)
                 fleet.results.append(result)
                 if on_result:
                     on_result(result)
@@ -208,8 +356,6 @@ def run_fleet(
     finally:
         if owned:
             ray.shutdown()
-    fleet.wall_s = time.perf_counter() - started
-    return fleet
 
 
 @dataclass(frozen=True)
@@ -224,7 +370,7 @@ def verdict(fleet: FleetRun, max_regression: float) -> Verdict:
     reasons = [f"{r.key} ({r.model}): {r.error}" for r in fleet.results if r.status == "failed"]
     if reasons:
         return Verdict(2, reasons)
-    reasons = [f"{r.key}: parity failed" for r in fleet.results if r.parity is False]
+    reasons = [f"{r.key}: parity failed" + (f" ({r.error})" if r.error else "") for r in fleet.results if r.parity is False]
     by_log = {}
     for r in fleet.results:
         by_log.setdefault(r.key, {})[r.model] = r
@@ -279,4 +425,7 @@ def plot_t_rel(fleet: FleetRun, path: Path) -> Path | None:
     return path
 
 
-__all__ = ["FleetOptions", "FleetRun", "LogResult", "Verdict", "discover_logs", "plot_t_rel", "rollup", "run_fleet", "verdict"]
+__all__ = [
+    "FleetOptions", "FleetRun", "LogResult", "Verdict", "check_before_work", "discover_logs", "plot_t_rel", "rollup", "run_fleet", "stored_result",
+    "verdict",
+]  # fmt: skip

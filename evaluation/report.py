@@ -128,6 +128,19 @@ def every_nth(source: Path, out: Path, step: int) -> Path:
     return out
 
 
+def _report_text(report: Path) -> str:
+    """The report's text, which must hold one results block to rewrite (a new file gets one); checked writable."""
+    from snowlo.runtime.files import writable_folder
+
+    writable_folder(report.parent, "--report folder")
+    if report.exists() and not report.is_file():
+        raise UsageError(f"{report}: is not a file; --report names a Markdown file")
+    text = report.read_text(encoding="utf-8") if report.is_file() else f"# Accuracy\n\n{REPORT_START}\n{REPORT_END}\n"
+    if text.count(REPORT_START) != 1 or text.count(REPORT_END) != 1 or text.index(REPORT_START) > text.index(REPORT_END):
+        raise UsageError(f"{report}: has no {REPORT_START} ... {REPORT_END} block (once, in that order) to fill in")
+    return text
+
+
 def run_accuracy_report(
     checkpoint: Path,
     report: Path,
@@ -146,6 +159,8 @@ def run_accuracy_report(
     unknown = sorted(set(only) - {s.key for s in EVALUATION_SETS})
     if unknown:
         raise UsageError(f"--sets {', '.join(unknown)}: no such evaluation set (sets: {', '.join(s.key for s in EVALUATION_SETS)})")
+    if not only:  # before any set is computed: a report with nowhere to put the results is refused now, not in an hour
+        _report_text(report)
     import datetime
     import tempfile
 
@@ -181,10 +196,7 @@ def run_accuracy_report(
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     lines.append(f"_Generated {stamp} by `snowlo accuracy {checkpoint.name}` in {time.perf_counter() - t_start:.0f} s._")
     block = "\n".join([REPORT_START, *lines, REPORT_END])
-    text = report.read_text() if report.is_file() else f"# Accuracy\n\n{REPORT_START}\n{REPORT_END}\n"
-    if REPORT_START not in text or REPORT_END not in text:
-        raise UsageError(f"{report}: has no {REPORT_START} ... {REPORT_END} block to fill in")
-    head, rest = text.split(REPORT_START, 1)
+    head, rest = _report_text(report).split(REPORT_START, 1)
     tail = rest.split(REPORT_END, 1)[1]
     from snowlo.runtime.files import atomic_write_text
 

@@ -20,7 +20,7 @@ import torch
 from ..model import FrameInputs, SnowLO, TorchKnn, load_checkpoint
 from ..runtime.errors import UsageError
 from ..runtime.geometry import Frame, knn
-from ..runtime.manifest import sha256_file
+from ..runtime.manifest import open_model_dir, sha256_file
 from ..runtime.odometry import Odometry
 from ..runtime.solver import rotation_angle, transform_points
 from ..sim.synthetic import synthetic_frames
@@ -84,17 +84,13 @@ def check_parity(
     """Run both sides on ``frames`` frames (consecutive pairs): synthetic ones, the first scans of
     ``data`` (a folder of scans, KITTI sequence or recording; ``topic`` for a recording with several
     PointCloud2 topics), or the given ``test_frames``."""
-    model = load_checkpoint(checkpoint_path)
+    model = checkpoint_for(checkpoint_path, model_dir)
     odometry = Odometry(model_dir, threads=threads)
     tol = odometry.model_dir.tolerances
     report = ParityReport(str(checkpoint_path), str(model_dir), 0, tol)
     exported_from = odometry.model_dir.manifest.get("checkpoint", {})
     if exported_from.get("sha256") and exported_from["sha256"] != sha256_file(Path(checkpoint_path)):
         report.notes.append(f"{model_dir} was exported from a different checkpoint file ({exported_from.get('file')})")
-    if model.config != odometry.config:  # unusable input (exit 2), not a numeric failure
-        differ = sorted(k for k, v in model.config.to_dict().items() if odometry.config.to_dict()[k] != v)
-        manifest = Path(model_dir) / "manifest.json"
-        raise UsageError(f"{checkpoint_path}: its model config differs from {manifest}'s ({', '.join(differ)}): not the checkpoint it was exported from")
     if test_frames is None and data is not None:
         test_frames = frames_from_scans(data, model.config, frames, topic)
     if test_frames is None:
@@ -113,6 +109,17 @@ def check_parity(
         rows = [n for run in runs for n in run[2] if n.level == level]
         report.neighbours.append(NeighbourDiff(level, sum(n.queries for n in rows), sum(n.differing for n in rows)))
     return report
+
+
+def checkpoint_for(checkpoint_path: str | os.PathLike, model_dir: str | os.PathLike) -> SnowLO:
+    """The checkpoint's model, where it can be the one ``model_dir`` was exported from (a readable checkpoint whose
+    config is the manifest's); else a UsageError naming the checkpoint: unusable input (exit 2), not a numeric failure."""
+    model, config = load_checkpoint(checkpoint_path), open_model_dir(model_dir).config
+    if model.config != config:
+        differ = sorted(k for k, v in model.config.to_dict().items() if config.to_dict()[k] != v)
+        manifest = Path(model_dir) / "manifest.json"
+        raise UsageError(f"{checkpoint_path}: its model config differs from {manifest}'s ({', '.join(differ)}): not the checkpoint it was exported from")
+    return model
 
 
 def frames_from_scans(data: str | os.PathLike, config, count: int, topic: str | None = None) -> list[Frame]:

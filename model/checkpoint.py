@@ -5,6 +5,7 @@ from __future__ import annotations
 import datetime
 import json
 import os
+import pickle
 from pathlib import Path
 
 import torch
@@ -42,6 +43,15 @@ def save_checkpoint(model: SnowLO, path: str | os.PathLike, extra_meta: dict | N
     return path
 
 
+def _load_failure(exc: Exception) -> str:
+    """Why torch.load refused a file, in our words: torch's own message advises weights_only=False, which would run
+    whatever code the file carries and is no fix for a file that is not a checkpoint."""
+    first = (str(exc).strip().splitlines() or [""])[0]
+    if "weights_only" in str(exc) or isinstance(exc, pickle.UnpicklingError):
+        return "it holds Python objects that no checkpoint has; refused unread, since unpickling them could run code"
+    return f"torch.load: {exc.__class__.__name__}: {first[:160]}" if first else f"torch.load: {exc.__class__.__name__}"
+
+
 def read_checkpoint(path: str | os.PathLike) -> dict:
     """The raw checkpoint dict, validated for format; raises CheckpointError naming the file."""
     path = Path(path)
@@ -50,7 +60,7 @@ def read_checkpoint(path: str | os.PathLike) -> dict:
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # pickle, zip or weights_only refusals all mean "not ours"
-        raise CheckpointError(f"{path}: not a snowlo checkpoint (torch.load failed: {exc.__class__.__name__}: {str(exc)[:200]})") from None
+        raise CheckpointError(f"{path}: not a snowlo checkpoint ({_load_failure(exc)})") from None
     if not isinstance(payload, dict) or "format" not in payload:
         raise CheckpointError(f"{path}: not a snowlo checkpoint (no 'format' entry)")
     fmt = payload["format"]

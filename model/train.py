@@ -186,6 +186,9 @@ def train(
         sequences = open_sequences(data, topic)
         val_paths = [val_data] if isinstance(val_data, (str, Path)) else list(val_data or [])
         val_seqs = open_sequences(val_paths, topic)
+        for path, seq in zip(val_paths, val_seqs):  # before the first epoch, not after it
+            if len(seq) < 2:
+                raise UsageError(f"--val {path}: {len(seq)} scan{'s' * (len(seq) != 1)}; a validation sequence needs at least 2 (one pair)")
         if resume:
             run = resume_run(out_dir / "last.pt", model_config, train_config, epochs, place)
         else:

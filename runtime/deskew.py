@@ -4,8 +4,7 @@ A scan is taken over a turn of the sensor (0.1 s at 10 Hz); while the vehicle mo
 sensor frame of its own instant. Each point is moved to the scan's reference instant before anything else sees it:
 time field -> seconds (unit from its span against the frame interval) -> relative to the reference instant
 (``stamp``: start, end or middle of the sweep) -> p_ref = S^(t / dt) p, with S the recent steps' mean motion.
-Points whose time is not finite or lies beyond the frame interval are dropped with a warning; a scan with no
-usable time is used as is.
+Points whose time is not finite or an outlier are dropped with a warning; a scan with no usable time is used as is.
 """
 
 from __future__ import annotations
@@ -17,12 +16,18 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ._kernels import deskew_kernel
+from .errors import UsageError
 from .io import Scan
 
 UNITS = (("s", 1.0), ("ms", 1e-3), ("us", 1e-6), ("ns", 1e-9))
 STAMPS = ("auto", "start", "end", "middle")
 MIN_SWEEP_S = 1e-4  # a span of times shorter than this is no sweep (one packet, or a constant field)
 EPOCH_S = 1e6  # times in seconds beyond this are clock times (since 1970), not offsets within a scan
+CORE_PERCENTILES = (2.0, 98.0)  # the bulk of a sweep's times, without the few outliers a driver writes
+OUTLIER_MARGIN = 0.1  # of a frame interval: a time this far outside the bulk is an outlier, not the sweep's edge
+FAR_INTERVALS = 1.5  # a sweep farther than this many frame intervals from its stamp is not timed from the stamp
+WRAP_TRIES = 6  # gaps tried as the place a 32-bit counter wrapped
+RESCALED_MIN = 0.15  # of a frame interval: the shortest sweep a float field is rescaled to (ms, us, ns)
 BINS = 256  # the sweep's times are binned: one transform per bin
 
 
@@ -43,51 +48,81 @@ class PointTimes:
 
 def point_times(scan: Scan, interval_s: float, stamp: str = "auto", stamp_s: float | None = None) -> tuple[np.ndarray | None, PointTimes | None]:
     """(seconds of each point relative to the reference instant, NaN where unusable; how they were read), or
-    (None, None) where the scan has no time field or no usable time (said in a warning)."""
+    (None, None) where the scan has no time field or no usable time (said in a warning).
+
+    Non-finite times and outliers (beyond the sweep the bulk of the times spans) are dropped. The reference instant
+    lies within 1.5 frame intervals of the stamp: times whose zero is farther from it (time since power-on, a wrapped
+    or overflowed clock) are taken as a sweep starting at the stamp, with a warning."""
     if scan.time is None:
         return None, None
     if stamp not in STAMPS:
-        raise ValueError(f"--stamp {stamp!r}: choose one of {', '.join(STAMPS)}")
-    raw = scan.time
+        raise UsageError(f"--stamp {stamp!r}: choose one of {', '.join(STAMPS)}")
+    what = f"{scan.name}: its point times ({scan.time_field})"
+    raw = np.asarray(scan.time, dtype=np.float64)
     finite = np.isfinite(raw)
     if finite.sum() < 2 or float(np.ptp(raw[finite])) == 0.0:
-        warnings.warn(f"{scan.name}: its point times ({scan.time_field}) are all bad or all equal; used without deskewing", stacklevel=2)
+        warnings.warn(f"{what} are all bad or all equal; used without deskewing", stacklevel=2)
         return None, None
-    low_raw, high_raw = np.percentile(raw[finite], [0.5, 99.5])  # the sweep's span without the odd outlier's
-    span = float(high_raw - low_raw) or float(np.ptp(raw[finite]))
-    unit, scale = _unit(raw[finite][(raw[finite] >= low_raw) & (raw[finite] <= high_raw)], span, interval_s)
+    unit, scale, raw = _unit_of(raw, finite, interval_s)
     if unit is None:
-        what = f"its point times ({scan.time_field}) span {span:g}, no sweep of a {interval_s:g} s frame in any unit"
-        warnings.warn(f"{scan.name}: {what}; used without deskewing", stacklevel=2)
+        warnings.warn(f"{what} span {_core_span(raw[finite]):g}: no sweep of a {interval_s:g} s frame in any unit; used without deskewing", stacklevel=2)
         return None, None
     seconds = raw * scale
-    clock = "absolute" if np.nanmin(seconds) > EPOCH_S else "offsets"
-    zero_after_stamp = 0.0  # where time 0 lies after the stamp: offsets are from the stamp, as drivers write them
-    if clock == "absolute":  # a clock time: relative to the message's stamp where it lies within the sweep, else the start
-        near = stamp_s is not None and abs(stamp_s - np.nanmin(seconds)) < 1.5 * interval_s
-        zero = stamp_s if near else np.nanmin(seconds)
-        seconds = seconds - zero
-        zero_after_stamp = zero - stamp_s if near else 0.0
-    low, high = np.nanmin(seconds), np.nanmax(seconds)
-    reference, shift = _reference(stamp, low, high)
-    seconds = seconds - shift
-    bad = ~np.isfinite(seconds) | (np.abs(seconds) > 1.5 * interval_s)
-    if bad.all():
+    low_core, high_core = np.percentile(seconds[finite], CORE_PERCENTILES)
+    margin = OUTLIER_MARGIN * interval_s  # a sweep's own first and last points lie within this of its bulk
+    bad = ~finite | (seconds < low_core - margin) | (seconds > high_core + margin)
+    seconds[bad] = np.nan
+    low, high = float(np.nanmin(seconds)), float(np.nanmax(seconds))
+    clock = "absolute" if low > EPOCH_S else "offsets"
+    zero = stamp_s if clock == "absolute" else 0.0  # offsets count from the stamp, as drivers write them
+    if zero is None or not (low - zero >= -FAR_INTERVALS * interval_s and high - zero <= FAR_INTERVALS * interval_s):
+        if zero is not None:  # never a pose far from its scan's stamp
+            warnings.warn(f"{what} put the sweep {low - zero:+.3g} s from the scan's stamp (a clock since power-on, or one that wrapped?); "
+                          "taken as a sweep that starts at the stamp", stacklevel=2)  # fmt: skip
+        zero = low
+    seconds -= zero
+    reference, shift = _reference(stamp, low - zero, high - zero)
+    seconds -= shift
+    if bad.all() or np.isnan(seconds).all():
         warnings.warn(f"{scan.name}: no point time within the frame interval ({interval_s:g} s); used without deskewing", stacklevel=2)
         return None, None
     if bad.any():
-        warnings.warn(f"{scan.name}: {int(bad.sum())} points with a time that is not finite or beyond the frame interval; dropped", stacklevel=2)
-        seconds[bad] = np.nan
-    return seconds, PointTimes(scan.time_field or "time", unit, clock, reference, float(high - low), float(zero_after_stamp + shift))
+        warnings.warn(f"{scan.name}: {int(bad.sum())} points with a time that is not finite or outside the sweep; dropped", stacklevel=2)
+    return seconds, PointTimes(scan.time_field or "time", unit, clock, reference, high - low, float(shift))
 
 
-def _unit(values: np.ndarray, span: float, interval_s: float) -> tuple[str | None, float]:
+def _core_span(values: np.ndarray) -> float:
+    """The span of the bulk of the times (without the odd outlier's), or the whole span where that is nothing."""
+    low, high = np.percentile(values, CORE_PERCENTILES)
+    return float(high - low) or float(np.ptp(values))
+
+
+def _unit_of(raw: np.ndarray, finite: np.ndarray, interval_s: float) -> tuple[str | None, float, np.ndarray]:
+    """(unit, seconds per unit, the times) in which the bulk of the times is a sweep; an integer clock that wrapped
+    within the sweep (a uint32 ns counter, an int32 that overflowed) is unwrapped first where only that makes one."""
+    values = raw[finite]
+    integral = bool(np.all(values == np.round(values)))
+    unit, scale = _unit(values, _core_span(values), interval_s, integral)
+    if unit is None and integral and values.min() >= -(2.0**31) and values.max() < 2.0**32:
+        ordered = np.sort(values)
+        for gap in np.argsort(np.diff(ordered))[::-1][:WRAP_TRIES]:  # the wrap is one of the widest gaps (outliers make others)
+            unwrapped = np.where(raw <= ordered[gap], raw + 2.0**32, raw)
+            unit, scale = _unit(unwrapped[finite], _core_span(unwrapped[finite]), interval_s, integral)
+            if unit is not None:
+                return unit, scale, unwrapped
+    return unit, scale, raw
+
+
+def _unit(values: np.ndarray, span: float, interval_s: float, integral: bool) -> tuple[str | None, float]:
     """The unit in which ``span`` is a sweep: the largest of s, ms, us, ns making it at most 1.5 frame intervals and
-    at least MIN_SWEEP_S; values in 0..1 spanning more than half that range and too long in seconds are a fraction."""
-    if values.min() >= 0.0 and values.max() <= 1.0 and span >= 0.5 and span > 1.5 * interval_s:
+    at least MIN_SWEEP_S. A field with fractions (floats) is read in ms, us or ns only where that gives at least
+    RESCALED_MIN of a frame interval: a float-seconds field too long for a sweep is no millisecond one. Values in 0..1
+    spanning most of that range, too long in seconds, are a fraction of the sweep."""
+    if values.min() >= 0.0 and values.max() <= 1.0 and span >= 0.75 and span > 1.5 * interval_s:
         return "fraction of the sweep", interval_s
     for name, scale in UNITS:
-        if MIN_SWEEP_S <= span * scale <= 1.5 * interval_s:
+        shortest = MIN_SWEEP_S if integral or name == "s" else RESCALED_MIN * interval_s
+        if shortest <= span * scale <= 1.5 * interval_s:
             return name, scale
     return None, 1.0
 

@@ -45,6 +45,16 @@ class Scan:
                 raise ScanError(f"{self.name}: {len(self.time)} point times for {len(self.xyz)} points")
 
 
+def as_scan(scan, name: str = "scan") -> Scan:
+    """A Scan as it is, or one from an (N, 3) xyz or (N, 4) xyz + intensity array (what a driver callback holds)."""
+    if isinstance(scan, Scan):
+        return scan
+    points = np.asarray(scan)
+    if points.ndim != 2 or points.shape[1] not in (3, 4) or not np.issubdtype(points.dtype, np.number):
+        raise ScanError(f"{name}: a scan is a Scan or an (N, 3) / (N, 4) array of x, y, z[, intensity]; got {type(scan).__name__} {points.shape}")
+    return Scan(points[:, :3], points[:, 3] if points.shape[1] == 4 else None, name=name)
+
+
 def read_scan(path: str | Path, warn_no_intensity: bool = True) -> Scan:
     """One scan file. Without an intensity field, ``intensity`` is None and (unless ``warn_no_intensity``
     is False: a sequence says it once) a warning says the mask is off for it."""

@@ -71,8 +71,11 @@ def umeyama_se3(source: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 
 def absolute_trajectory_error(gt_poses: np.ndarray, est_poses: np.ndarray) -> float:
-    """RMSE (m) of positions after SE(3) Umeyama alignment of the estimate onto the ground truth."""
+    """RMSE (m) of positions after SE(3) Umeyama alignment of the estimate onto the ground truth; NaN for fewer than
+    two poses, which any alignment fits exactly (not an error of 0)."""
     gt, est = _check(gt_poses, est_poses)
+    if len(gt) < 2:
+        return float("nan")
     align = umeyama_se3(est[:, :3, 3], gt[:, :3, 3])
     moved = est[:, :3, 3] @ align[:3, :3].T + align[:3, 3]
     return float(np.sqrt(np.mean(np.sum((moved - gt[:, :3, 3]) ** 2, axis=1))))

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import UsageError
 from .geometry import Frame, KnnIndex
 from .solver import solve_point_to_plane, transform_points
 
@@ -43,7 +44,7 @@ class PairResult:
 
 def pyramid_level(level) -> int:
     if level not in (0, 1, 2, 3):
-        raise ValueError(f"finest_level must be a pyramid level 0..3, got {level!r}")
+        raise UsageError(f"finest_level must be a pyramid level 0..3, got {level!r}")
     return level
 
 

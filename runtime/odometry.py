@@ -22,7 +22,7 @@ from .deskew import STAMPS, deskewed, point_times, sweep_motion
 from .errors import UsageError
 from .geometry import Frame
 from .ground import GroundAlignment
-from .io import Scan
+from .io import Scan, as_scan
 from .local_map import LocalMap
 from .manifest import ModelDirError, open_model_dir
 from .motion_guard import MotionLimits
@@ -79,6 +79,8 @@ class Odometry:
         if use_mask is not None:
             self.config = dataclasses.replace(self.config, use_mask=use_mask)
         if points_l0 is not None:
+            if not isinstance(points_l0, int) or points_l0 < self.config.patch_size:
+                raise UsageError(f"points_l0 {points_l0!r}: the finest level needs a whole number of points, at least patch_size {self.config.patch_size}")
             n = self.config.points_per_level
             self.config = dataclasses.replace(self.config, points_per_level=tuple(max(1, points_l0 * p // n[0]) for p in n))
         self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
@@ -224,8 +226,8 @@ class Odometry:
 
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
-        """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame."""
-        src, tgt = self.encode(self.prepare(source)), self.encode(self.prepare(target))
+        """(4, 4) pose mapping ``source`` (the newer scan) into ``target``'s frame (Scans, or (N, 3) / (N, 4) arrays)."""
+        src, tgt = self.encode(self.prepare(as_scan(source, "source"))), self.encode(self.prepare(as_scan(target, "target")))
         pose = self.estimate_encoded(src, tgt, finest_level=self.finest_level).pose
         if self.refinement is not None:  # as register's first pair: from the network's step and the identity
             pose = self.refine(src, tgt, *self._starts(pose, None)).pose
@@ -250,6 +252,7 @@ class Odometry:
         per-point time is deskewed to its reference instant first (``self.stamp``: which instant; frame.point_times).
         The normals' kd-tree and the refinement's cloud are built on a second thread beside the preprocessing: all of
         it is mostly serial code."""
+        scan = as_scan(scan)
         with SINGLE_THREADED_BLAS, ThreadPoolExecutor(max_workers=1) as beside:  # threads.py
             t_deskew = time.perf_counter()
             how, raw, moved, sweep = None, scan, False, None

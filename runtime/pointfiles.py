@@ -98,6 +98,9 @@ def _body(path: Path, raw: bytes, offset: int, dtype: np.dtype, count: int, asci
     if count == 0:
         return np.empty(0, dtype)
     if ascii_body:
+        held = body.count(b"\n") + 1
+        if count > held:  # checked against the file before anything is allocated, as binary bodies are
+            raise PointFileError(f"{path}: header says {count} {what}, the file holds {held} text rows at most")
         rows = [row.decode("ascii", errors="replace") for row in body.split(b"\n", count)[:count]]
         if len(rows) < count or (count and not rows[-1].strip()):
             raise PointFileError(f"{path}: header says {count} {what}, the file holds fewer text rows")

@@ -102,6 +102,9 @@ def read_poses(path: str | Path) -> np.ndarray:
                 raise PoseFileError(f"{path}:{number}: quaternion norm {norm:.6g} is not 1 (not a rotation)")
         poses[:, :3, :3] = Rotation.from_quat(quats).as_matrix()
         poses[:, :3, 3] = data[:, 1:4]
+        for number, before, stamp in zip(numbers[1:], data[:-1, 0], data[1:, 0]):
+            if not stamp > before:  # a pose per instant, in time order, as every TUM reader expects
+                raise PoseFileError(f"{path}:{number}: stamp {stamp:.9f} does not come after the line before's {before:.9f}; TUM stamps must increase")
     for number, rotation in zip(numbers, poses[:, :3, :3]):
         problem = rotation_problem(rotation)
         if problem:

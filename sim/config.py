@@ -50,6 +50,8 @@ class SimConfig:
             raise UsageError(f"motion must be one of {', '.join(MOTIONS)}, got {self.motion!r}")
         if self.scene == "indoor" and self.snow != "none":
             raise UsageError(f"an indoor scene has no weather: snow must be 'none', got {self.snow!r}")
+        if not 0 <= self.seed < 2**63:  # numpy's generators take non-negative seeds
+            raise UsageError(f"seed must be a whole number from 0 to 2^63 - 1, got {self.seed!r}")
         if self.frames < 1 or self.frame_step < 1:
             raise UsageError("frames and frame_step must be >= 1")
         if self.intensity_scale <= 0 or (self.sensor_height is not None and not 0.3 <= self.sensor_height <= 5.0):

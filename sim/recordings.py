@@ -60,6 +60,14 @@ FIELD_LAYOUTS = {
 }
 
 
+def check_recording(kind: str, layout: str) -> None:
+    """A recording kind and field layout this module writes; refused before any scan is simulated."""
+    if kind not in RECORDING_KINDS:
+        raise UsageError(f"--recording {kind!r}: choose one of {', '.join(RECORDING_KINDS)}")
+    if layout not in FIELD_LAYOUTS:
+        raise UsageError(f"--layout {layout!r}: choose one of {', '.join(FIELD_LAYOUTS)}")
+
+
 def write_recording(
     path: str | Path, scans: Sequence[Scan], stamps_s: Sequence[float], kind: str = "ros1", layout: str = "velodyne", topic: str = "/points"
 ) -> Path:
@@ -69,8 +77,7 @@ def write_recording(
     give ``snowlo run``."""
     from rosbags.typesys import Stores, get_typestore
 
-    if kind not in RECORDING_KINDS:
-        raise UsageError(f"recording kind {kind!r}: choose one of {', '.join(RECORDING_KINDS)}")
+    check_recording(kind, layout)
     path = Path(path)
     typestore = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
     chosen = FIELD_LAYOUTS[layout]

@@ -89,6 +89,10 @@ def write_sequence(out: str | Path, cfg: SimConfig, overwrite: bool = False, on_
     mcap) also writes the scans as PointCloud2 messages in ``layout`` (sim/recordings.py) into the folder: recording.bag
     or the ROS 2 bag folder bag/."""
     out = Path(out)
+    if recording is not None:
+        from .recordings import check_recording
+
+        check_recording(recording, layout)
     with atomic_directory(out, overwrite) as staging:
         sim = Simulator(cfg)
         (staging / "velodyne").mkdir()

@@ -4,11 +4,15 @@ sweep, and skewed recordings that give the unskewed drive's poses."""
 from __future__ import annotations
 
 import json
+import warnings
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from snowlo.runtime.deskew import FAR_INTERVALS as FAR
 from snowlo.runtime.deskew import deskew, deskewed, point_times, sweep_motion
 from snowlo.runtime.io import Scan, read_scan
 from snowlo.runtime.poses import poses_at, read_poses
@@ -79,7 +83,7 @@ def test_the_reference_instant_follows_the_header_stamp_convention(values, stamp
 def test_bad_point_times_are_dropped_with_a_warning_and_an_all_bad_scan_is_used_as_it_is():
     values = np.linspace(0.0, 0.1, 1000)
     values[10], values[20] = np.nan, 5.0  # NaN, and far beyond the frame interval
-    with pytest.warns(UserWarning, match="2 points with a time that is not finite or beyond the frame interval; dropped"):
+    with pytest.warns(UserWarning, match="2 points with a time that is not finite or outside the sweep; dropped"):
         seconds, _ = point_times(_times_scan(values), 0.1)
     assert np.isnan(seconds[[10, 20]]).all() and np.isfinite(np.delete(seconds, [10, 20])).all()
     scan = _times_scan(np.full(100, np.nan))
@@ -190,3 +194,107 @@ def test_a_scan_deskewed_again_is_refined_and_ground_aligned_on_its_points_moved
     np.testing.assert_allclose(current.frame.ground_plane, ground_plane(expected.xyz, odo.preprocess_config))
     cloud = refinement_cloud(expected.xyz, expected.intensity, odo.refinement, odo.config.mask_ratio if odo.config.use_mask else None)
     np.testing.assert_array_equal(current.frame.refinement_cloud.xyz, cloud.xyz)
+
+
+@pytest.mark.parametrize(
+    "times, what",
+    [
+        (np.r_[np.linspace(0.0, 0.1, 999), np.inf], "one inf"),
+        (np.r_[np.linspace(0.0, 0.1, 997), -np.inf, np.nan, np.inf].astype(np.float32), "float32 -inf, NaN and inf"),
+    ],
+)
+def test_non_finite_times_are_dropped_and_the_rest_deskewed(times, what):
+    with pytest.warns(UserWarning, match="not finite or outside the sweep; dropped"):
+        seconds, how = point_times(_times_scan(times), 0.1, "middle")
+    assert how is not None and how.sweep_s == pytest.approx(0.1, abs=1e-6) and how.offset_s == pytest.approx(0.05, abs=1e-6), what
+    assert np.isnan(seconds[~np.isfinite(times)]).all() and np.isfinite(seconds[np.isfinite(times)]).all()
+
+
+@pytest.mark.parametrize("stamp, offset", [("middle", 0.05), ("end", 0.1), ("start", 0.0)])
+@pytest.mark.parametrize("outliers", [[4.0, 4.0, 4.0], [-4.0, 0.5, 30.0]], ids=["4 s after", "before, 0.5 s, 30 s"])
+def test_outlier_times_are_dropped_not_taken_as_the_sweep(stamp, offset, outliers):
+    times = np.r_[np.linspace(0.0, 0.1, 2000), outliers]
+    with pytest.warns(UserWarning, match=f"{len(outliers)} points with a time that is not finite or outside the sweep"):
+        seconds, how = point_times(_times_scan(times), 0.1, stamp)
+    assert how.sweep_s == pytest.approx(0.1, abs=1e-9) and how.offset_s == pytest.approx(offset, abs=1e-9)
+    assert np.isfinite(seconds).sum() == 2000  # only the outliers dropped, not 99.95 % of the scan
+
+
+@pytest.mark.parametrize(
+    "times, what",
+    [
+        ((1_000_000_000 + np.linspace(0, 100_000, 1000)).astype(np.uint32), "uint32 us since power-on (1000 s)"),
+        ((1_700_000_000_250_000_000 + np.linspace(0, 99_000_000, 1000).astype(np.int64)).astype(np.int32), "int32-overflowed absolute ns"),
+        (((2**32 - 40_000_000) + np.linspace(0, 99_000_000, 1000).astype(np.int64)) % 2**32, "a uint32 ns clock wrapping mid-sweep"),
+        (123_456_789_000 + np.linspace(0, 99_000_000, 1000).astype(np.int64), "int64 ns since power-on (123 s)"),
+    ],
+)
+def test_times_whose_zero_is_far_from_the_stamp_never_move_the_pose_from_it(times, what):
+    with pytest.warns(UserWarning, match="from the scan's stamp .* taken as a sweep that starts at the stamp"):
+        seconds, how = point_times(_times_scan(times.astype(np.float64)), 0.1, "middle", stamp_s=1_700_000_000.25)
+    assert how.sweep_s == pytest.approx(0.1, abs=0.002) and how.offset_s == pytest.approx(how.sweep_s / 2, abs=1e-9), what
+    assert np.nanmax(np.abs(seconds)) <= 0.051
+
+
+@pytest.mark.parametrize("span", [0.5, 10.0, 3.0])
+def test_a_float_seconds_field_too_long_for_a_sweep_is_not_read_as_milliseconds(span):
+    times = np.linspace(0.0, span, 1000) + 0.123  # fractions: float seconds
+    with pytest.warns(UserWarning, match="no sweep of a 0.1 s frame in any unit; used without deskewing"):
+        assert point_times(_times_scan(times), 0.1) == (None, None)
+
+
+_QUANTUM = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
+
+
+@settings(max_examples=int(__import__("os").environ.get("FUZZ_N", 150)), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_point_times_of_any_dtype_unit_clock_outliers_and_bad_values_keep_the_pose_at_its_stamp(data):
+    """Times as drivers write them, against the header stamp: the sweep and the pose's instant are the truth's, or,
+    where the field's zero is far from the stamp, the pose sits within the sweep that starts at the stamp."""
+    interval, stamp_s = data.draw(st.sampled_from([0.1, 0.05])), 1_700_000_000.25
+    sweep = data.draw(st.floats(0.3, 1.0)) * interval
+    n = 400
+    u = np.sort(np.r_[0.0, sweep, np.random.default_rng(data.draw(st.integers(0, 99))).uniform(0, sweep, n - 2)])  # since the sweep's start
+    clock = data.draw(st.sampled_from(["stamp at start", "stamp at end", "absolute", "since power-on", "wrapping uint32 ns", "overflowed int32 ns"]))
+    unit = "ns" if "ns" in clock else data.draw(st.sampled_from(["s", "ms", "us", "ns"] if clock != "absolute" else ["s", "ns"]))
+    scale = _QUANTUM[unit]
+    start = {"stamp at start": 0.0, "stamp at end": -sweep, "absolute": stamp_s, "since power-on": data.draw(st.floats(10.0, 5000.0))}.get(clock)
+    if start is None:  # a counter of ns: anywhere in its range, or straddling its wrap
+        start = data.draw(st.sampled_from([data.draw(st.floats(0.5, 3.5)), 2**32 * 1e-9 - sweep / 2]))
+    values = (start + u) / scale
+    integral = unit != "s" and data.draw(st.booleans())
+    if integral or "ns" in clock:
+        values = np.round(values)
+        if clock == "wrapping uint32 ns":
+            values = values % 2**32
+        elif clock == "overflowed int32 ns":
+            values = (values + 2**31) % 2**32 - 2**31
+        u = (np.round((start + u) / scale) * scale) - start  # the truth as the field holds it
+    dtype = np.float64 if clock == "absolute" or integral or "ns" in clock or unit == "ns" else data.draw(st.sampled_from([np.float32, np.float64]))
+    reach = 3.0 if "ns" in clock else 100.0  # a counter's outliers wrap too: within a turn of it they stay apart from the sweep
+    outliers = data.draw(st.lists(st.floats(1.0, reach).map(lambda s: s / scale) | st.floats(-reach, -1.0).map(lambda s: s / scale), max_size=4))
+    bad = data.draw(st.lists(st.sampled_from([np.nan, np.inf, -np.inf]), max_size=4)) if not integral else []
+    outliers = values[0] + np.round(np.asarray(outliers, float))
+    if clock == "wrapping uint32 ns":  # a counter's outliers wrap as its times do
+        outliers %= 2**32
+    elif clock == "overflowed int32 ns":
+        outliers = (outliers + 2**31) % 2**32 - 2**31
+    times = np.r_[values.astype(dtype).astype(np.float64), outliers, bad]
+    stamp = data.draw(st.sampled_from(["start", "end", "middle", "auto"]))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        seconds, how = point_times(_times_scan(times), interval, stamp, stamp_s=stamp_s)
+    far = clock in ("since power-on",) or "ns" in clock
+    assert how is not None, [str(w.message) for w in caught]
+    tol = max(1e-6, scale if integral or "ns" in clock else 0.0) + (1e-7 if dtype == np.float32 else 0.0) * max(1.0, abs(start) / scale)
+    assert np.isnan(seconds[n:]).all() and np.isfinite(seconds[:n]).all()  # every injected time dropped, no true one
+    assert how.sweep_s == pytest.approx(u[-1] - u[0], abs=2 * tol)
+    assert abs(how.offset_s) <= FAR * interval + 1e-9  # the pose's instant stays near its stamp
+    zero_at = 0.0 if far and any("taken as a sweep that starts at the stamp" in str(w.message) for w in caught) else None
+    if clock in ("stamp at start", "stamp at end", "absolute") or zero_at is not None:
+        sweep_start = {"stamp at start": 0.0, "stamp at end": -sweep, "absolute": 0.0}.get(clock, 0.0)
+        span = u[-1] - u[0]
+        auto = 0.0 if clock != "stamp at end" or zero_at is not None else span
+        reference = {"start": 0.0, "end": span, "middle": span / 2, "auto": auto}[stamp]
+        assert how.offset_s == pytest.approx(sweep_start + reference, abs=2 * tol)
+        assert np.allclose(seconds[:n], (u - u[0]) - reference, atol=2 * tol)
