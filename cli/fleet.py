@@ -50,7 +50,7 @@ def fleet(
             bar.update(task, advance=1, fps=f"{frames[0] / max(time.perf_counter() - t0, 1e-9):.1f}")
 
         run = run_fleet(model_dir, logs, out, options, compare, on_result)
-    judged, plot = verdict(run, max_regression), plot_t_rel(run, out / "fleet_t_rel.png") if run.results else None
+    judged, plot = verdict(run, max_regression, platform), plot_t_rel(run, out / "fleet_t_rel.png") if run.results else None
     summary = {"logs": len(logs), "frames": run.frames, "frames_run": run.frames_run, "wall_s": run.wall_s, "interrupted": run.interrupted}
     summary["frames_per_second"] = run.frames_run / run.wall_s if run.frames_run and run.wall_s > 0 else None  # of the frames run now
     summary.update(reused=sum(r.reused for r in run.results), exit=judged.code, reasons=judged.reasons, notes=run.notes)

@@ -154,6 +154,7 @@ def run(
     rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of data without timestamps (default 10)."),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while this one's graphs run (same poses)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
+    keep_going: bool = typer.Option(False, "--keep-going", help="Exit 0 even where the motion guard replaced most steps (a wrong --platform?)."),
 ) -> None:
     """Run odometry over DATA: writes poses (KITTI, TUM), timings and metrics into a new run folder."""
     from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
@@ -181,7 +182,7 @@ def run(
         print(json_text(result.summary()), end="")
     else:
         render.run_summary(result, result.summary())
-    raise typer.Exit(render.run_ending(result))
+    raise typer.Exit(render.run_ending(result, keep_going))
 
 
 @app.command("eval")

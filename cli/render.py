@@ -141,8 +141,9 @@ def run_summary(result, summary: dict) -> None:
     console.print(Text(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)"))
 
 
-def run_ending(result) -> int:
-    """The exit code of a run (0 done, 2 a scan that cannot be read, 130 interrupted), said on stderr."""
+def run_ending(result, keep_going: bool = False) -> int:
+    """The exit code of a run (0 done, 1 a trajectory mostly the motion guard's, 2 a scan that cannot be read, 130
+    interrupted), said on stderr; ``keep_going``: 0 for a mostly replaced one too (still said)."""
     if result.stopped_by not in (None, "signal"):  # a scan that cannot be read: what came before it is kept
         say("error:", "bold red", result.stopped_by)
         err_console.print(Text(f"the {len(result.frames)} frames before it are in {result.run_dir} (latest not moved)"))
@@ -150,6 +151,11 @@ def run_ending(result) -> int:
     if result.interrupted:
         say("interrupted:", "yellow", f"stopped after {len(result.frames)} frames; their results are in {result.run_dir} (latest not moved)")
         return 130
+    if result.mostly_replaced:
+        say("warning:" if keep_going else "error:", "yellow" if keep_going else "bold red", result.mostly_replaced)
+        if not keep_going:
+            err_console.print(Text(f"the run folder {result.run_dir} is written; --keep-going exits 0 for such a run"))
+            return 1
     return 0
 
 

@@ -30,6 +30,7 @@ from ..runtime.files import atomic_write_text, json_text
 from ..runtime.io import SCAN_SUFFIXES
 from ..runtime.manifest import MANIFEST_NAME, open_model_dir
 from ..runtime.options import DeploymentOptions
+from ..runtime.run_folder import mostly_replaced
 from ..runtime.sources import recording
 
 
@@ -364,13 +365,15 @@ class Verdict:
     reasons: list[str]
 
 
-def verdict(fleet: FleetRun, max_regression: float) -> Verdict:
-    """The fleet's exit code: 2 where a log failed (its input unusable), else 1 where parity failed on a log or the new
-    model's t_rel is worse than the old one's by more than ``max_regression`` percentage points, else 0."""
+def verdict(fleet: FleetRun, max_regression: float, platform: str = "car") -> Verdict:
+    """The fleet's exit code: 2 where a log failed (its input unusable), else 1 where parity failed on a log, the motion
+    guard replaced most of a log's steps (``platform`` the wrong one?) or the new model's t_rel is worse than the old
+    one's by more than ``max_regression`` percentage points, else 0."""
     reasons = [f"{r.key} ({r.model}): {r.error}" for r in fleet.results if r.status == "failed"]
     if reasons:
         return Verdict(2, reasons)
     reasons = [f"{r.key}: parity failed" + (f" ({r.error})" if r.error else "") for r in fleet.results if r.parity is False]
+    reasons += [f"{r.key} ({r.model}): {why}" for r in fleet.results if r.status == "done" and (why := mostly_replaced(r.replaced, r.frames - 1, platform))]
     by_log = {}
     for r in fleet.results:
         by_log.setdefault(r.key, {})[r.model] = r

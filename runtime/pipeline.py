@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
-from contextlib import closing
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,7 +24,7 @@ from .options import DeploymentOptions
 from .poses import truth_at_instants
 from .preprocess import PreprocessError, UnusableScan
 from .process import resident_mb, stop_requests
-from .run_folder import TIMING_COLUMNS, RunResult, write_run
+from .run_folder import TIMING_COLUMNS, PoseJournal, RunResult, RunWriteError, write_run
 from .sources import open_sequence
 from .sources.sequence import FRAME_RATE_RANGE_HZ
 from .threads import SINGLE_THREADED_BLAS
@@ -87,18 +87,21 @@ def run_sequence(
     frames = np.arange(start, stop)
     if odometry is None:
         odometry = deployment.odometry(model_dir, sequence.frame_rate_hz, threads)
-    result = RunResult(Path(), sequence, frames, np.empty((0, 4, 4)))  # filled in frame by frame (_register)
+    result = RunResult(Path(), sequence, frames, np.empty((0, 4, 4)), platform=odometry.platform.name)  # filled in frame by frame (_register)
     missing = sequence.missing_scans(frames)
     lidar_poses = []
     t_start = time.perf_counter()
     t0 = time.perf_counter()
     scans = prepared_frames(odometry, frames, sequence.read, options.overlap, sequence)
     stopped_by = None
-    with stop_requests() as signals:  # until the run folder is written: a signal then only ends the loop
+    journal = PoseJournal(Path(out_root), sequence.name)  # each pose on disk as its frame finishes
+    with stop_requests() as signals, _discarded_on_error(journal):  # until the run folder is written: a signal then only ends the loop
         with closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
             try:
                 for i, (index, frame, prepared_ms) in enumerate(scans):
                     lidar_poses.append(_register(odometry, frame, index, int(missing[i]), prepared_ms, t0, result))
+                    offset = result.stamp_offsets_s.get(int(index), 0.0)
+                    journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], float(sequence.stamps(np.array([index]))[0]) + offset)
                     t0 = time.perf_counter()
                     if on_frame:
                         on_frame(i + 1, len(frames))
@@ -117,8 +120,21 @@ def run_sequence(
             offsets = np.array([result.stamp_offsets_s.get(int(f), 0.0) for f in frames])
             truth = truth_at_instants(sequence.gt_poses, sequence.stamps(np.arange(len(sequence))), frames, offsets)
             result.metrics = evaluate_trajectory(truth, poses).to_dict()
-        result.run_dir = write_run(Path(out_root), result, model_dir, threads, odometry)
+        result.run_dir = write_run(Path(out_root), result, model_dir, threads, odometry, journal)
     return result
+
+
+@contextmanager
+def _discarded_on_error(journal: PoseJournal):
+    """The journal removed where the run ends with no run folder to write (the first scan unusable, a second
+    signal); a failure of the final write keeps it (write_run says where)."""
+    try:
+        yield
+    except RunWriteError:
+        raise
+    except BaseException:
+        journal.discard()
+        raise
 
 
 def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: dict, t0: float, result: RunResult) -> np.ndarray:

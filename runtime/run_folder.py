@@ -1,5 +1,7 @@
-"""A run folder: poses (KITTI, TUM), timings.csv and metadata.json, written complete or not at all, under a
-name no earlier run has; ``latest`` points at the newest complete run."""
+"""A run folder: poses (KITTI, TUM), timings.csv and metadata.json, under a name no earlier run has; ``latest``
+points at the newest complete run. The poses are journaled frame by frame into a hidden staging folder, which becomes
+the run folder in one rename when the rest is written: a folder is complete or not there, and a failure at the end
+keeps the poses done."""
 
 from __future__ import annotations
 
@@ -7,6 +9,8 @@ import csv
 import dataclasses
 import datetime
 import os
+import shutil
+import tempfile
 from dataclasses import dataclass, field
 from io import StringIO
 from pathlib import Path
@@ -15,7 +19,8 @@ import numpy as np
 
 import snowlo
 
-from .files import OutputExistsError, atomic_directory, json_text
+from .errors import SnowloError
+from .files import OutputExistsError, json_text, publish_mode, rename_no_replace
 from .odometry import Odometry
 from .poses import format_kitti, format_tum
 from .process import peak_rss_mb
@@ -44,6 +49,13 @@ class RunResult:
     wall_s: float = 0.0
     interrupted: bool = False  # stopped before the last scan: by SIGINT / SIGTERM, or a scan that cannot be read
     stopped_by: str | None = None  # "signal", or the read error
+    platform: str = "car"  # what carried the sensor, as the run was told (--platform)
+
+    @property
+    def mostly_replaced(self) -> str | None:
+        """Why the trajectory is suspect where the motion guard replaced most steps (a car's drive run with the
+        handheld platform's limits, or the other way round), else None."""
+        return mostly_replaced(len(self.replaced_steps), len(self.frames) - 1, self.platform)
 
     @property
     def frames_per_second(self) -> float:
@@ -66,8 +78,21 @@ class RunResult:
             "overruled_steps": {str(k): v for k, v in self.overruled_steps.items()},
             "skipped_scans": {str(k): v for k, v in self.skipped_scans.items()},
             "missing_scans": {str(k): v for k, v in self.missing_scans.items()},
+            "mostly_replaced": self.mostly_replaced,
             "metrics": self.metrics,
         }
+
+
+MOSTLY_REPLACED = 0.5  # of a run's steps: a guard that replaces this many judges the motion by the wrong limits
+MIN_STEPS_JUDGED = 4  # fewer steps than this say nothing about the platform
+
+
+def mostly_replaced(replaced: int, steps: int, platform: str) -> str | None:
+    """Why a run whose guard replaced ``replaced`` of ``steps`` steps is suspect, or None where it is not."""
+    if steps < MIN_STEPS_JUDGED or replaced < MOSTLY_REPLACED * steps:
+        return None
+    return (f"the motion guard replaced {replaced} of {steps} steps: the trajectory is mostly the guard's, not the scans'; "
+            f"is --platform {platform} what carried the sensor? (car | robot | handheld)")  # fmt: skip
 
 
 def new_run_dir(out_root: Path, name: str) -> Path:
@@ -80,42 +105,126 @@ def new_run_dir(out_root: Path, name: str) -> Path:
     return candidate
 
 
-def write_run(out_root: Path, r: RunResult, model_dir, threads, odometry: Odometry) -> Path:
-    """The run folder under a new name (a name another writer takes meanwhile is not replaced: the next one
-    is used), and ``latest`` moved to it when the run is complete."""
-    for attempt in range(100):
-        final = new_run_dir(out_root, r.sequence.name)
+class RunWriteError(SnowloError, OSError):
+    """A run folder that could not be finished; the message names the path and where the poses done are kept."""
+
+
+class PoseJournal:
+    """A run's poses as its frames finish, appended and flushed to poses_kitti.txt and poses_tum.txt in the run's
+    hidden staging folder under --out: a failure at the end (a full disk, --out replaced) keeps what was done.
+    ``write_run`` adds the rest and renames the folder; ``discard`` removes it (a run that produced nothing)."""
+
+    def __init__(self, out_root: Path, name: str) -> None:
+        out_root.mkdir(parents=True, exist_ok=True)
+        self.folder = Path(tempfile.mkdtemp(prefix=f".{name}.", suffix=".partial", dir=out_root))
+        self.count, self.failed = 0, None  # poses written; the OSError that stopped the journal, if any
+        self._files = [open(self.folder / name, "a", encoding="utf-8") for name in POSE_FILES]
+
+    def add(self, pose: np.ndarray, stamp: float) -> None:
+        """One frame's pose (in the poses' output frame) and its TUM stamp, on disk before the next frame starts."""
+        if self.failed is not None:
+            return
         try:
-            with atomic_directory(final) as staging:  # a run folder is complete, or it does not exist
-                _write_contents(staging, r, model_dir, threads, odometry)
-            break
-        except OutputExistsError:
-            if attempt == 99:
-                raise
+            for file, text in zip(self._files, (format_kitti(pose[None]), format_tum(pose[None], np.array([stamp])))):
+                file.write(text)
+                file.flush()
+            self.count += 1
+        except OSError as exc:  # the run goes on; its poses are in memory, and the end says where they went
+            self.failed = exc
+
+    def close(self) -> None:
+        for file in self._files:
+            try:
+                file.close()
+            except OSError as exc:
+                self.failed = self.failed or exc
+
+    def discard(self) -> None:
+        self.close()
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+POSE_FILES = ("poses_kitti.txt", "poses_tum.txt")
+
+
+def write_run(out_root: Path, r: RunResult, model_dir, threads, odometry: Odometry, journal: PoseJournal) -> Path:
+    """The journal's folder completed (timings, metadata) and renamed to a name no earlier run has (a name another
+    writer takes meanwhile is not replaced: the next one is used), and ``latest`` moved to it when the run is
+    complete. A failure keeps what was done: the journal's folder, or a copy of the poses in the system's
+    temporary folder where that folder is gone; the RunWriteError names both."""
+    journal.close()
+    final = None
+    try:
+        if journal.failed is not None or journal.count != len(r.poses):  # the journal stopped: the poses from memory
+            _write_poses(journal.folder, r)
+        _write_contents(journal.folder, r, model_dir, threads, odometry)
+        publish_mode(journal.folder, directory=True)
+        for attempt in range(100):
+            final = new_run_dir(out_root, r.sequence.name)
+            try:
+                rename_no_replace(journal.folder, final)
+                break
+            except OutputExistsError:
+                if attempt == 99:
+                    raise
+    except OSError as exc:
+        raise RunWriteError(
+            f"{exc.filename or final or journal.folder}: the run folder could not be finished ({exc.strerror or exc}); {_kept(journal, r)}"
+        ) from None
+    if not r.interrupted:  # complete for the frames it has, but not the run that was asked for: latest stays
+        _point_latest(out_root, final)
+    return final
+
+
+def _kept(journal: PoseJournal, r: RunResult) -> str:
+    """Where the poses of a run whose folder could not be finished are: the journal, or a copy made now."""
+    if journal.failed is None and (journal.folder / POSE_FILES[1]).is_file():
+        return f"the {journal.count} poses done are in {journal.folder}"
+    try:
+        salvage = Path(tempfile.mkdtemp(prefix=f"snowlo-{r.sequence.name}-", suffix=".poses"))
+        _write_poses(salvage, r)
+        return f"the {len(r.poses)} poses done are in {salvage}"
+    except OSError as exc:
+        return f"and its {len(r.poses)} poses could not be written anywhere ({exc.strerror or exc})"
+
+
+def _point_latest(out_root: Path, final: Path) -> None:
     latest = out_root / "latest"
-    if r.interrupted:  # complete for the frames it has, but not the run that was asked for
-        return final
     if latest.is_symlink() or not latest.exists():  # a real folder named latest is the user's: left alone
         tmp = out_root / f".latest.{os.getpid()}"
         if tmp.is_symlink():
             tmp.unlink()
         tmp.symlink_to(final.name)
         os.replace(tmp, latest)
-    return final
+
+
+def _pose_stamps(r: RunResult) -> np.ndarray:
+    """Each pose's TUM stamp: its scan's stamp plus its reference instant's offset (deskewing)."""
+    return r.sequence.stamps(r.frames) + np.array([r.stamp_offsets_s.get(int(f), 0.0) for f in r.frames])
+
+
+def _write_poses(folder: Path, r: RunResult) -> None:
+    _write(folder / POSE_FILES[0], format_kitti(r.poses))
+    _write(folder / POSE_FILES[1], format_tum(r.poses, _pose_stamps(r)))
+
+
+def _write(path: Path, text: str) -> None:
+    """``path.write_text``, whose failure names the file (an error in the write itself, a full disk, names none)."""
+    try:
+        path.write_text(text)
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), str(path)) from None
 
 
 def _write_contents(staging: Path, r: RunResult, model_dir, threads, odometry: Odometry) -> None:
-    stamps = r.sequence.stamps(r.frames) + np.array([r.stamp_offsets_s.get(int(f), 0.0) for f in r.frames])
-    (staging / "poses_kitti.txt").write_text(format_kitti(r.poses))
-    (staging / "poses_tum.txt").write_text(format_tum(r.poses, stamps))
     buf = StringIO()
     writer = csv.DictWriter(buf, fieldnames=["frame", *(f"{c}_ms" for c in TIMING_COLUMNS), "total_ms", "rss_mb"])
     writer.writeheader()
     for row in r.timings_ms:
         rss = f"{row['rss_mb']:.1f}" if row.get("rss_mb") is not None else ""
         writer.writerow({"frame": row["frame"], **{f"{c}_ms": f"{row[c]:.3f}" for c in (*TIMING_COLUMNS, "total")}, "rss_mb": rss})
-    (staging / "timings.csv").write_text(buf.getvalue())
-    (staging / "metadata.json").write_text(json_text(_metadata(r, model_dir, threads, odometry)))
+    _write(staging / "timings.csv", buf.getvalue())
+    _write(staging / "metadata.json", json_text(_metadata(r, model_dir, threads, odometry)))
 
 
 def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
@@ -152,8 +261,9 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "overruled_steps": {str(k): v for k, v in r.overruled_steps.items()},
         "skipped_scans": {str(k): v for k, v in r.skipped_scans.items()},
         "missing_scans": {str(k): v for k, v in r.missing_scans.items()},
+        "mostly_replaced": r.mostly_replaced,
         "metrics": r.metrics,
     }
 
 
-__all__ = ["TIMING_COLUMNS", "RunResult", "new_run_dir", "write_run"]
+__all__ = ["TIMING_COLUMNS", "PoseJournal", "RunResult", "RunWriteError", "mostly_replaced", "new_run_dir", "write_run"]

@@ -10,6 +10,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -453,3 +454,68 @@ def test_json_outputs_write_null_where_a_figure_cannot_be_computed(exported_smal
     assert run.returncode == 0 and "NaN" not in run.stdout and "Infinity" not in run.stdout, run.stderr
     metadata = (tmp_path / "runs" / "latest" / "metadata.json").read_text()
     assert "NaN" not in metadata and json.loads(metadata)["metrics"]["t_rel_percent"] is None
+
+
+# ----- a late write failure keeps the poses done
+
+
+@pytest.fixture(scope="module")
+def clean_run(exported_small, drive, tmp_path_factory):
+    from snowlo.runtime.pipeline import run_sequence
+
+    return run_sequence(exported_small[1], drive, tmp_path_factory.mktemp("clean"))
+
+
+def test_poses_are_on_disk_as_frames_finish_and_out_replaced_mid_run_loses_none(exported_small, drive, clean_run, tmp_path):
+    import shutil
+
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.run_folder import RunWriteError
+
+    clean = clean_run
+    out, seen = tmp_path / "runs", []
+
+    def replace_out(done, total):
+        if done > 3:
+            return
+        staging = next(out.glob(".*.partial"))
+        seen.append(len((staging / "poses_tum.txt").read_text().splitlines()))  # flushed as each frame finishes
+        if done == 3:
+            shutil.rmtree(out)
+            out.write_text("a file where the run folder was")
+
+    with pytest.raises(RunWriteError) as caught:
+        run_sequence(exported_small[1], drive, out, on_frame=replace_out)
+    assert seen == [1, 2, 3]
+    message = str(caught.value)
+    kept = Path(message.rsplit(" are in ", 1)[1])
+    assert "could not be finished" in message and str(out) in message and len(message.splitlines()) == 1
+    assert (kept / "poses_tum.txt").read_text() == (clean.run_dir / "poses_tum.txt").read_text()  # every frame, none lost
+    assert (kept / "poses_kitti.txt").read_text() == (clean.run_dir / "poses_kitti.txt").read_text()
+
+
+def test_a_full_disk_at_the_end_keeps_the_journal_and_names_the_file(exported_small, drive, clean_run, tmp_path):
+    import resource
+    import signal
+
+    from snowlo.runtime.pipeline import run_sequence
+    from snowlo.runtime.run_folder import RunWriteError
+
+    clean = clean_run
+    limits, handler = resource.getrlimit(resource.RLIMIT_FSIZE), signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+
+    def fill_disk(done, total):  # after the last pose is journaled: no file may now grow past 1 kB (metadata.json does)
+        if done == total:
+            resource.setrlimit(resource.RLIMIT_FSIZE, (1024, limits[1]))
+
+    try:
+        with pytest.raises(RunWriteError) as caught:
+            run_sequence(exported_small[1], drive, tmp_path / "runs", on_frame=fill_disk)
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+        signal.signal(signal.SIGXFSZ, handler)
+    message = str(caught.value)
+    assert "could not be finished" in message and ("metadata.json" in message or "timings.csv" in message), message
+    kept = Path(message.rsplit(" are in ", 1)[1])
+    assert kept.parent == tmp_path / "runs" and (kept / "poses_tum.txt").read_text() == (clean.run_dir / "poses_tum.txt").read_text()
+    assert not (tmp_path / "runs" / "latest").exists()

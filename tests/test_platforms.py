@@ -109,3 +109,19 @@ def test_steps_whose_scans_have_no_ground_plane_that_fits_are_listed(exported_sm
     assert skipped and set(skipped.values()) <= {"no ground plane in a scan", "the two ground planes disagree"}
     text = run_cli("run", str(exported_small[1]), str(folder), "--out", str(tmp_path / "runs2"))
     assert "ground alignment:" in text.stdout and "no ground plane that fits" in text.stdout
+
+
+@pytest.mark.parametrize("platform", ["handheld", "robot"])
+def test_a_car_drive_run_with_a_walkers_or_robots_limits_is_said_and_exits_non_zero(exported_small, tmp_path, platform):
+    drive = write_sequence(tmp_path / "drive", SimConfig(frames=8, snow="none", seed=5, speed_range=(12.0, 14.0)))
+    out = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--platform", platform, "--json")
+    summary = json.loads(out.stdout)
+    assert len(summary["replaced_steps"]) >= 4, summary["replaced_steps"]  # 12 m/s is beyond a walker's and a robot's limits
+    assert out.returncode == 1 and f"--platform {platform}" in out.stderr and "mostly the guard's" in summary["mostly_replaced"]
+    assert (tmp_path / "runs" / "latest" / "poses_tum.txt").is_file()  # the run is written all the same
+    if platform == "robot":  # the sibling: the same verdict; --keep-going and the car's run once, on the walker's case
+        return
+    kept = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--platform", platform, "--keep-going")
+    assert kept.returncode == 0 and "warning:" in kept.stderr and "--platform" in kept.stderr
+    car = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--json")
+    assert car.returncode == 0 and json.loads(car.stdout)["mostly_replaced"] is None
