@@ -130,7 +130,11 @@ def _write_ros1(path, topics: dict[str, str], clouds, stamps):
 @pytest.mark.parametrize(
     ("topics", "option", "message"),
     [
-        ({"/chatter": "std_msgs/msg/String"}, (), r"no sensor_msgs/PointCloud2 topic \(topics: /chatter \[std_msgs/msg/String\]\)"),
+        (
+            {"/chatter": "std_msgs/msg/String"},
+            (),
+            r"no sensor_msgs/PointCloud2 topic, and snowlo reads scans only as PointCloud2 \(topics: /chatter \[std_msgs/msg/String\]\)",
+        ),
         ({"/a": "sensor_msgs/msg/PointCloud2", "/b": "sensor_msgs/msg/PointCloud2"}, (), r"2 PointCloud2 topics \(/a, /b\); choose one with --topic"),
         ({"/points": "sensor_msgs/msg/PointCloud2"}, ("--topic", "/lidar"), r"no topic '/lidar' \(topics: /points"),
         ({"/points": "sensor_msgs/msg/PointCloud2", "/chatter": "std_msgs/msg/String"}, ("--topic", "/chatter"), "carries std_msgs/msg/String, not"),
@@ -208,3 +212,70 @@ def test_a_folder_refuses_a_topic(tmp_path):
         open_sequence(tmp_path, topic="/points")
     with pytest.raises(DatasetError, match="no such file or folder"):
         open_sequence(tmp_path / "missing.bag")
+
+
+def _write_ros1_mcap(path, clouds, stamps, topic="/os1_cloud_node/points", packets_topic=None):
+    """An MCAP of the ROS 1 profile, as ``mcap convert`` of a ROS 1 bag or a ROS 1 driver writes one: ros1msg
+    schemas named without /msg/, ros1-encoded messages."""
+    from mcap.writer import Writer
+
+    ros1 = get_typestore(Stores.ROS1_NOETIC)
+    definition, _ = ros1.generate_msgdef("sensor_msgs/msg/PointCloud2", ros_version=1)
+    with open(path, "wb") as stream:
+        writer = Writer(stream)
+        writer.start(profile="ros1", library="test")
+        schema = writer.register_schema(name="sensor_msgs/PointCloud2", encoding="ros1msg", data=definition.encode())
+        channel = writer.register_channel(topic=topic, message_encoding="ros1", schema_id=schema)
+        if packets_topic:
+            raw = writer.register_schema(name="velodyne_msgs/VelodyneScan", encoding="ros1msg", data=b"Header header\nVelodynePacket[] packets\n")
+            packets = writer.register_channel(topic=packets_topic, message_encoding="ros1", schema_id=raw)
+        for scan, stamp in zip(clouds, stamps):
+            message = ros1.serialize_ros1(pointcloud2_message(ros1, scan, stamp, FIELD_LAYOUTS["ouster"]), "sensor_msgs/msg/PointCloud2")
+            writer.add_message(channel, log_time=int(stamp * 1e9), data=message, publish_time=int(stamp * 1e9))
+            if packets_topic:
+                writer.add_message(packets, log_time=int(stamp * 1e9), data=b"\x00" * 16, publish_time=int(stamp * 1e9))
+        writer.finish()
+    return path
+
+
+def test_an_mcap_of_the_ros1_profile_is_read_with_its_ros1_definitions(tmp_path, rng):
+    clouds = [Scan(rng.normal(0, 10, (300, 3)), rng.uniform(0, 1, 300), time=np.linspace(0.0, 0.099, 300)) for _ in range(3)]
+    stamps = [1_600_000_000.0 + 0.1 * i for i in range(3)]
+    for packets in (None, "/velodyne_packets"):  # the sibling: a raw-packet topic beside the clouds is passed over
+        path = _write_ros1_mcap(tmp_path / f"ros1-{bool(packets)}.mcap", clouds, stamps, packets_topic=packets)
+        sequence = open_sequence(path)
+        assert len(sequence) == 3 and np.allclose(sequence.times, stamps) and "header stamps" in sequence.times_from
+        for cloud, i in zip(clouds, range(3)):
+            scan = sequence.read(i)
+            kept = np.isfinite(scan.xyz).all(axis=1)  # the ouster layout publishes a no-return point as NaN (is_dense false)
+            assert kept.sum() > 200 and np.array_equal(scan.xyz[kept], cloud.xyz[kept])
+            assert np.allclose(scan.intensity[kept] / 255, cloud.intensity[kept], atol=1 / 255)  # the layout writes 0..255
+            assert scan.time_field == "t" and np.allclose(scan.time * 1e-9, cloud.time, atol=1e-9)  # ouster's uint32 ns
+    with pytest.raises(DatasetError, match="VelodyneScan, not sensor_msgs/msg/PointCloud2: raw sensor packets") as caught:
+        open_sequence(path, "/velodyne_packets")
+    assert len(str(caught.value).splitlines()) == 1
+
+
+def test_a_recording_of_raw_packets_only_says_that_scans_must_be_pointcloud2(tmp_path):
+    ros1 = get_typestore(Stores.ROS1_NOETIC)
+    for name in ("packets.mcap", "packets.bag"):
+        path = tmp_path / name
+        if name.endswith(".mcap"):
+            from mcap.writer import Writer
+
+            with open(path, "wb") as stream:
+                writer = Writer(stream)
+                writer.start(profile="ros1", library="test")
+                schema = writer.register_schema(name="velodyne_msgs/VelodyneScan", encoding="ros1msg", data=b"Header header\n")
+                channel = writer.register_channel(topic="/velodyne_packets", message_encoding="ros1", schema_id=schema)
+                writer.add_message(channel, log_time=1, data=b"\x00" * 16, publish_time=1)
+                writer.finish()
+        else:  # the sibling: a ROS 1 bag of them
+            with Ros1Writer(path) as writer:
+                connection = writer.add_connection("/velodyne_packets", "std_msgs/msg/String", typestore=ros1)
+                writer.write(connection, 1, ros1.serialize_ros1(ros1.types["std_msgs/msg/String"](data="x"), "std_msgs/msg/String"))
+        out = run("run", str(tmp_path / "nowhere"), str(path))
+        assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1
+        with pytest.raises(DatasetError, match="reads scans only as PointCloud2") as caught:
+            open_sequence(path)
+        assert ("raw sensor packets" in str(caught.value)) == name.endswith(".mcap")

@@ -21,6 +21,7 @@ from ..errors import UsageError
 from ..io import SCAN_SUFFIXES, Scan, ScanError
 from . import salvage
 from .pointcloud2 import pointcloud2_scan
+from .salvage import ros2_type_name
 from .sequence import DatasetError, ScanSequence
 
 POINTCLOUD2 = "sensor_msgs/msg/PointCloud2"
@@ -85,9 +86,9 @@ class PointCloudMessages:
             if "buffer" not in opened:
                 opened["buffer"] = salvage.mapped(self.path)
             raw = self.located.raw(opened["buffer"], index, opened)
-            if self.located.cdr:
-                return get_typestore(Stores.ROS2_HUMBLE).deserialize_cdr(raw, POINTCLOUD2)
-            return get_typestore(Stores.ROS1_NOETIC).deserialize_ros1(raw, POINTCLOUD2)
+            if self.located.ros1:
+                return get_typestore(Stores.ROS1_NOETIC).deserialize_ros1(raw, POINTCLOUD2)
+            return get_typestore(Stores.ROS2_HUMBLE).deserialize_cdr(raw, POINTCLOUD2)
         if "reader" not in opened:
             opened["reader"] = _open_reader(self.path)
         reader = opened["reader"]
@@ -150,12 +151,16 @@ def _index(path: Path, topic: str | None) -> tuple[list[int], list[int], str, sa
             path = _salvageable(path, first)
         else:
             try:
-                topic = _choose_topic(path, topic, {c.topic: c.msgtype for c in reader.connections})
-                log_ns, stamps, ros1 = [], [], not reader.is2
-                for _, t, raw in reader.messages([c for c in reader.connections if c.topic == topic]):
-                    log_ns.append(t)
-                    stamps.append(header_stamp_ns(raw, ros1))
-                return log_ns, stamps, topic, None, path
+                topic = _choose_topic(path, topic, {c.topic: ros2_type_name(c.msgtype) for c in reader.connections})
+                chosen = [c for c in reader.connections if c.topic == topic]
+                # an MCAP of the ROS 1 profile (mcap convert of a ROS 1 bag, a ROS 1 driver): rosbags would read its
+                # messages as CDR; they are indexed below and read with the ROS 1 definitions they were written in
+                if not (reader.is2 and any(getattr(c.ext, "serialization_format", "") == "ros1" for c in chosen)):
+                    log_ns, stamps, ros1 = [], [], not reader.is2
+                    for _, t, raw in reader.messages(chosen):
+                        log_ns.append(t)
+                        stamps.append(header_stamp_ns(raw, ros1))
+                    return log_ns, stamps, topic, None, path
             finally:
                 reader.close()
     buffer = salvage.mapped(path)
@@ -163,7 +168,7 @@ def _index(path: Path, topic: str | None) -> tuple[list[int], list[int], str, sa
     everything, topics = (salvage.locate_mcap if is_mcap else salvage.locate_ros1)(buffer)
     topic = _choose_topic(path, topic, topics)
     located, cache = everything.only(topic), {}
-    stamps = [header_stamp_ns(located.raw(buffer, i, cache), not is_mcap) for i in range(len(located.log_ns))]
+    stamps = [header_stamp_ns(located.raw(buffer, i, cache), located.ros1) for i in range(len(located.log_ns))]
     return located.log_ns, stamps, topic, located, path
 
 
@@ -192,6 +197,11 @@ def header_stamp_ns(raw: bytes, ros1: bool) -> int:
     return sec * 1_000_000_000 + nsec
 
 
+# drivers' raw packet messages: a recording of these holds no scan until the driver's node turns them into PointCloud2
+RAW_PACKETS = {"velodyne_msgs/msg/VelodyneScan", "ouster_ros/msg/PacketMsg", "ouster_sensor_msgs/msg/PacketMsg", "hesai_ros_driver/msg/UdpFrame",
+               "rslidar_msg/msg/RslidarPacket", "livox_ros_driver/msg/CustomMsg", "livox_ros_driver2/msg/CustomMsg"}  # fmt: skip
+
+
 def _choose_topic(path: Path, topic: str | None, topics: dict[str, str]) -> str:
     clouds = sorted(t for t, msgtype in topics.items() if msgtype == POINTCLOUD2)
     listing = ", ".join(f"{t} [{m}]" for t, m in sorted(topics.items())) or "none"
@@ -199,10 +209,13 @@ def _choose_topic(path: Path, topic: str | None, topics: dict[str, str]) -> str:
         if len(clouds) == 1:
             return clouds[0]
         if not clouds:
-            raise DatasetError(f"{path}: no sensor_msgs/PointCloud2 topic (topics: {listing})")
+            packets = sorted(t for t, msgtype in topics.items() if msgtype in RAW_PACKETS)
+            hint = f"; {', '.join(packets)} carries raw sensor packets: publish them as PointCloud2 with the driver's own node first" if packets else ""
+            raise DatasetError(f"{path}: no sensor_msgs/PointCloud2 topic, and snowlo reads scans only as PointCloud2{hint} (topics: {listing})")
         raise DatasetError(f"{path}: {len(clouds)} PointCloud2 topics ({', '.join(clouds)}); choose one with --topic")
     if topic not in topics:
         raise DatasetError(f"{path}: no topic {topic!r} (topics: {listing})")
     if topics[topic] != POINTCLOUD2:
-        raise DatasetError(f"{path}: topic {topic} carries {topics[topic]}, not sensor_msgs/msg/PointCloud2")
+        hint = ": raw sensor packets, which carry no scan until the driver's own node publishes them as PointCloud2" if topics[topic] in RAW_PACKETS else ""
+        raise DatasetError(f"{path}: topic {topic} carries {topics[topic]}, not sensor_msgs/msg/PointCloud2{hint}")
     return topic

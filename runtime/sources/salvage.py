@@ -29,11 +29,18 @@ class Located:
     topics: list[str] = field(default_factory=list)  # of each message
     chunks: dict[int, str] = field(default_factory=dict)  # ROS 1 chunk -> its compression
     damage: str | None = None  # what stopped the scan; None if the file ended cleanly
-    cdr: bool = False  # ROS 2 serialisation (MCAP) rather than ROS 1
+    cdr: bool = False  # an MCAP file (its messages CDR unless its channel says ros1) rather than a ROS 1 bag
+    ros1_topics: set[str] = field(default_factory=set)  # an MCAP's topics whose messages are ROS 1 serialised (ros1 profile)
+
+    @property
+    def ros1(self) -> bool:
+        """Whether the messages (of the one topic ``only`` kept) are ROS 1 serialised."""
+        return not self.cdr or bool(self.topics) and self.topics[0] in self.ros1_topics
 
     def only(self, topic: str) -> Located:
         keep = [i for i, t in enumerate(self.topics) if t == topic]
-        return Located([self.log_ns[i] for i in keep], [self.places[i] for i in keep], [topic] * len(keep), self.chunks, self.damage, self.cdr)
+        kept = [self.log_ns[i] for i in keep], [self.places[i] for i in keep], [topic] * len(keep)
+        return Located(*kept, self.chunks, self.damage, self.cdr, self.ros1_topics & {topic})
 
     def raw(self, buf, index: int, cache: dict) -> bytes:
         """Message ``index``'s serialised bytes; ``cache`` keeps the last chunk decompressed (neighbours share it)."""
@@ -112,7 +119,7 @@ def locate_ros1(buf) -> tuple[Located, dict[str, str]]:
             data = _ros1_chunk(buf, start, compression)
             for inner, at, size in _ros1_records(data, 0, len(data)):
                 if inner.get("op") == b"\x07":  # connection: topic in its header, type among its data's fields
-                    msgtype = _ros1_fields(data, at, at + size).get("type", b"").decode().replace("/", "/msg/", 1)
+                    msgtype = ros2_type_name(_ros1_fields(data, at, at + size).get("type", b"").decode())
                     connections[inner["conn"]] = (inner["topic"].decode(), msgtype)
                     topics[inner["topic"].decode()] = msgtype
                 elif inner.get("op") == b"\x02" and inner.get("conn") in connections:
@@ -164,6 +171,12 @@ def _mcap_chunk(buf, start: int) -> bytes:
     raise Cut(f"chunk compression {compression!r} is not known")
 
 
+def ros2_type_name(msgtype: str) -> str:
+    """A message type as ROS 2 names it: sensor_msgs/PointCloud2 (ROS 1) is sensor_msgs/msg/PointCloud2."""
+    package, _, name = msgtype.partition("/")
+    return msgtype if not name or "/" in name else f"{package}/msg/{name}"
+
+
 def locate_mcap(buf) -> tuple[Located, dict[str, str]]:
     """As ``locate_ros1``, for MCAP (chunks uncompressed, lz4 or zstd, or messages outside chunks)."""
     found, topics, schemas, channels = Located(cdr=True), {}, {}, {}
@@ -172,13 +185,15 @@ def locate_mcap(buf) -> tuple[Located, dict[str, str]]:
         for opcode, start, size in records:
             if opcode == 0x02:  # footer: the file's end
                 return
-            if opcode == 0x03:  # schema: id, name
-                schemas[struct.unpack_from("<H", data, start)[0]] = _mcap_string(data, start + 2)[0]
-            elif opcode == 0x04:  # channel: id, schema id, topic
+            if opcode == 0x03:  # schema: id, name (a ROS 1 profile's lacks the /msg/ part)
+                schemas[struct.unpack_from("<H", data, start)[0]] = ros2_type_name(_mcap_string(data, start + 2)[0])
+            elif opcode == 0x04:  # channel: id, schema id, topic, message encoding
                 channel, schema = struct.unpack_from("<HH", data, start)
-                name = _mcap_string(data, start + 4)[0]
+                name, at = _mcap_string(data, start + 4)
                 channels[channel] = name
                 topics[name] = schemas.get(schema, "?")
+                if _mcap_string(data, at)[0] == "ros1":
+                    found.ros1_topics.add(name)
             elif opcode == 0x05:  # message: channel, sequence, log time, publish time, data
                 channel, _, log_time = struct.unpack_from("<HIQ", data, start)
                 if channel in channels:
