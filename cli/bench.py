@@ -62,18 +62,18 @@ def stages(
     render.bench_stages(report, source, repeat)
 
 
-def _patch_size(model_dir: Path | None) -> int:
-    """The patch size of the model a bench runs: the directory's, or the bundled checkpoint's."""
+def _model_config(model_dir: Path | None):
+    """The configuration of the model a bench runs: the directory's, or the bundled checkpoint's."""
     if model_dir is not None:
         from snowlo.runtime.manifest import open_model_dir
 
-        return open_model_dir(model_dir).config.patch_size
+        return open_model_dir(model_dir).config
     need_export_extra("bench points without --model-dir")
     from snowlo.data import bundled_checkpoint
     from snowlo.model.checkpoint import read_checkpoint
     from snowlo.runtime.config import ModelConfig
 
-    return ModelConfig.from_saved(read_checkpoint(bundled_checkpoint())["config"]).patch_size
+    return ModelConfig.from_saved(read_checkpoint(bundled_checkpoint())["config"])
 
 
 @bench_app.command()
@@ -94,9 +94,9 @@ def points(
         chosen_counts = [int(p) for p in counts.split(",")]
     except ValueError:
         raise fail(f"points {counts!r}: expected point counts separated by commas, e.g. 4096,8192,16384") from None
-    patch = _patch_size(model_dir)
-    if min(chosen_counts) < patch:  # before any export or timing
-        raise fail(f"points {counts!r}: every N0 must be at least the model's patch size {patch} (the PSM's patches), got {min(chosen_counts)}")
+    config = _model_config(model_dir)
+    for count in chosen_counts:  # before any export or timing: a count the network cannot run at
+        config.at_points(count)
     with tempfile.TemporaryDirectory() as tmp, status("timing each N0 in a process of its own (medians)..."):
         if model_dir is None:
             need_export_extra("bench points without --model-dir")

@@ -13,7 +13,7 @@ def progress_callbacks(validating: bool, shown: bool = True):
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     columns = (TextColumn("[bold]epoch {task.fields[epoch]}"), BarColumn(), MofNCompleteColumn(), TextColumn("loss {task.fields[loss]}"), TimeElapsedColumn())
-    with Progress(*columns, console=err_console, disable=not shown) as progress:
+    with Progress(*columns, console=err_console, disable=not shown or not err_console.is_terminal) as progress:  # a bar only on a terminal
         task = progress.add_task("train", total=None, epoch=1, loss="-")
         state = {"epoch": 1}
 

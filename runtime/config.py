@@ -65,6 +65,17 @@ class ModelConfig:
     # (docs/paper-silent.md, "normals"). A trained network needs the normals it was trained on.
     normal_source: Literal["raw", "voxels"] = "raw"
 
+    def at_points(self, points_l0: int) -> ModelConfig:
+        """This configuration with ``points_l0`` points at the finest level, the other levels scaled alike (the graphs'
+        point counts are dynamic); a count the network cannot run at is a UsageError that says why."""
+        if not isinstance(points_l0, int) or points_l0 < 1:
+            raise UsageError(f"points_l0 {points_l0!r}: the finest level's point count must be a positive whole number")
+        n = self.points_per_level
+        try:
+            return dataclasses.replace(self, points_per_level=tuple(max(1, points_l0 * p // n[0]) for p in n))
+        except UsageError as exc:
+            raise UsageError(f"points_l0 {points_l0}: too few points for this model ({exc})") from None
+
     def __post_init__(self) -> None:
         check_types(self)
         check_ranges(self, {name: (1, None) for name in ("points_per_level", "feature_widths", "normal_conv_widths", "grouping_k", "cost_volume_k",

@@ -79,10 +79,7 @@ class Odometry:
         if use_mask is not None:
             self.config = dataclasses.replace(self.config, use_mask=use_mask)
         if points_l0 is not None:
-            if not isinstance(points_l0, int) or points_l0 < self.config.patch_size:
-                raise UsageError(f"points_l0 {points_l0!r}: the finest level needs a whole number of points, at least patch_size {self.config.patch_size}")
-            n = self.config.points_per_level
-            self.config = dataclasses.replace(self.config, points_per_level=tuple(max(1, points_l0 * p // n[0]) for p in n))
+            self.config = self.config.at_points(points_l0)
         self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
         self.threads = thread_count(threads)  # the graphs' and the refinement kernel's
         options = session_options(self.threads)
