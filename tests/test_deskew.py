@@ -4,6 +4,7 @@ sweep, and skewed recordings that give the unskewed drive's poses."""
 from __future__ import annotations
 
 import json
+import os
 import warnings
 
 import numpy as np
@@ -246,7 +247,7 @@ def test_a_float_seconds_field_too_long_for_a_sweep_is_not_read_as_milliseconds(
 _QUANTUM = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 
 
-@settings(max_examples=int(__import__("os").environ.get("FUZZ_N", 150)), deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=int(os.environ.get("FUZZ_N", 150)), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_point_times_of_any_dtype_unit_clock_outliers_and_bad_values_keep_the_pose_at_its_stamp(data):
     """Times as drivers write them, against the header stamp: the sweep and the pose's instant are the truth's, or,
