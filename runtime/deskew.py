@@ -83,10 +83,7 @@ def point_times(scan: Scan, interval_s: float, stamp: str = "auto", stamp_s: flo
     seconds -= zero
     reference, shift = _reference(stamp, low - zero, high - zero)
     seconds -= shift
-    if bad.all() or np.isnan(seconds).all():
-        warnings.warn(f"{scan.name}: no point time within the frame interval ({interval_s:g} s); used without deskewing", stacklevel=2)
-        return None, None
-    if bad.any():
+    if bad.any():  # never all: the bulk of the finite times is the sweep
         warnings.warn(f"{scan.name}: {int(bad.sum())} points with a time that is not finite or outside the sweep; dropped", stacklevel=2)
     return seconds, PointTimes(scan.time_field or "time", unit, clock, reference, high - low, float(shift))
 

@@ -100,8 +100,7 @@ def run_sequence(
             try:
                 for i, (index, frame, prepared_ms) in enumerate(scans):
                     lidar_poses.append(_register(odometry, frame, index, int(missing[i]), prepared_ms, t0, result))
-                    offset = result.stamp_offsets_s.get(int(index), 0.0)
-                    journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], float(sequence.stamps(np.array([index]))[0]) + offset)
+                    journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], float(result.pose_stamps([index])[0]))
                     t0 = time.perf_counter()
                     if on_frame:
                         on_frame(i + 1, len(frames))
@@ -117,8 +116,7 @@ def run_sequence(
         result.frames = frames = frames[: len(lidar_poses)]
         result.poses = poses = sequence.to_gt_frame(np.stack(lidar_poses))
         if sequence.gt_poses is not None:  # held against the truth at each pose's own instant (deskewing's reference)
-            offsets = np.array([result.stamp_offsets_s.get(int(f), 0.0) for f in frames])
-            truth = truth_at_instants(sequence.gt_poses, sequence.stamps(np.arange(len(sequence))), frames, offsets)
+            truth = truth_at_instants(sequence.gt_poses, sequence.stamps(np.arange(len(sequence))), frames, result.stamp_offsets(frames))
             result.metrics = evaluate_trajectory(truth, poses).to_dict()
         result.run_dir = write_run(Path(out_root), result, model_dir, threads, odometry, journal)
     return result

@@ -57,6 +57,14 @@ class RunResult:
         handheld platform's limits, or the other way round), else None."""
         return mostly_replaced(len(self.replaced_steps), len(self.frames) - 1, self.platform)
 
+    def stamp_offsets(self, frames) -> np.ndarray:
+        """Each frame's pose instant after its scan's stamp (deskewing's reference instant; 0 without point times)."""
+        return np.array([self.stamp_offsets_s.get(int(f), 0.0) for f in frames])
+
+    def pose_stamps(self, frames) -> np.ndarray:
+        """Each frame's TUM stamp: its scan's stamp plus its pose instant's offset."""
+        return self.sequence.stamps(np.asarray(frames)) + self.stamp_offsets(frames)
+
     @property
     def frames_per_second(self) -> float:
         return len(self.frames) / self.wall_s if self.wall_s else float("nan")
@@ -198,14 +206,9 @@ def _point_latest(out_root: Path, final: Path) -> None:
         os.replace(tmp, latest)
 
 
-def _pose_stamps(r: RunResult) -> np.ndarray:
-    """Each pose's TUM stamp: its scan's stamp plus its reference instant's offset (deskewing)."""
-    return r.sequence.stamps(r.frames) + np.array([r.stamp_offsets_s.get(int(f), 0.0) for f in r.frames])
-
-
 def _write_poses(folder: Path, r: RunResult) -> None:
     _write(folder / POSE_FILES[0], format_kitti(r.poses))
-    _write(folder / POSE_FILES[1], format_tum(r.poses, _pose_stamps(r)))
+    _write(folder / POSE_FILES[1], format_tum(r.poses, r.pose_stamps(r.frames)))
 
 
 def _write(path: Path, text: str) -> None:

@@ -53,7 +53,7 @@ class PointCloudMessages:
     topic: str
     log_ns: np.ndarray  # (N,) int64
     occurrence: np.ndarray  # (N,) how many earlier messages of the topic share this log time
-    located: salvage.Located | None = None  # set for a damaged recording: where each intact message is
+    located: salvage.Located | None = None  # where each message is, read without rosbags: a damaged recording, a ROS 1-profile MCAP
     _open: dict = field(default_factory=dict, repr=False)  # per thread: the reader (or mapped file) and chunk cache
 
     def __len__(self) -> int:
