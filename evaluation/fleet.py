@@ -167,7 +167,7 @@ def result_fingerprint(packed: dict[str, bytes], log: Path, options: FleetOption
         "snowlo": snowlo.__version__,
         "model_sha256": hashlib.sha256(packed[MANIFEST_NAME]).hexdigest(),  # the manifest holds every graph's sha256
         "log": log_identity(log),
-        "options": {"deployment": deployment, "overlap": options.threads > 1},  # the overlap deskews by one step less (pipeline.py)
+        "options": {"deployment": deployment},  # threads and the overlap change no pose (pipeline.prepared_frames)
         "parity": {"checkpoint_sha256": checkpoint_sha256, "frames": options.parity_frames} if checkpoint_sha256 and model == "new" else None,
     }
 

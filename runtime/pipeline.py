@@ -12,6 +12,7 @@ from concurrent.futures import ThreadPoolExecutor
 from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -174,33 +175,48 @@ def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: 
 def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object], Scan], overlap: bool = True, sequence=None):
     """(item, prepared frame, {read, deskew, preprocess, pyramid} ms) for each item in order, the scan being
     ``read(item)`` and deskewed by the latest step known (``sequence``: its stamps give each scan's interval); with
-    ``overlap`` the next one is read and prepared in a worker thread while the caller registers the current one (a
-    queue of one). A scan with too little in it to register gives its UnusableScan in place of the frame."""
+    ``overlap`` the next one is read, and prepared, in a worker thread while the caller registers the current one (a
+    queue of one). A scan that deskewing moves (it has point times) is prepared only when it is next, by the motion
+    that includes the step just registered: the overlapped loop gives the sequential loop's poses. A scan with too
+    little in it to register gives its UnusableScan in place of the frame."""
     stamps = sequence.stamps(np.asarray(items)) if sequence is not None and len(items) else None
     rate = sequence.frame_rate_hz if sequence is not None else None
     typical = 1.0 / rate if rate else DEFAULT_INTERVAL_S
 
-    def prepare(position, motion):
-        item = items[position]
+    def fetch(position):
         t0 = time.perf_counter()
-        scan = read(item)
-        read_ms = (time.perf_counter() - t0) * 1e3
+        return read(items[position]), {"read": (time.perf_counter() - t0) * 1e3}
+
+    def prepare(position, scan, timings, motion):
         interval = float(stamps[position] - stamps[position - 1]) if stamps is not None and position > 0 else typical
         stamp = float(stamps[position]) if stamps is not None else None
         try:
-            frame, timings = odometry.prepare_timed(scan, motion, interval if interval > 0 else typical, stamp)
+            frame, prepared = odometry.prepare_timed(scan, motion, interval if interval > 0 else typical, stamp)
         except UnusableScan as unusable:
-            return item, unusable, {"read": read_ms}
-        return item, frame, {"read": read_ms, **timings}
+            return items[position], unusable, timings
+        return items[position], frame, {**timings, **prepared}
+
+    def ahead(position):  # in the worker: the read, and the preparation where no step can change it
+        scan, timings = fetch(position)
+        return ReadAhead(scan, timings) if odometry.deskew and scan.time is not None else prepare(position, scan, timings, None)
 
     if not overlap:
         for position in range(len(items)):
-            yield prepare(position, odometry.deskew_motion())
+            yield prepare(position, *fetch(position), odometry.deskew_motion())
         return
     with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(prepare, 0, odometry.deskew_motion())
-        for following in [*range(1, len(items)), None]:
+        pending = pool.submit(ahead, 0)
+        for position in range(len(items)):
             current = pending.result()
-            if following is not None:  # its deskewing motion taken here, before the current scan's step is added
-                pending = pool.submit(prepare, following, odometry.deskew_motion())
+            if position + 1 < len(items):
+                pending = pool.submit(ahead, position + 1)
+            if isinstance(current, ReadAhead):  # prepared now, by the motion of every step registered so far
+                current = prepare(position, *current, odometry.deskew_motion())
             yield current
+
+
+class ReadAhead(NamedTuple):
+    """A scan read ahead whose preparation waits for the step before it (deskewing moves it by that step)."""
+
+    scan: Scan
+    timings: dict

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -299,3 +300,20 @@ def test_point_times_of_any_dtype_unit_clock_outliers_and_bad_values_keep_the_po
         reference = {"start": 0.0, "end": span, "middle": span / 2, "auto": auto}[stamp]
         assert how.offset_s == pytest.approx(sweep_start + reference, abs=2 * tol)
         assert np.allclose(seconds[:n], (u - u[0]) - reference, atol=2 * tol)
+
+
+def test_on_a_skewed_drive_the_overlapped_and_sequential_loops_and_the_fleet_give_the_same_poses(exported_small, skewed, tmp_path):
+    """The overlapped loop prepares a scan with point times only once the step before it is known, so it deskews by
+    the same motion as the sequential loop; the fleet's task (``run_one``, as a Ray worker runs it) gives them too."""
+    from snowlo.evaluation.fleet import FleetOptions, packed_model, run_one
+    from snowlo.runtime.pipeline import RunOptions, run_sequence
+
+    model = exported_small[1]
+    runs = {overlap: run_sequence(model, skewed[0], tmp_path / f"overlap-{overlap}", options=RunOptions(overlap=overlap)) for overlap in (True, False)}
+    assert runs[True].deskewed_scans == runs[False].deskewed_scans == len(runs[True].frames) - 2  # every scan once a step is known
+    assert np.array_equal(runs[True].poses, runs[False].poses)
+    tum = (runs[False].run_dir / "poses_tum.txt").read_text()
+    assert (runs[True].run_dir / "poses_tum.txt").read_text() == tum
+    for threads in (1, 2):  # a task of one CPU runs sequentially, of two overlapped
+        done = run_one(packed_model(model), str(skewed[0]), str(tmp_path / f"fleet-{threads}"), "new", "skewed", FleetOptions(threads=threads), None)
+        assert done["status"] == "done" and (Path(done["run_dir"]) / "poses_tum.txt").read_text() == tum

@@ -182,7 +182,7 @@ def test_a_stored_result_is_reused_only_for_the_same_model_options_and_recording
     # other options
     robot = FleetOptions(deployment=DeploymentOptions(platform="robot"))
     assert same(o=robot)[0] is None and "other options" in same(o=robot)[1]
-    assert same(o=FleetOptions(threads=2))[0] is None  # two threads overlap the preparation: other poses
+    assert same(o=FleetOptions(threads=2))[0] is not None  # two threads overlap the preparation: the same poses
     asks_parity = stored_result(path, result_fingerprint(packed_model(model_dir), drive, options, "ab" * 32, "new"))
     assert asks_parity[0] is None and "--parity" in asks_parity[1]  # made without parity: run again where it is asked for
     # damaged: truncated, a list, a result without its fields
