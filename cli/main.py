@@ -73,6 +73,9 @@ def info() -> None:
             versions.append((name, md.version(name)))
         except md.PackageNotFoundError:
             versions.append((name, f"[dim]not installed (pip install 'snowlo[{extras.get(name, '')}]')[/dim]"))
+    from snowlo.runtime.process import active_allocator
+
+    versions.append(("malloc", active_allocator()))  # the launcher's choice (SNOWLO_ALLOCATOR=system: glibc's)
     console.print(render.table("snowlo " + snowlo.__version__, ("package", "version"), versions))
     console.print(render.table("default ModelConfig", ("field", "default"), ((name, str(value)) for name, value in config_field_table())))
 
@@ -379,7 +382,7 @@ def main() -> None:
     import warnings
 
     warnings.showwarning = lambda message, category, *_, **__: say("warning:", "yellow", message)
-    app()
+    app(prog_name="snowlo")  # also when started as python -m snowlo (the launcher's restart)
 
 
 if __name__ == "__main__":

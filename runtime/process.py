@@ -8,6 +8,7 @@ import signal
 import sys
 import threading
 from contextlib import contextmanager
+from pathlib import Path
 
 
 class _StopRequest:
@@ -54,4 +55,13 @@ def peak_rss_mb() -> float:
     return peak / 2**20 if sys.platform == "darwin" else peak / 1024  # bytes on macOS, kB on Linux
 
 
-__all__ = ["peak_rss_mb", "resident_mb", "stop_requests"]
+def active_allocator() -> str:
+    """Which malloc this process runs on: the snowlo command's launcher preloads jemalloc where it is installed."""
+    try:
+        maps = Path("/proc/self/maps").read_text()
+    except OSError:
+        return "unknown"
+    return "jemalloc (decay off)" if "libjemalloc" in maps else "system (glibc)"
+
+
+__all__ = ["active_allocator", "peak_rss_mb", "resident_mb", "stop_requests"]

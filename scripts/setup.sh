@@ -27,6 +27,19 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   fi
 fi
 
+# jemalloc keeps training's and streaming's large buffers (the snowlo command preloads it: snowlo/launcher.py);
+# without it snowlo runs on glibc's malloc, slower (training 0.31 against 0.77 pairs/s measured), the same results
+if ! ldconfig -p 2>/dev/null | grep -q 'libjemalloc.so.2'; then
+  if command -v apt-get >/dev/null 2>&1; then
+    SUDO=""; [ "$(id -u)" -ne 0 ] && SUDO="sudo"
+    echo "==> installing libjemalloc2 (snowlo's allocator where installed)"
+    { $SUDO apt-get install -y -qq libjemalloc2 >/dev/null 2>&1 || { $SUDO apt-get update -qq && $SUDO apt-get install -y -qq libjemalloc2 >/dev/null; }; } \
+      || echo "warning: libjemalloc2 could not be installed; snowlo runs on the system malloc" >&2
+  else
+    echo "note: no libjemalloc.so.2; snowlo runs on the system malloc (slower training: docs/training.md)" >&2
+  fi
+fi
+
 PYTHON=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip

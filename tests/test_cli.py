@@ -42,6 +42,26 @@ def test_console_script_help_and_info():
     assert "onnxruntime" in info.stdout and "points_per_level" in info.stdout and "(8192, 2048, 512, 128)" in info.stdout
 
 
+def test_the_command_runs_on_jemalloc_where_installed_and_gives_its_children_the_users_environment(tmp_path):
+    from snowlo.launcher import jemalloc_path
+
+    if jemalloc_path() is None:
+        pytest.skip("no jemalloc on this machine (scripts/setup.sh installs it with apt)")
+    env = {**os.environ, "MALLOC_CONF": "narenas:2"}
+    env.pop("LD_PRELOAD", None)
+    for allocator, says in (("jemalloc", "jemalloc (decay off)"), ("system", "system (glibc)")):
+        info = subprocess.run([SNOWLO, "info"], capture_output=True, text=True, timeout=120, env={**env, "SNOWLO_ALLOCATOR": allocator})
+        assert info.returncode == 0 and says in info.stdout, info.stdout[-400:]
+    # the restart's environment, and the one its children get back (snowlo bench's subprocesses, Ray's workers)
+    from snowlo.launcher import _RESTARTED, _restore, restart_environment
+
+    for user in ({"MALLOC_CONF": "narenas:2", "PATH": "/bin"}, {"LD_PRELOAD": "libfoo.so", "PATH": "/bin"}):
+        restart = restart_environment(dict(user), jemalloc_path())
+        assert restart["LD_PRELOAD"].startswith(jemalloc_path()) and restart["MALLOC_CONF"] == user.get("MALLOC_CONF", "dirty_decay_ms:-1,muzzy_decay_ms:-1")
+        _restore(json.loads(restart[_RESTARTED]), restart)
+        assert restart == user
+
+
 def test_output_into_a_pipe_whose_reader_goes_away_stops_quietly():
     # snowlo bench --help | head -40: the reader closes after 40 of the ~45 lines, and the rest fails to be
     # written; no "error: [Errno 32] Broken pipe" line, no traceback, exit 1 (click's rule)
