@@ -156,6 +156,7 @@ def run(
     stamp: str = typer.Option("middle", "--stamp", help="That instant, each pose's: middle | start | end of the sweep | auto (the stamp's; else the start)."),
     rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of data without timestamps (default 10)."),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while this one's graphs run (same poses)."),
+    mcap: Path = typer.Option(None, "--mcap", help="Also write the run as this new .mcap file: /odom, /tf, the deskewed scans (Foxglove, RViz)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
     keep_going: bool = typer.Option(False, "--keep-going", help="Exit 0 even where the motion guard replaced most steps (a wrong --platform?)."),
 ) -> None:
@@ -170,7 +171,7 @@ def run(
         Refinement() if refine else None, ground_alignment, guard, mask=mask, prior=prior, finest_level=finest_level, platform=platform,
         deskew=deskew, stamp=stamp,
     )  # fmt: skip
-    options = RunOptions(threads=threads, start=start, max_frames=max_frames, topic=topic, rate_hz=rate, overlap=overlap)
+    options = RunOptions(threads=threads, start=start, max_frames=max_frames, topic=topic, rate_hz=rate, overlap=overlap, mcap=mcap)
     columns = (TextColumn("[bold]odometry"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeRemainingColumn())
     with progress(*columns, disable=as_json) as bar:
         task, t0 = bar.add_task("run", total=None, fps="-"), time.perf_counter()

@@ -139,6 +139,8 @@ def run_summary(result, summary: dict) -> None:
     if result.metrics:
         console.print(metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(Text(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)"))
+    if result.mcap:
+        console.print(Text(f"mcap: {result.mcap}  (/odom, /tf, /points: open it in Foxglove or RViz)"))
 
 
 def run_ending(result, keep_going: bool = False) -> int:

@@ -26,6 +26,7 @@ from .poses import truth_at_instants
 from .preprocess import PreprocessError, UnusableScan
 from .process import resident_mb, stop_requests
 from .run_folder import TIMING_COLUMNS, PoseJournal, RunResult, RunWriteError, write_run
+from .run_mcap import RunRecording, check_mcap_output
 from .sources import open_sequence
 from .sources.sequence import FRAME_RATE_RANGE_HZ
 from .threads import SINGLE_THREADED_BLAS
@@ -41,6 +42,7 @@ class RunOptions:
     topic: str | None = None  # the PointCloud2 topic of a recording with several
     rate_hz: float | None = None  # the frame rate of data without timestamps (instead of 10 Hz)
     overlap: bool = True  # read and prepare scan t + 1 in a second thread while scan t's graphs run
+    mcap: Path | None = None  # also write the run as this MCAP file (run_mcap.py): odometry, /tf, the scans as the network saw them
 
 
 def run_sequence(
@@ -72,6 +74,8 @@ def run_sequence(
     ``deployment``: what runs around the network (options.py); ``odometry``: one made already (its own
     deployment). The motion guard's limits are scaled to the frame rate of the sequence's timestamps."""
     writable_folder(out_root)  # before any work: a run's poses are never lost to an unwritable --out
+    if options.mcap is not None:
+        check_mcap_output(Path(options.mcap))
     sequence = open_sequence(data, options.topic)
     rate_hz, start, max_frames, threads = options.rate_hz, options.start, options.max_frames, options.threads
     if rate_hz is not None:
@@ -96,12 +100,17 @@ def run_sequence(
     scans = prepared_frames(odometry, frames, sequence.read, options.overlap, sequence)
     stopped_by = None
     journal = PoseJournal(Path(out_root), sequence.name)  # each pose on disk as its frame finishes
-    with stop_requests() as signals, _discarded_on_error(journal):  # until the run folder is written: a signal then only ends the loop
+    recording = RunRecording(options.mcap) if options.mcap is not None else None
+    with stop_requests() as signals, _discarded_on_error(journal, recording):  # until the run folder is written: a signal then only ends the loop
         with closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
             try:
                 for i, (index, frame, prepared_ms) in enumerate(scans):
                     lidar_poses.append(_register(odometry, frame, index, int(missing[i]), prepared_ms, t0, result))
-                    journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], float(result.pose_stamps([index])[0]))
+                    stamp = float(result.pose_stamps([index])[0])
+                    journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], stamp)
+                    if recording is not None:  # the sensor's own frame: odom -> sensor, the cloud the network saw
+                        cloud = (None, None) if isinstance(frame, UnusableScan) else (frame.xyz, frame.intensity)
+                        recording.add(stamp, lidar_poses[-1], *cloud)
                     t0 = time.perf_counter()
                     if on_frame:
                         on_frame(i + 1, len(frames))
@@ -120,19 +129,22 @@ def run_sequence(
             truth = truth_at_instants(sequence.gt_poses, sequence.stamps(np.arange(len(sequence))), frames, result.stamp_offsets(frames))
             result.metrics = evaluate_trajectory(truth, poses).to_dict()
         result.run_dir = write_run(Path(out_root), result, model_dir, threads, odometry, journal)
+        if recording is not None:
+            result.mcap = recording.finish()
     return result
 
 
 @contextmanager
-def _discarded_on_error(journal: PoseJournal):
-    """The journal removed where the run ends with no run folder to write (the first scan unusable, a second
-    signal); a failure of the final write keeps it (write_run says where)."""
+def _discarded_on_error(journal: PoseJournal, recording: RunRecording | None):
+    """The journal and the MCAP file removed where the run ends with no run folder to write (the first scan unusable,
+    a second signal); a failure of the final write keeps the journal (write_run says where)."""
     try:
         yield
-    except RunWriteError:
-        raise
-    except BaseException:
-        journal.discard()
+    except BaseException as exc:
+        if recording is not None:
+            recording.discard()
+        if not isinstance(exc, RunWriteError):
+            journal.discard()
         raise
 
 

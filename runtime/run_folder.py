@@ -50,6 +50,7 @@ class RunResult:
     interrupted: bool = False  # stopped before the last scan: by SIGINT / SIGTERM, or a scan that cannot be read
     stopped_by: str | None = None  # "signal", or the read error
     platform: str = "car"  # what carried the sensor, as the run was told (--platform)
+    mcap: Path | None = None  # the run's MCAP file (--mcap), once written
 
     @property
     def mostly_replaced(self) -> str | None:
@@ -87,6 +88,7 @@ class RunResult:
             "skipped_scans": {str(k): v for k, v in self.skipped_scans.items()},
             "missing_scans": {str(k): v for k, v in self.missing_scans.items()},
             "mostly_replaced": self.mostly_replaced,
+            "mcap": str(self.mcap) if self.mcap else None,
             "metrics": self.metrics,
         }
 

@@ -16,6 +16,7 @@ pytest.importorskip("rosbags")
 from rosbags.rosbag1 import Writer as Ros1Writer  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
+from snowlo.runtime.config import ModelConfig  # noqa: E402
 from snowlo.runtime.io import Scan  # noqa: E402
 from snowlo.runtime.sources import DatasetError, open_sequence  # noqa: E402
 from snowlo.sim.recordings import FIELD_LAYOUTS, pointcloud2_message, write_recording  # noqa: E402
@@ -279,3 +280,40 @@ def test_a_recording_of_raw_packets_only_says_that_scans_must_be_pointcloud2(tmp
         with pytest.raises(DatasetError, match="reads scans only as PointCloud2") as caught:
             open_sequence(path)
         assert ("raw sensor packets" in str(caught.value)) == name.endswith(".mcap")
+
+
+def test_a_run_written_as_mcap_replays_its_poses_tf_and_deskewed_scans(exported_small, tmp_path):
+    """``snowlo run --mcap``: read back with rosbags, /odom and /tf are poses_tum.txt's poses at its stamps, and /points
+    the scans in the sensor frame; the file is refused where it exists, and a bad name before any work."""
+    from rosbags.highlevel import AnyReader
+
+    from snowlo.runtime.poses import read_poses
+
+    drive = write_sequence(tmp_path / "drive", SimConfig(frames=6, snow="none", seed=8, skew=True))  # scans with point times: deskewed
+    out = run("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--mcap", str(tmp_path / "run.mcap"), "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)
+    tum = np.loadtxt(tmp_path / "runs" / "latest" / "poses_tum.txt")
+    poses = read_poses(tmp_path / "runs" / "latest" / "poses_tum.txt")
+    assert summary["mcap"] == str(tmp_path / "run.mcap") and summary["deskewed_scans"] >= 4
+    with AnyReader([tmp_path / "run.mcap"]) as reader:
+        got = {topic: [] for topic in ("/odom", "/tf", "/points")}
+        for connection, log_ns, raw in reader.messages():
+            got[connection.topic].append((log_ns, reader.deserialize(raw, connection.msgtype)))
+    assert all(len(messages) == len(tum) for messages in got.values())
+    for (log_ns, odom), (_, tf), (_, cloud), row, pose in zip(got["/odom"], got["/tf"], got["/points"], tum, poses):
+        stamp = odom.header.stamp.sec + odom.header.stamp.nanosec * 1e-9
+        assert log_ns == round(row[0] * 1e9) and stamp == pytest.approx(row[0], abs=1e-9)  # the recording's stamps
+        p, q = odom.pose.pose.position, odom.pose.pose.orientation
+        assert np.allclose([p.x, p.y, p.z], pose[:3, 3], atol=1e-6) and np.allclose(np.abs(np.dot([q.x, q.y, q.z, q.w], row[4:])), 1.0, atol=1e-6)
+        moved = tf.transforms[0]
+        assert (moved.header.frame_id, moved.child_frame_id, odom.child_frame_id) == ("odom", "sensor", "sensor")
+        assert np.allclose([moved.transform.translation.x, moved.transform.translation.y, moved.transform.translation.z], pose[:3, 3], atol=1e-6)
+        assert cloud.header.frame_id == "sensor" and cloud.width == ModelConfig.small().points_per_level[0]
+        xyz = np.frombuffer(cloud.data, dtype=np.float32).reshape(-1, 4)[:, :3]
+        assert np.isfinite(xyz).all() and 1.0 < np.median(np.linalg.norm(xyz, axis=1)) < 80.0  # in the sensor frame
+    again = run("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--mcap", str(tmp_path / "run.mcap"))
+    assert again.returncode == 2 and "already exists" in again.stderr  # never overwritten, and refused before any work
+    bad = run("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs2"), "--mcap", str(tmp_path / "run.bag"))
+    assert bad.returncode == 2 and "must end in .mcap" in bad.stderr and not (tmp_path / "runs2").exists()
+    assert not list(tmp_path.glob(".run.mcap.*"))  # no staging left behind
