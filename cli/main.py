@@ -157,6 +157,9 @@ def run(
     rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of data without timestamps (default 10)."),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while this one's graphs run (same poses)."),
     mcap: Path = typer.Option(None, "--mcap", help="Also write the run as this new .mcap file: /odom, /tf, the deskewed scans (Foxglove, RViz)."),
+    world_map: Path = typer.Option(None, "--map", help="Also write the registered scans, voxelised, with intensity, as this new .ply or .pcd file."),
+    map_voxel: float = typer.Option(0.2, "--map-voxel", help="The map's voxel size, m."),
+    map_points: int = typer.Option(5_000_000, "--map-points", help="At most this many map points (memory stays bounded)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
     keep_going: bool = typer.Option(False, "--keep-going", help="Exit 0 even where the motion guard replaced most steps (a wrong --platform?)."),
 ) -> None:
@@ -171,7 +174,8 @@ def run(
         Refinement() if refine else None, ground_alignment, guard, mask=mask, prior=prior, finest_level=finest_level, platform=platform,
         deskew=deskew, stamp=stamp,
     )  # fmt: skip
-    options = RunOptions(threads=threads, start=start, max_frames=max_frames, topic=topic, rate_hz=rate, overlap=overlap, mcap=mcap)
+    options = RunOptions(threads=threads, start=start, max_frames=max_frames, topic=topic, rate_hz=rate, overlap=overlap, mcap=mcap,
+                         map=world_map, map_voxel_m=map_voxel, map_points=map_points)  # fmt: skip
     columns = (TextColumn("[bold]odometry"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeRemainingColumn())
     with progress(*columns, disable=as_json) as bar:
         task, t0 = bar.add_task("run", total=None, fps="-"), time.perf_counter()

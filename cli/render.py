@@ -139,6 +139,9 @@ def run_summary(result, summary: dict) -> None:
     if result.metrics:
         console.print(metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(Text(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)"))
+    if result.map:
+        limit = "; it reached --map-points and passed over later voxels" if result.map_full else ""
+        console.print(Text(f"map: {result.map}  ({result.map_points} points, the first scan's frame{limit})"))
     if result.mcap:
         console.print(Text(f"mcap: {result.mcap}  (/odom, /tf, /points: open it in Foxglove or RViz)"))
 

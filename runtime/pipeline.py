@@ -30,6 +30,7 @@ from .run_mcap import RunRecording, check_mcap_output
 from .sources import open_sequence
 from .sources.sequence import FRAME_RATE_RANGE_HZ
 from .threads import SINGLE_THREADED_BLAS
+from .world_map import WorldMap, check_map_output
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,9 @@ class RunOptions:
     rate_hz: float | None = None  # the frame rate of data without timestamps (instead of 10 Hz)
     overlap: bool = True  # read and prepare scan t + 1 in a second thread while scan t's graphs run
     mcap: Path | None = None  # also write the run as this MCAP file (run_mcap.py): odometry, /tf, the scans as the network saw them
+    map: Path | None = None  # also write the registered scans, voxelised, as this PLY or PCD file (world_map.py)
+    map_voxel_m: float = 0.2  # the map's voxel size
+    map_points: int = 5_000_000  # at most this many voxels: the map's memory stays bounded on a long drive
 
 
 def run_sequence(
@@ -76,6 +80,8 @@ def run_sequence(
     writable_folder(out_root)  # before any work: a run's poses are never lost to an unwritable --out
     if options.mcap is not None:
         check_mcap_output(Path(options.mcap))
+    if options.map is not None:
+        check_map_output(Path(options.map), options.map_voxel_m, options.map_points)
     sequence = open_sequence(data, options.topic)
     rate_hz, start, max_frames, threads = options.rate_hz, options.start, options.max_frames, options.threads
     if rate_hz is not None:
@@ -101,6 +107,7 @@ def run_sequence(
     stopped_by = None
     journal = PoseJournal(Path(out_root), sequence.name)  # each pose on disk as its frame finishes
     recording = RunRecording(options.mcap) if options.mcap is not None else None
+    world_map = WorldMap(options.map_voxel_m, options.map_points) if options.map is not None else None
     with stop_requests() as signals, _discarded_on_error(journal, recording):  # until the run folder is written: a signal then only ends the loop
         with closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
             try:
@@ -108,9 +115,11 @@ def run_sequence(
                     lidar_poses.append(_register(odometry, frame, index, int(missing[i]), prepared_ms, t0, result))
                     stamp = float(result.pose_stamps([index])[0])
                     journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], stamp)
-                    if recording is not None:  # the sensor's own frame: odom -> sensor, the cloud the network saw
-                        cloud = (None, None) if isinstance(frame, UnusableScan) else (frame.xyz, frame.intensity)
+                    cloud = (None, None) if isinstance(frame, UnusableScan) else (frame.xyz, frame.intensity)  # as the network saw it
+                    if recording is not None:  # the sensor's own frame: odom -> sensor
                         recording.add(stamp, lidar_poses[-1], *cloud)
+                    if world_map is not None and cloud[0] is not None:
+                        world_map.add(lidar_poses[-1], *cloud)
                     t0 = time.perf_counter()
                     if on_frame:
                         on_frame(i + 1, len(frames))
@@ -131,6 +140,8 @@ def run_sequence(
         result.run_dir = write_run(Path(out_root), result, model_dir, threads, odometry, journal)
         if recording is not None:
             result.mcap = recording.finish()
+        if world_map is not None:
+            result.map, result.map_points, result.map_full = world_map.write(Path(options.map)), len(world_map), world_map.full
     return result
 
 

@@ -66,6 +66,30 @@ def read_point_file(path: Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarr
     return xyz, (records[field].astype(np.float32) if field else None), (records[clock].astype(np.float64) if clock else None), clock
 
 
+POINT_FILE_SUFFIXES = (".ply", ".pcd")
+
+
+def point_file_bytes(suffix: str, xyz: np.ndarray, intensity: np.ndarray) -> bytes:
+    """x, y, z, intensity (float32) as a binary little-endian PLY or a binary PCD v0.7, by ``suffix``: the files
+    Open3D, CloudCompare and PCL open, and this module reads back."""
+    records = np.empty(len(xyz), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4")])
+    records["x"], records["y"], records["z"], records["intensity"] = xyz[:, 0], xyz[:, 1], xyz[:, 2], intensity
+    if suffix.lower() == ".ply":
+        header = (
+            "ply\nformat binary_little_endian 1.0\n"
+            f"element vertex {len(records)}\n"
+            "property float x\nproperty float y\nproperty float z\nproperty float intensity\nend_header\n"
+        )
+    elif suffix.lower() == ".pcd":
+        header = (
+            "# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS x y z intensity\nSIZE 4 4 4 4\nTYPE F F F F\n"
+            f"COUNT 1 1 1 1\nWIDTH {len(records)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\nPOINTS {len(records)}\nDATA binary\n"
+        )
+    else:
+        raise ValueError(f"point files are {' or '.join(POINT_FILE_SUFFIXES)}, not {suffix!r}")
+    return header.encode("ascii") + records.tobytes()
+
+
 def _header(path: Path, raw: bytes, end_marker: bytes) -> tuple[list[list[str]], int]:
     """Header lines (split) up to and including the line that starts with ``end_marker``; body offset."""
     lines, offset = [], 0

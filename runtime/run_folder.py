@@ -51,6 +51,9 @@ class RunResult:
     stopped_by: str | None = None  # "signal", or the read error
     platform: str = "car"  # what carried the sensor, as the run was told (--platform)
     mcap: Path | None = None  # the run's MCAP file (--mcap), once written
+    map: Path | None = None  # the run's map (--map), once written
+    map_points: int = 0
+    map_full: bool = False  # the map reached its point limit and passed over new voxels
 
     @property
     def mostly_replaced(self) -> str | None:
@@ -89,6 +92,7 @@ class RunResult:
             "missing_scans": {str(k): v for k, v in self.missing_scans.items()},
             "mostly_replaced": self.mostly_replaced,
             "mcap": str(self.mcap) if self.mcap else None,
+            "map": {"file": str(self.map), "points": self.map_points, "full": self.map_full} if self.map else None,
             "metrics": self.metrics,
         }
 

@@ -91,3 +91,60 @@ def test_odometry_streams_into_the_map_and_starts_afresh_after_reset(exported_sm
         odo.register_frame(plain.prepare(scans[0]))
     with pytest.raises(ValueError, match="map_scans"):
         Refinement(map_scans=0)
+
+
+# ----- snowlo run --map: the registered scans as one voxelised cloud
+
+
+def test_the_world_map_is_the_voxel_means_of_the_points_moved_by_their_poses(rng):
+    from snowlo.runtime.world_map import WorldMap
+
+    poses = [se3(*rng.normal(0, 0.2, 3), t=rng.normal(0, 2.0, 3)) for _ in range(4)]
+    clouds = [(rng.uniform(-5, 5, (500, 3)).astype(np.float32), rng.uniform(0, 1, 500).astype(np.float32)) for _ in poses]
+    built = WorldMap(voxel_m=0.5)
+    for pose, (xyz, intensity) in zip(poses, clouds):
+        built.add(pose, xyz, intensity)
+    literal: dict[tuple, list] = {}  # the slow reference: every point into the dict of its voxel
+    for pose, (xyz, intensity) in zip(poses, clouds):
+        for p, i in zip(xyz.astype(np.float64), intensity):
+            world = pose[:3, :3] @ p + pose[:3, 3]
+            literal.setdefault(tuple(np.floor(world / 0.5).astype(int)), []).append([*world, i])
+    xyz, intensity = built.points()
+    assert len(built) == len(literal) and not built.full
+    expected = {k: np.mean(v, axis=0) for k, v in literal.items()}
+    for p, i in zip(xyz, intensity):
+        mean = expected[tuple(np.floor(p / 0.5).astype(int))]
+        assert np.allclose(p, mean[:3], atol=1e-5) and i == pytest.approx(mean[3], abs=1e-5)
+    bounded = WorldMap(voxel_m=0.5, max_points=300)  # the sibling: a limit, and the map stops growing at it
+    for pose, (xyz, intensity) in zip(poses, clouds):
+        bounded.add(pose, xyz, intensity)
+    assert len(bounded) == 300 and bounded.full
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_snowlo_run_writes_a_map_that_open3d_and_snowlo_read_back(exported_small, tmp_path, suffix):
+    import json
+
+    o3d = pytest.importorskip("open3d")
+    from snowlo.runtime.io import read_scan
+    from snowlo.sim.simulator import SimConfig, write_sequence
+
+    from .conftest import run_cli
+
+    drive = write_sequence(tmp_path / "drive", SimConfig(frames=5, snow="none", seed=4))
+    target = tmp_path / f"map{suffix}"
+    out = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--map", str(target), "--json")
+    assert out.returncode == 0, out.stderr
+    summary = json.loads(out.stdout)["map"]
+    cloud = o3d.io.read_point_cloud(str(target))
+    scan = read_scan(target)
+    assert summary["file"] == str(target) and summary["points"] == len(cloud.points) == len(scan.xyz) > 1000 and not summary["full"]
+    assert np.allclose(np.asarray(cloud.points), scan.xyz, atol=1e-6) and scan.intensity is not None and np.isfinite(scan.intensity).all()
+    again = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--map", str(target))
+    assert again.returncode == 2 and "already exists" in again.stderr
+    small = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--map", str(tmp_path / f"small{suffix}"),
+                    "--map-points", "200", "--json")  # fmt: skip
+    assert json.loads(small.stdout)["map"] == {"file": str(tmp_path / f"small{suffix}"), "points": 200, "full": True}
+    for bad in (["--map", str(tmp_path / "map.xyz")], ["--map", str(tmp_path / "m.ply"), "--map-voxel", "0"]):
+        refused = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "none"), *bad)
+        assert refused.returncode == 2 and not (tmp_path / "none").exists()
