@@ -159,7 +159,7 @@ def run(
     mcap: Path = typer.Option(None, "--mcap", help="Also write the run as this new .mcap file: /odom, /tf, the deskewed scans (Foxglove, RViz)."),
     world_map: Path = typer.Option(None, "--map", help="Also write the registered scans, voxelised, with intensity, as this new .ply or .pcd file."),
     map_voxel: float = typer.Option(0.2, "--map-voxel", help="The map's voxel size, m."),
-    map_points: int = typer.Option(5_000_000, "--map-points", help="At most this many map points (memory stays bounded)."),
+    map_points: int = typer.Option(2_000_000, "--map-points", help="At most this many map points (~75 bytes each: memory stays bounded)."),
     as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON instead of tables."),
     keep_going: bool = typer.Option(False, "--keep-going", help="Exit 0 even where the motion guard replaced most steps (a wrong --platform?)."),
 ) -> None:

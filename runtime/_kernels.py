@@ -466,6 +466,54 @@ def voxel_means_kernel(points: np.ndarray, values: np.ndarray, voxel: float) -> 
     return means, value_means
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _map_slot(table: np.ndarray, keys: np.ndarray, key: np.int64) -> np.int64:
+    """The slot of ``key`` in a voxel map's table, or the empty slot where it would go (Fibonacci hash, linear probing)."""
+    mask = table.shape[0] - 1
+    bits = np.uint64(64 - np.int64(np.round(np.log2(table.shape[0]))))  # the table's size is a power of two
+    # the product's high bits: packed keys differ in their high bits (y, z), which the low bits of a product never see
+    slot = np.int64((np.uint64(key) * np.uint64(11400714819323198485)) >> bits)
+    while table[slot] >= 0 and keys[table[slot]] != key:
+        slot = (slot + 1) & mask
+    return slot
+
+
+@njit(cache=True, nogil=True)
+def voxel_map_kernel(table, keys, sums, counts, occupied: int, points, values, voxel: float, limit: int) -> tuple[int, int]:
+    """Each point (world frame) and its value added to the sums of its voxel in a map kept between calls (world_map.py):
+    ``table`` hash slot -> voxel row (-1 empty, at least twice the rows the call can reach), ``keys``, ``sums`` (x, y,
+    z, value), ``counts`` per row. A voxel past ``limit`` rows is passed over. Returns (rows now, points passed over)."""
+    passed = 0
+    for i in range(points.shape[0]):
+        key = np.int64(0)
+        for a in range(3):  # 21 bits an axis, offset by half its range: never negative
+            key = (key << 21) | (np.int64(np.floor(points[i, a] / voxel)) + (1 << 20))
+        slot = _map_slot(table, keys, key)
+        row = table[slot]
+        if row < 0:
+            if occupied >= limit:
+                passed += 1
+                continue
+            row, table[slot], keys[occupied] = occupied, occupied, key
+            sums[row, :] = 0.0
+            counts[row] = 0
+            occupied += 1
+        for a in range(3):
+            sums[row, a] += points[i, a]
+        sums[row, 3] += values[i]
+        counts[row] += 1
+    return occupied, passed
+
+
+@njit(cache=True, nogil=True)
+def voxel_map_rehash_kernel(keys: np.ndarray, occupied: int, size: int) -> np.ndarray:
+    """A voxel map's table of ``size`` slots (a power of two) for its first ``occupied`` keys."""
+    table = np.full(size, -1, np.int64)
+    for row in range(occupied):
+        table[_map_slot(table, keys, keys[row])] = row
+    return table
+
+
 @njit(cache=True, nogil=True)
 def deskew_kernel(xyz: np.ndarray, which: np.ndarray, rotations: np.ndarray, shifts: np.ndarray) -> np.ndarray:
     """Each point moved by its bin's transform: out[i] = rotations[which[i]] @ xyz[i] + shifts[which[i]] (deskew.py)."""

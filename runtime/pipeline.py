@@ -46,7 +46,7 @@ class RunOptions:
     mcap: Path | None = None  # also write the run as this MCAP file (run_mcap.py): odometry, /tf, the scans as the network saw them
     map: Path | None = None  # also write the registered scans, voxelised, as this PLY or PCD file (world_map.py)
     map_voxel_m: float = 0.2  # the map's voxel size
-    map_points: int = 5_000_000  # at most this many voxels: the map's memory stays bounded on a long drive
+    map_points: int = 2_000_000  # at most this many voxels (~150 MB): the map's memory stays bounded on a long drive
 
 
 def run_sequence(

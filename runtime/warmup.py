@@ -14,6 +14,8 @@ from ._kernels import (
     pca_normals,
     refine_equations_kernel,
     smallest_eigenvector,
+    voxel_map_kernel,
+    voxel_map_rehash_kernel,
     voxel_means_kernel,
 )  # fmt: skip
 from .deskew import deskew
@@ -22,6 +24,7 @@ from .nearest import NearestIndex
 from .normals import estimate_normals_at, normals_and_spread_at
 from .refine import refine_clouds, refinement_cloud
 from .voxels import voxel_downsample
+from .world_map import WorldMap
 
 
 def compile_kernels() -> list[str]:
@@ -43,8 +46,11 @@ def compile_kernels() -> list[str]:
         voxel_downsample(points, 0.5, np.ones(len(points)))
     cloud = refinement_cloud(rng.normal(size=(400, 3)) * 3, None)
     refine_clouds(cloud, cloud, np.eye(4))
+    world_map = WorldMap(0.5, max_points=10)
+    world_map.add(np.eye(4), xyz, np.ones(len(xyz), dtype=np.float32))
+    voxel_map_rehash_kernel(np.zeros(4, dtype=np.int64), 4, 8)  # the map's table grown, as a long drive grows it
     kernels = (_fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel, deskew_kernel)
-    kernels += (refine_equations_kernel, voxel_means_kernel, grid_count_within_kernel)
+    kernels += (refine_equations_kernel, voxel_means_kernel, grid_count_within_kernel, voxel_map_kernel, voxel_map_rehash_kernel)
     return [kernel.__name__ for kernel in kernels]
 
 

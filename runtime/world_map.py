@@ -2,7 +2,7 @@
 
 Each frame's points (as the network saw them: deskewed, downsampled) are moved by its world pose into voxels of
 ``voxel_m``; a voxel keeps the mean of the points that fell in it and their mean intensity. The map stops taking new
-voxels at ``max_points`` (the summary says so), so memory stays bounded on a long drive. Written as PLY or PCD by
+voxels at ``max_points`` (2 million by default, ~150 MB; the summary says so), so memory stays bounded on a long drive. Written as PLY or PCD by
 FILE's suffix (pointfiles.point_file_bytes), atomically, when the run ends.
 """
 
@@ -12,12 +12,11 @@ from pathlib import Path
 
 import numpy as np
 
+from ._kernels import voxel_map_kernel, voxel_map_rehash_kernel
 from .errors import UsageError
 from .files import OutputExistsError, atomic_output, writable_folder
 from .pointfiles import POINT_FILE_SUFFIXES, point_file_bytes
 from .solver import transform_points
-
-BITS = 21  # per axis of a packed voxel key: +-2^20 voxels (210 km at 0.2 m)
 
 
 def check_map_output(path: Path, voxel_m: float, max_points: int) -> None:
@@ -32,47 +31,46 @@ def check_map_output(path: Path, voxel_m: float, max_points: int) -> None:
 
 
 class WorldMap:
-    """Voxel means of the registered points, at most ``max_points`` voxels."""
+    """Voxel means of the registered points, at most ``max_points`` voxels, in a hash table kept between frames
+    (_kernels.voxel_map_kernel: ~75 bytes a voxel, where a Python dict took ~180 and 13 ms a frame)."""
 
-    def __init__(self, voxel_m: float = 0.2, max_points: int = 5_000_000) -> None:
+    def __init__(self, voxel_m: float = 0.2, max_points: int = 2_000_000) -> None:
         self.voxel_m, self.max_points = voxel_m, max_points
-        self._index: dict[int, int] = {}  # packed voxel key -> row
+        self._table = np.full(1 << 15, -1, dtype=np.int64)  # hash slot -> row
+        self._keys = np.zeros(0, dtype=np.int64)
         self._sums = np.zeros((0, 4))  # x, y, z, intensity summed over the points of each voxel
         self._counts = np.zeros(0, dtype=np.int64)
+        self._size = 0
         self.full = False  # new voxels were passed over: the limit was reached
 
     def __len__(self) -> int:
-        return len(self._index)
+        return self._size
 
     def add(self, pose: np.ndarray, xyz: np.ndarray, intensity: np.ndarray) -> None:
         """One frame's points (its sensor frame) moved by ``pose`` (sensor into the map) into the voxels."""
         world = transform_points(pose, xyz.astype(np.float64))
-        cells = np.floor(world / self.voxel_m).astype(np.int64) + (1 << (BITS - 1))
-        keys = (cells[:, 0] << (2 * BITS)) | (cells[:, 1] << BITS) | cells[:, 2]
-        keys, inverse = np.unique(keys, return_inverse=True)
-        rows = np.array([self._index.get(k, -1) for k in keys.tolist()], dtype=np.int64)
-        new = np.flatnonzero(rows < 0)
-        room = max(0, self.max_points - len(self._index))
-        if len(new) > room:
-            self.full, new = True, new[:room]
-        rows[new] = np.arange(len(self._index), len(self._index) + len(new))
-        self._index.update(zip(keys[new].tolist(), rows[new].tolist()))
-        self._reserve(len(self._index))
-        kept = rows[inverse] >= 0  # points of voxels the map holds
-        np.add.at(self._sums, rows[inverse][kept], np.column_stack([world, intensity.astype(np.float64)])[kept])
-        np.add.at(self._counts, rows[inverse][kept], 1)
+        self._reserve(min(self._size + len(world), self.max_points))
+        values = np.ascontiguousarray(intensity, dtype=np.float64)
+        self._size, passed = voxel_map_kernel(self._table, self._keys, self._sums, self._counts, self._size, world, values, self.voxel_m, self.max_points)
+        self.full = self.full or passed > 0
 
-    def _reserve(self, size: int) -> None:
-        """Room for ``size`` voxels, grown by doubling: a long drive copies its map a few times, not every frame."""
-        if size > len(self._counts):
-            capacity = max(size, 2 * len(self._counts), 4096)
-            self._sums = np.concatenate([self._sums, np.zeros((capacity - len(self._sums), 4))])
-            self._counts = np.concatenate([self._counts, np.zeros(capacity - len(self._counts), dtype=np.int64)])
+    def _reserve(self, rows: int) -> None:
+        """Room for ``rows`` voxels and a table at most half full, grown by doubling (a few copies on a long drive)."""
+        if rows > len(self._keys):
+            capacity = min(max(rows, 2 * len(self._keys), 4096), self.max_points)
+            grow = capacity - len(self._keys)
+            self._keys = np.concatenate([self._keys, np.zeros(grow, dtype=np.int64)])
+            self._sums = np.concatenate([self._sums, np.zeros((grow, 4))])
+            self._counts = np.concatenate([self._counts, np.zeros(grow, dtype=np.int64)])
+        if 2 * rows > len(self._table):
+            size = len(self._table)
+            while 2 * rows > size:
+                size *= 2
+            self._table = voxel_map_rehash_kernel(self._keys, self._size, size)
 
     def points(self) -> tuple[np.ndarray, np.ndarray]:
         """(xyz, intensity) of the voxels: the means of their points."""
-        size = len(self._index)
-        means = self._sums[:size] / np.maximum(self._counts[:size], 1)[:, None]
+        means = self._sums[: self._size] / np.maximum(self._counts[: self._size], 1)[:, None]
         return means[:, :3], means[:, 3]
 
     def write(self, path: Path) -> Path:

@@ -178,6 +178,8 @@ def test_snowlo_compile_fills_the_kernel_cache_that_a_later_process_loads(tmp_pa
         "refine_equations_kernel",
         "voxel_means_kernel",
         "grid_count_within_kernel",
+        "voxel_map_kernel",
+        "voxel_map_rehash_kernel",
     }
     assert "compiled _fps_kernel, pca_normals, smallest_eigenvector, morans_i_kernel, grid_nearest_kernel, grid_knn_kernel" in done.stdout
     assert {f.name.split(".")[1].split("-")[0] for f in (tmp_path / "cache").rglob("*.nbi")} == kernels
