@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
 
 from snowlo.runtime.options import DeploymentOptions
@@ -129,6 +130,18 @@ def test_the_fleet_bench_times_the_same_drives_three_ways(exported_small):
 # --- the reuse rule, checks before work, list files (no fleet run: each check is before Ray starts) ---
 
 
+@pytest.fixture
+def lookalike_logs(tmp_path):
+    """Folders that look like logs, as discover_logs and the reuse rule take them (nothing here runs them): the
+    layout of ``logs``, one small scan file each."""
+    root = tmp_path / "lookalike"
+    for vehicle, drive in (("vehicle-a", "drive61"), ("vehicle-a", "drive62"), ("vehicle-a", "drive63"), ("vehicle-b", "drive64")):
+        (root / vehicle / drive / "velodyne").mkdir(parents=True)
+        (root / vehicle / drive / "velodyne" / "000000.bin").write_bytes(np.arange(8, dtype=np.float32).tobytes() + drive.encode())
+    (root / "list.txt").write_text("vehicle-a/drive61\nvehicle-a/drive62  # a comment\nvehicle-a/drive63\nvehicle-b/drive64\n")
+    return root
+
+
 def _stored(out, log, model_dir, options, key="drive", role="new"):
     """A result file as a finished fleet task writes it, made by ``model_dir`` on ``log``."""
     from snowlo.evaluation.fleet import LogResult, packed_model, result_fingerprint
@@ -158,12 +171,12 @@ def _reweighted_copy(model_dir, copy):
     return copy
 
 
-def test_a_stored_result_is_reused_only_for_the_same_model_options_and_recording(exported_small, logs, tmp_path):
+def test_a_stored_result_is_reused_only_for_the_same_model_options_and_recording(exported_small, lookalike_logs, tmp_path):
     from snowlo.evaluation.fleet import FleetOptions, packed_model, result_fingerprint, stored_result
 
     model_dir, options, out = exported_small[1], FleetOptions(), tmp_path / "out"
     drive = tmp_path / "a" / "drive"
-    shutil.copytree(logs / "vehicle-a" / "drive61", drive)
+    shutil.copytree(lookalike_logs / "vehicle-a" / "drive61", drive)
     path = _stored(out, drive, model_dir, options)
     same = lambda log=drive, m=model_dir, o=options: stored_result(path, result_fingerprint(packed_model(m), log, o, None, "new"))  # noqa: E731
     reused, why = same()
@@ -172,7 +185,7 @@ def test_a_stored_result_is_reused_only_for_the_same_model_options_and_recording
     assert same(m=other)[0] is None and "another model" in same(m=other)[1]
     # another recording in a folder of the same name (the same key under OUT)
     elsewhere = tmp_path / "b" / "drive"
-    shutil.copytree(logs / "vehicle-a" / "drive62", elsewhere)
+    shutil.copytree(lookalike_logs / "vehicle-a" / "drive62", elsewhere)
     assert same(log=elsewhere)[0] is None and "another recording" in same(log=elsewhere)[1]
     # the sibling: the same path, one of its scans rewritten since
     scan = sorted((drive / "velodyne").iterdir())[0]
@@ -193,7 +206,7 @@ def test_a_stored_result_is_reused_only_for_the_same_model_options_and_recording
     assert "damaged result" in same()[1]
 
 
-def test_a_wrong_parity_checkpoint_is_refused_before_any_log_runs(exported_small, logs, tmp_path, small_cfg):
+def test_a_wrong_parity_checkpoint_is_refused_before_any_log_runs(exported_small, lookalike_logs, tmp_path, small_cfg):
     from dataclasses import replace
 
     from snowlo.model import SnowLO, save_checkpoint
@@ -202,13 +215,13 @@ def test_a_wrong_parity_checkpoint_is_refused_before_any_log_runs(exported_small
     garbage = tmp_path / "garbage.pt"
     garbage.write_bytes(b"PK\x03\x04 not a checkpoint")
     for checkpoint, says in ((wrong, "model config differs"), (garbage, "not a snowlo checkpoint")):
-        out = run_cli("fleet", str(exported_small[1]), str(logs / "vehicle-a"), "--out", str(tmp_path / "out"), "--parity", str(checkpoint))
+        out = run_cli("fleet", str(exported_small[1]), str(lookalike_logs / "vehicle-a"), "--out", str(tmp_path / "out"), "--parity", str(checkpoint))
         assert out.returncode == 2 and str(checkpoint) in out.stderr and says in out.stderr
         assert len(out.stderr.strip().splitlines()) == 1 and "weights_only" not in out.stderr and "Traceback" not in out.stderr
     assert not list((tmp_path / "out").glob("*/new"))  # nothing ran
 
 
-def test_a_task_larger_than_any_machine_or_an_address_with_no_one_there_is_refused_at_once(exported_small, logs, tmp_path):
+def test_a_task_larger_than_any_machine_or_an_address_with_no_one_there_is_refused_at_once(exported_small, lookalike_logs, tmp_path):
     import os
     import socket
     import time
@@ -218,7 +231,7 @@ def test_a_task_larger_than_any_machine_or_an_address_with_no_one_there_is_refus
             s.bind(("127.0.0.1", 0))
             return s.getsockname()[1]
 
-    base = [str(exported_small[1]), str(logs / "vehicle-a"), "--out", str(tmp_path / "out")]
+    base = [str(exported_small[1]), str(lookalike_logs / "vehicle-a"), "--out", str(tmp_path / "out")]
     cases = [
         (["--threads", "3", "--cpus", "2"], "local Ray has 2"),
         (["--threads", str((os.cpu_count() or 1) + 1)], f"local Ray has {os.cpu_count()}"),  # the machine's CPUs, --cpus not given
@@ -232,14 +245,14 @@ def test_a_task_larger_than_any_machine_or_an_address_with_no_one_there_is_refus
         assert time.perf_counter() - t0 < 30
 
 
-def test_list_files_that_loop_are_not_text_or_sit_in_a_globbed_folder(logs, tmp_path):
+def test_list_files_that_loop_are_not_text_or_sit_in_a_globbed_folder(lookalike_logs, tmp_path):
     from snowlo.evaluation.fleet import discover_logs
     from snowlo.runtime.errors import UsageError
 
     selfish = tmp_path / "self.txt"
-    selfish.write_text(f"{logs / 'vehicle-a' / 'drive61'}\nself.txt\n")
+    selfish.write_text(f"{lookalike_logs / 'vehicle-a' / 'drive61'}\nself.txt\n")
     (tmp_path / "ping.txt").write_text("pong.txt\n")
-    (tmp_path / "pong.txt").write_text(f"{logs / 'vehicle-b'}\nping.txt\n")
+    (tmp_path / "pong.txt").write_text(f"{lookalike_logs / 'vehicle-b'}\nping.txt\n")
     for looped in (selfish, tmp_path / "ping.txt"):
         with pytest.raises(UsageError, match="a loop of lists"):
             discover_logs([str(looped)])
@@ -250,10 +263,10 @@ def test_list_files_that_loop_are_not_text_or_sit_in_a_globbed_folder(logs, tmp_
             discover_logs([str(tmp_path / bad)])
     # a glob over a folder of logs passes over the notes and READMEs beside them; a glob for .txt takes lists
     folder = tmp_path / "logs"
-    shutil.copytree(logs / "vehicle-a", folder)
+    shutil.copytree(lookalike_logs / "vehicle-a", folder)
     (folder / "notes.txt").write_text("drove in snow, sensor cleaned at noon\n")
     (folder / "README.md").write_text("# logs\n")
     assert [p.name for p in discover_logs([str(folder / "*")])] == ["drive61", "drive62", "drive63"]
-    assert [p.name for p in discover_logs([str(logs / "*.txt")])] == ["drive61", "drive62", "drive63", "drive64"]
+    assert [p.name for p in discover_logs([str(lookalike_logs / "*.txt")])] == ["drive61", "drive62", "drive63", "drive64"]
     with pytest.raises(UsageError, match="notes.txt:1: .*no such recording"):  # named as a list, it is read as one, by line
         discover_logs([str(folder / "notes.txt")])
