@@ -49,7 +49,7 @@ class RunRecording:
         self._writer = Writer(self._staging / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
         self._connections = {topic: self._writer.add_connection(topic, msgtype, typestore=self._store) for topic, msgtype in TOPICS.items()}
-        self.frames = 0
+        self.frames, self._finished = 0, False
 
     def add(self, stamp_s: float, pose: np.ndarray, xyz: np.ndarray | None, intensity: np.ndarray | None) -> None:
         """One frame: its world pose (sensor into odom) and its points (sensor frame; None for a scan coasted over,
@@ -105,13 +105,18 @@ class RunRecording:
         publish_mode(written)
         rename_no_replace(written, self.path)
         shutil.rmtree(self._staging, ignore_errors=True)
+        self._finished = True
         return self.path
 
     def discard(self) -> None:
+        """The unfinished file removed (a finished one is the user's and stays)."""
+        if self._finished:
+            return
         try:
             self._writer.close()
-        finally:
-            shutil.rmtree(self._staging, ignore_errors=True)
+        except Exception:  # noqa: BLE001  (a writer that broke: what matters is that its file goes)
+            pass
+        shutil.rmtree(self._staging, ignore_errors=True)
 
 
 __all__ = ["RunRecording", "check_mcap_output"]
