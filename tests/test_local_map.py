@@ -122,6 +122,20 @@ def test_the_world_map_is_the_voxel_means_of_the_points_moved_by_their_poses(rng
 
 
 @pytest.mark.parametrize("suffix", [".ply", ".pcd"])
+def test_map_files_are_binary_ply_and_pcd_that_open3d_and_snowlo_read_back(tmp_path, rng, suffix):
+    o3d = pytest.importorskip("open3d")
+    from snowlo.runtime.io import read_scan
+    from snowlo.runtime.pointfiles import point_file_bytes
+
+    xyz, intensity = rng.normal(0, 20, (1000, 3)), rng.uniform(0, 1, 1000)
+    path = tmp_path / f"map{suffix}"
+    path.write_bytes(point_file_bytes(suffix, xyz, intensity))
+    scan, cloud = read_scan(path), o3d.io.read_point_cloud(str(path))
+    assert np.allclose(scan.xyz, xyz, atol=1e-4) and np.allclose(scan.intensity, intensity, atol=1e-6)
+    assert np.allclose(np.asarray(cloud.points), xyz, atol=1e-4)
+
+
+@pytest.mark.parametrize("suffix", [".ply"])  # the PCD writer: the test above; one run through the CLI is enough
 def test_snowlo_run_writes_a_map_that_open3d_and_snowlo_read_back(exported_small, tmp_path, suffix):
     import json
 

@@ -111,7 +111,7 @@ def test_steps_whose_scans_have_no_ground_plane_that_fits_are_listed(exported_sm
     assert "ground alignment:" in text.stdout and "no ground plane that fits" in text.stdout
 
 
-@pytest.mark.parametrize("platform", ["handheld", "robot"])
+@pytest.mark.parametrize("platform", ["handheld", pytest.param("robot", marks=pytest.mark.slow)])  # the sibling in CI's slow run
 def test_a_car_drive_run_with_a_walkers_or_robots_limits_is_said_and_exits_non_zero(exported_small, tmp_path, platform):
     drive = write_sequence(tmp_path / "drive", SimConfig(frames=8, snow="none", seed=5, speed_range=(12.0, 14.0)))
     out = run_cli("run", str(exported_small[1]), str(drive), "--out", str(tmp_path / "runs"), "--platform", platform, "--json")
