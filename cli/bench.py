@@ -1,5 +1,5 @@
-"""``snowlo bench stages | points | sources``: where a deployed frame's time goes, how it scales with N0, and
-how fast each source reads."""
+"""``snowlo bench stages | points | sources | realtime | fleet``: where a deployed frame's time goes, how it scales
+with N0, how fast each source reads, whether a replayed recording is kept up with, and the fleet's throughput."""
 
 from __future__ import annotations
 
@@ -122,6 +122,31 @@ def sources(repeat: int = REPEAT, data: Path = DATA, scans: int = SCANS, as_json
         print(json_text({name: {"open_ms": o, "scans_per_s": r, "mb_per_s": mb} for name, o, r, mb in rows}), end="")
         return
     render.bench_sources(rows, chosen, repeat)
+
+
+@bench_app.command()
+def realtime(
+    data: Path = typer.Argument(..., help="A sequence or recording to replay at its own rate (its timestamps; 10 Hz without)."),
+    model_dir: Path = MODEL_DIR,
+    speed: float = typer.Option(1.0, "--speed", help="Replay at this multiple of the recording's rate."),
+    max_frames: int = typer.Option(None, "--max-frames", min=2, help="At most this many scans."),
+    threads: int = THREADS,
+    as_json: bool = AS_JSON,
+) -> None:
+    """Real-time factor (frames processed against delivered) and per-frame latency of a replayed recording; with ground
+    truth, its accuracy beside the same scans run frame by frame."""
+    from snowlo.data import bundled_checkpoint
+    from snowlo.evaluation.bench import export_in_child, realtime_replay
+
+    with tempfile.TemporaryDirectory() as tmp, status(f"replaying {data} at {speed:g}x its rate..."):
+        if model_dir is None:
+            need_export_extra("bench realtime without --model-dir")
+            model_dir = export_in_child(bundled_checkpoint(), Path(tmp) / "model")
+        figures = realtime_replay(model_dir, data, Path(tmp), speed, max_frames, threads)
+    if as_json:
+        print(json_text(figures), end="")
+        return
+    render.bench_realtime(figures, data)
 
 
 @bench_app.command("fleet")

@@ -150,12 +150,17 @@ def run(
     guard: bool = typer.Option(True, "--guard/--no-guard", help="Replace implausible steps by the previous one and flag them."),
     prior: bool = typer.Option(True, "--prior/--no-prior", help="Start each step from the previous step (constant velocity), not the identity."),
     mask: bool = typer.Option(True, "--mask/--no-mask", help="The intensity mask (I >= 0.01 max I); off for an intensity field it misjudges."),
-    finest_level: int = typer.Option(0, "--finest-level", min=0, max=3, help="The finest level the network runs (0: all four flow heads)."),
+    finest_level: int = typer.Option(
+        None, "--finest-level", min=0, max=3, help="The finest level the network runs (0: all four flow heads; default: the deployment's)."
+    ),
+    points: int = typer.Option(None, "--points", min=128, help="The network's N0, the levels below scaled alike (default: the deployment's)."),
     platform: str = typer.Option("car", "--platform", help="What carries the sensor: car | robot | handheld (the guard's limits, the ground alignment)."),
     deskew: bool = typer.Option(True, "--deskew/--no-deskew", help="Move each point of a scan with per-point time to the scan's reference instant."),
     stamp: str = typer.Option("middle", "--stamp", help="That instant, each pose's: middle | start | end of the sweep | auto (the stamp's; else the start)."),
     rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of data without timestamps (default 10)."),
     overlap: bool = typer.Option(True, "--overlap/--no-overlap", help="Prepare the next scan while this one's graphs run (same poses)."),
+    realtime: bool = typer.Option(False, "--realtime", help="Replay DATA at its own rate; take the newest scan when the previous is done (never behind)."),
+    realtime_speed: float = typer.Option(None, "--realtime-speed", help="With --realtime: replay at this multiple of the recording's rate (default 1)."),
     mcap: Path = typer.Option(None, "--mcap", help="Also write the run as this new .mcap file: /odom, /tf, the deskewed scans (Foxglove, RViz)."),
     world_map: Path = typer.Option(None, "--map", help="Also write the registered scans, voxelised, with intensity, as this new .ply or .pcd file."),
     map_voxel: float = typer.Option(0.2, "--map-voxel", help="The map's voxel size, m."),
@@ -170,12 +175,15 @@ def run(
     from snowlo.runtime.pipeline import RunOptions, run_sequence
     from snowlo.runtime.refine import Refinement
 
+    network = {k: v for k, v in (("finest_level", finest_level), ("points_l0", points)) if v is not None}  # else the deployment's defaults
     deployment = DeploymentOptions(
-        Refinement() if refine else None, ground_alignment, guard, mask=mask, prior=prior, finest_level=finest_level, platform=platform,
-        deskew=deskew, stamp=stamp,
+        Refinement() if refine else None, ground_alignment, guard, mask=mask, prior=prior, platform=platform, deskew=deskew, stamp=stamp, **network,
     )  # fmt: skip
+    if realtime_speed is not None and not realtime:
+        raise fail("--realtime-speed: only with --realtime (the replay's rate)")
     options = RunOptions(threads=threads, start=start, max_frames=max_frames, topic=topic, rate_hz=rate, overlap=overlap, mcap=mcap,
-                         map=world_map, map_voxel_m=map_voxel, map_points=map_points)  # fmt: skip
+                         map=world_map, map_voxel_m=map_voxel, map_points=map_points, realtime=realtime,
+                         realtime_speed=1.0 if realtime_speed is None else realtime_speed)  # fmt: skip
     columns = (TextColumn("[bold]odometry"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[fps]} frames/s"), TimeRemainingColumn())
     with progress(*columns, disable=as_json) as bar:
         task, t0 = bar.add_task("run", total=None, fps="-"), time.perf_counter()

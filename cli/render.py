@@ -77,6 +77,22 @@ def bench_points(rows, scans: int, repeat: int) -> None:
     console.print(table(title, ("N0", "snowlo run loop ms / frame", "register() ms / frame", "peak RSS MB"), cells, right=(1, 2, 3)))
 
 
+def bench_realtime(figures: dict, data) -> None:
+    latency = figures["latency_ms"]
+    rows = [
+        ("scans delivered (at the recording's rate)", str(figures["delivered"])),
+        ("scans processed", str(figures["processed"])),
+        ("real-time factor (processed / delivered)", f"{figures['realtime_factor']:.2f}"),
+        *((f"latency {k}, ms (delivery to pose)", f"{v:.1f}") for k, v in latency.items()),
+    ]
+    for label, key in (("realtime", "metrics"), ("every frame", "metrics_every_frame")):
+        if figures.get(key):
+            m = figures[key]
+            rows.append((f"{label}: t_rel % / r_rel deg/100 m / ATE m", f"{m['t_rel_percent']:.2f} / {m['r_rel_deg_per_100m']:.2f} / {m['ate_m']:.2f}"))
+    title = f"snowlo bench realtime: {data} at {figures['speed']:g}x its {figures['frame_rate_hz']:.3g} Hz"
+    console.print(table(title, ("", ""), rows, right=(1,)))
+
+
 def bench_sources(rows, scans: list, repeat: int) -> None:
     title = f"reading {len(scans)} scans ({len(scans[0].xyz) // 1000}k points each) in order, median of {repeat}"
     cells = ((name, f"{o:.1f}", f"{r:.0f}", f"{mb:.0f}") for name, o, r, mb in rows)
@@ -136,6 +152,23 @@ def run_summary(result, summary: dict) -> None:
             values = list(frames.values())
             what = text.format(n=len(frames), first=values[0], total=sum(v for v in values if isinstance(v, int)))
             say(f"{label}:", "yellow", f"{what}: frames {first_five([show(k, v) for k, v in frames.items()])} (metadata.json lists all)", console)
+    if won := summary.get("refinement_starts_won"):
+        counts = ", ".join(f"{start} {n}" for start, n in sorted(won.items(), key=lambda item: -item[1]))
+        acted = f"; the motion guard replaced {len(result.replaced_steps)} and kept {len(result.overruled_steps)} by their fit"
+        console.print(Text(f"refinement: steps kept from each start: {counts}{acted}"))
+    if (live := summary.get("realtime")) is not None:
+        latency = live["latency_ms"]
+        keeping = f"{live['processed']} of {live['delivered']} scans processed (real-time factor {live['realtime_factor']:.2f})"
+        delays = f"; latency p50 {latency['p50']:.0f} ms, p95 {latency['p95']:.0f}, max {latency['max']:.0f}" if latency else ""
+        console.print(Text(f"realtime: {keeping}{delays}"))
+        if live["passed_scans"]:
+            passed = first_five([str(f) for f in live["passed_scans"]])
+            say(
+                "passed over:",
+                "yellow",
+                f"{len(live['passed_scans'])} scans to keep up, their poses interpolated: frames {passed} (metadata.json lists all)",
+                console,
+            )
     if result.metrics:
         console.print(metrics_table(result.metrics, f"vs {result.sequence.gt_file}"))
     console.print(Text(f"results: {result.run_dir}  (poses_kitti.txt, poses_tum.txt, timings.csv, metadata.json)"))

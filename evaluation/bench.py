@@ -125,10 +125,10 @@ def runtime_rows(
     turn with those of ``baselines`` (name: one streaming pass; their medians come back among the figures); with
     ``profile``, each graph's top ops and MACs per run (graph_cost.py)."""
     baselines = baselines or {}
-    from ..runtime.odometry import Odometry
+    from ..runtime.options import DeploymentOptions
     from ..runtime.refine import refinement_cloud
 
-    odo = Odometry(model_dir, threads=threads)
+    odo = DeploymentOptions().odometry(model_dir, threads=threads)  # as snowlo run deploys it at 10 Hz
     frames = [odo.prepare(s) for s in scans[:2]]
     encoded = [odo.encode(f) for f in frames]
     rows = [("graph encoder", median_ms(lambda: odo.encode(frames[0]), repeat))]
@@ -142,8 +142,8 @@ def runtime_rows(
     for l in (3, 2, 1, 0):
         rows.append((f"graph flow_head{l}", median_ms(lambda: heads[f"flow_head{l}"].run(captured[f"flow_head{l}"]), repeat)))
     rows.append(("pose estimator: 4 flow heads + host kNN + solves", median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0]), repeat)))
-    to_level_1 = median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0], finest_level=1), repeat)
-    rows.append(("pose estimator to level 1 (snowlo run --finest-level 1): 3 flow heads + host kNN + solves", to_level_1))
+    deployed = median_ms(lambda: odo.estimate_encoded(encoded[1], encoded[0], finest_level=odo.finest_level), repeat)
+    rows.append((f"pose estimator as deployed, to level {odo.finest_level}: {4 - odo.finest_level} flow heads + host kNN + solves", deployed))
     network_step = odo.estimate_encoded(encoded[1], encoded[0]).pose
     cloud = frames[0].refinement_cloud
     refine_cfg = odo.refinement
@@ -320,8 +320,10 @@ def run_bench(
     """``icp=False`` leaves out the ICP-po2pl row (Open3D not installed); ``profile`` adds each graph's
     top ops and MACs, against this machine's GEMM peak."""
     from ..runtime.manifest import open_model_dir
+    from ..runtime.options import DeploymentOptions
 
-    cfg = open_model_dir(model_dir).config if model_dir is not None else ModelConfig()  # the host side of the model timed
+    cfg = open_model_dir(model_dir).config if model_dir is not None else ModelConfig()
+    cfg = cfg.deployed(*DeploymentOptions().network_at(None)[1:])  # the host side of the model timed, as deployed at 10 Hz
     report = BenchReport(source, int(np.median([len(s.xyz) for s in scans])))
     report.rows += host_rows(scans, cfg, repeat)
     report.rows.append(deskew_row(scans[0], repeat))
@@ -456,3 +458,17 @@ def fleet_against_sequential(model_dir: Path, root: Path, drives: int, frames: i
         "fleet / snowlo run per drive": fleet_fps / (total / shell_loop),
         "fleet / one process": fleet_fps / (total / one_process),
     }
+
+
+def realtime_replay(model_dir: Path, data: Path, workdir: Path, speed: float = 1.0, max_frames: int | None = None, threads: int | None = None) -> dict:
+    """``snowlo run --realtime`` over ``data`` at ``speed`` times its own rate: frames processed against delivered, the
+    latency percentiles, the scans passed over; with ground truth, the same scans run frame by frame beside it, and
+    both trajectories' metrics (what keeping up costs in accuracy)."""
+    from ..runtime.pipeline import RunOptions, run_sequence
+
+    live = run_sequence(model_dir, data, workdir / "realtime", options=RunOptions(threads=threads, max_frames=max_frames, realtime=True, realtime_speed=speed))
+    figures = {**live.realtime_summary(), "frame_rate_hz": live.sequence.frame_rate_hz, "speed": speed, "metrics": live.metrics}
+    if live.metrics is not None:
+        every = run_sequence(model_dir, data, workdir / "every", options=RunOptions(threads=threads, max_frames=max_frames))
+        figures["metrics_every_frame"] = every.metrics
+    return figures

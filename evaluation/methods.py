@@ -76,7 +76,7 @@ def compare_methods(
     stamps = seq.stamps(np.arange(len(seq)))
     gt = np.linalg.inv(seq.gt_poses[0]) @ seq.gt_poses
     results: dict[str, MethodResult] = {}
-    network: dict[bool, tuple[list, float]] = {}  # use_mask -> (step records, ms per frame)
+    network: dict[tuple, tuple[list, float]] = {}  # (use_mask, the network's extent) -> (step records, ms per frame)
     for name in methods:
         if name == "constant velocity":
             results[name] = MethodResult(constant_velocity(gt), 0.0)
@@ -98,10 +98,11 @@ def compare_methods(
             if v.streamed:  # a streaming run of its own, as snowlo run does it
                 steps, ms, offsets = _stream(v.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
             else:  # the network's steps from the identity, run once per mask and level setting; this row's post-processing replayed
-                if (v.mask, v.finest_level) not in network:
-                    alone = replace(NETWORK_ONLY, mask=v.mask, finest_level=v.finest_level)
-                    network[v.mask, v.finest_level] = _stream(alone.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
-                records, ms, offsets = network[v.mask, v.finest_level]
+                network_key = (v.mask, v.network_at(seq.frame_rate_hz))
+                if network_key not in network:
+                    alone = replace(NETWORK_ONLY, mask=v.mask, finest_level=v.finest_level, points_l0=v.points_l0, fast_from_hz=v.fast_from_hz)
+                    network[network_key] = _stream(alone.odometry(model_dir, seq.frame_rate_hz, threads), scans, stamps)
+                records, ms, offsets = network[network_key]
                 steps = _replayed(StepPostprocess(v.ground(), v.motion_limits(seq.frame_rate_hz)), records)
             results[name] = MethodResult(
                 compose_steps([s.step for s in steps]), ms,
@@ -122,14 +123,14 @@ def _replayed(post, records: list) -> list:
     would have: a scan the stream coasted over takes this row's previous step (Odometry.coast)."""
     from snowlo.runtime.steps import StepRecord
 
-    steps, coasted = [], None
+    steps, coasted, gap = [], None, 1
     for r in records:
         if r.skipped is None:
-            steps.append(post(r.raw, *r.planes, coasted=coasted))
-            coasted = None
+            steps.append(post(r.raw, *r.planes, coasted=coasted, gap=gap))
+            coasted, gap = None, 1
         else:
-            step = steps[-1].step if steps else np.eye(4)
-            coasted = step if coasted is None else coasted @ step
+            step = steps[-1].motion if steps else np.eye(4)
+            coasted, gap = (step if coasted is None else coasted @ step), gap + 1
             steps.append(StepRecord(step=step, skipped=r.skipped))
     return steps
 

@@ -76,6 +76,12 @@ class ModelConfig:
         except UsageError as exc:
             raise UsageError(f"points_l0 {points_l0}: too few points for this model ({exc})") from None
 
+    def deployed(self, points_l0: int | None = None, max_points_l0: int | None = None) -> ModelConfig:
+        """This configuration at ``points_l0`` (at_points), or where that is None at no more than ``max_points_l0``."""
+        if points_l0 is None and max_points_l0 is not None and max_points_l0 < self.points_per_level[0]:
+            points_l0 = max_points_l0
+        return self if points_l0 is None else self.at_points(points_l0)
+
     def __post_init__(self) -> None:
         check_types(self)
         check_ranges(self, {name: (1, None) for name in ("points_per_level", "feature_widths", "normal_conv_widths", "grouping_k", "cost_volume_k",

@@ -67,13 +67,14 @@ class LocalMap:
         if len(xyz) == 1 or len(newest.xyz) == 0:
             return newest
         xyz, normals = np.concatenate(xyz), np.concatenate(normals)
-        cell = np.floor(xyz.T / self.voxel_m).astype(np.int64)
+        voxel_m, reach_m = (newest.settings.voxel_m, newest.settings.max_distance_m) if newest.settings else (self.voxel_m, self.reach_m)  # its scale
+        cell = np.floor(xyz.T / voxel_m).astype(np.int64)
         key, _ = cell_keys(cell - cell.min(axis=1, keepdims=True))
         _, first = np.unique(key, return_index=True)  # each voxel's first point: the newest scan's where it has one
         older = np.sort(first[first >= len(newest.xyz)])  # voxels the newest scan leaves empty
         keep = np.concatenate([np.arange(len(newest.xyz)), older])  # every point of the newest scan, in its order
         points = np.ascontiguousarray(xyz[keep], dtype=np.float32)
-        return RefinementCloud(points, normals[keep].astype(np.float32), NearestIndex(points, self.reach_m))
+        return RefinementCloud(points, normals[keep].astype(np.float32), NearestIndex(points, reach_m), newest.settings)
 
 
 __all__ = ["LocalMap"]

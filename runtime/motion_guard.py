@@ -85,16 +85,16 @@ class MotionGuard:
         self._replaced_in_a_row = 0
         self.overruled: str | None = None
 
-    def violation(self, step: np.ndarray) -> str | None:
+    def violation(self, step: np.ndarray, gap: int = 1) -> str | None:
         """Why ``step`` is implausible against the previous accepted step, confirmed or not, or None
-        (Odometry drops such a network step as a refinement start: a start is only one of two)."""
-        absolute, change = self._reasons(step)
+        (Odometry drops such a network step as a refinement start: a start is only one of two). ``gap``: as ``check``."""
+        absolute, change = self._reasons(step, gap)
         return absolute or (change if self._replaced_in_a_row < self.limits.max_consecutive else None)
 
-    def _reasons(self, step: np.ndarray) -> tuple[str | None, str | None]:
+    def _reasons(self, step: np.ndarray, gap: int = 1) -> tuple[str | None, str | None]:
         """(why ``step`` breaks an absolute limit, why it is too far from the previous accepted step); None where it does not."""
         absolute = self._absolute(step)
-        return absolute, (self._change(step) if absolute is None and self._previous is not None else None)
+        return absolute, (self._change(step, gap) if absolute is None and self._previous is not None else None)
 
     def _absolute(self, step: np.ndarray) -> str | None:
         lim = self.limits
@@ -107,25 +107,29 @@ class MotionGuard:
             return f"rotation {rotation:.3g} deg > {lim.max_rotation_deg:g} deg"
         return None
 
-    def _change(self, step: np.ndarray) -> str | None:
+    def _change(self, step: np.ndarray, gap: int = 1) -> str | None:
         """Why ``step`` is too far from the previous accepted step, or None."""
-        translation, rotation = self._changes(step)
+        translation, rotation = self._changes(step, gap)
         return translation or rotation
 
-    def _changes(self, step: np.ndarray) -> tuple[str | None, str | None]:
-        """(why ``step``'s translation, why its rotation is too far from the previous accepted step's); None where not."""
-        lim = self.limits
+    def _changes(self, step: np.ndarray, gap: int = 1) -> tuple[str | None, str | None]:
+        """(why ``step``'s translation, why its rotation is too far from the previous accepted step's); None where not.
+        A step judged after ``gap - 1`` scans coasted over is the mean of the gap's intervals (steps.per_interval): a
+        steady change of c per interval puts it c (gap + 1) / 2 from the previous step, and the limits widen alike."""
+        lim, widened = self.limits, (gap + 1) / 2
+        max_translation, max_rotation = lim.max_translation_change_m * widened, min(lim.max_rotation_change_deg * widened, 180.0)
         change = np.linalg.inv(self._previous) @ step
         dt, dr = np.linalg.norm(step[:3, 3] - self._previous[:3, 3]), np.degrees(rotation_angle(change[:3, :3]))
-        translation = f"translation change {dt:.3g} m > {lim.max_translation_change_m:g} m" if dt > lim.max_translation_change_m else None
-        rotation = f"rotation change {dr:.3g} deg > {lim.max_rotation_change_deg:g} deg" if dr > lim.max_rotation_change_deg else None
+        translation = f"translation change {dt:.3g} m > {max_translation:g} m" if dt > max_translation else None
+        rotation = f"rotation change {dr:.3g} deg > {max_rotation:g} deg" if dr > max_rotation else None
         return translation, rotation
 
-    def check(self, step: np.ndarray, fit: PoseFit | None = None) -> tuple[np.ndarray, str | None]:
+    def check(self, step: np.ndarray, fit: PoseFit | None = None, gap: int = 1) -> tuple[np.ndarray, str | None]:
         """``fit(pose)``: how a step fits the scans, (robust cost, fraction of points matched) (refine.fit_at; None:
-        unknown, the limits alone decide); asked only for a step that breaks the translation change limit alone."""
+        unknown, the limits alone decide); asked only for a step that breaks the translation change limit alone.
+        ``gap``: the intervals since the previous judged step (1 + the scans coasted over between, _changes)."""
         lim = self.limits
-        absolute, change = self._reasons(step)
+        absolute, change = self._reasons(step, gap)
         # the change counts against a previous step that is judged: not after max_consecutive replacements, and
         # one that never agreed with its own predecessor only as confirmed_reference says
         judge_unconfirmed = {"first": self._any_confirmed, "never": True, "always": False}[lim.confirmed_reference]
@@ -133,7 +137,7 @@ class MotionGuard:
         reason = absolute or (change if judged else None)
         fallback = np.eye(4) if self._previous is None else self._previous  # constant velocity
         self.overruled = None
-        speed_alone = reason is not None and absolute is None and self._changes(step)[1] is None  # the speed changed, not the turn
+        speed_alone = reason is not None and absolute is None and self._changes(step, gap)[1] is None  # the speed changed, not the turn
         if speed_alone and fit is not None and lim.overrule_fit_ratio is not None:
             (cost, matched), (fallback_cost, fallback_matched) = fit(step), fit(fallback)
             if fallback_cost >= lim.overrule_fit_ratio * cost and matched >= fallback_matched:  # the scans say the step

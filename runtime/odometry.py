@@ -51,6 +51,7 @@ class Odometry:
         ground_alignment: GroundAlignment | None | Literal["auto"] = "auto",
         constant_velocity_prior: bool = True,
         points_l0: int | None = None,
+        max_points_l0: int | None = None,
         refinement: Refinement | None = Refinement(),
         finest_level: int = 0,
         platform: str = "car",
@@ -62,8 +63,9 @@ class Odometry:
         ``motion_limits`` / ``ground_alignment`` None: the guard / the ground alignment off ("auto": the gate
         that suits the refinement setting). ``constant_velocity_prior``: ``register`` starts each pair from the
         previous step (False: the identity; ``estimate`` always does). ``points_l0``: the same graphs at another
-        N0 (the levels below scaled alike). ``refinement``: point-to-plane iterations on each scan's own cloud
-        after the network (refine.py); None: the network's step. ``finest_level``: the finest level of the
+        N0 (the levels below scaled alike); ``max_points_l0``: at most this N0 where ``points_l0`` is None.
+        ``refinement``: point-to-plane iterations on each scan's own cloud after the network (refine.py); None: the
+        network's step. ``finest_level``: the finest level of the
         coarse-to-fine network ``register`` and ``estimate`` run (0: all four, as parity compares). ``platform``
         (platforms.py): what carries the sensor; "platform" and "auto" take its guard limits (at 10 Hz) and its
         ground alignment (none for a handheld sensor). ``deskew``: a scan with per-point time is moved to its
@@ -78,8 +80,7 @@ class Odometry:
         self.config = self.model_dir.config
         if use_mask is not None:
             self.config = dataclasses.replace(self.config, use_mask=use_mask)
-        if points_l0 is not None:
-            self.config = self.config.at_points(points_l0)
+        self.config = self.config.deployed(points_l0, max_points_l0)
         self.preprocess_config = preprocess_config or PreprocessConfig.for_model(self.config)
         self.threads = thread_count(threads)  # the graphs' and the refinement kernel's
         options = session_options(self.threads)
@@ -111,6 +112,7 @@ class Odometry:
         self._previous: EncodedFrame | None = None
         self._world = np.eye(4)
         self._coasted: np.ndarray | None = None  # the steps coasted over since the previous frame (coast)
+        self._coasted_scans = 0  # how many
         self.last = StepRecord()
         self.pose_offset_s = 0.0  # the last pose's instant after its scan's stamp: the reference instant deskewing chose
         self.postprocess.reset()
@@ -141,8 +143,9 @@ class Odometry:
         and the prior composed (StepRecord.coasted)."""
         if self._previous is None:
             raise ValueError(f"coast: no scan registered yet, so there is no pose to coast from ({reason})")
-        step = np.eye(4) if self.last.step is None else self.last.step.copy()
+        step = np.eye(4) if self.last.motion is None else self.last.motion.copy()
         self._coasted = step if self._coasted is None else self._coasted @ step
+        self._coasted_scans += 1
         self._world = self._world @ step
         self.last = StepRecord(step=step, skipped=reason)
         self.pose_offset_s = 0.0
@@ -153,8 +156,9 @@ class Odometry:
         if self.refinement is not None and frame.refinement_cloud is None:
             raise ValueError("register_frame: the frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         current = self.encode(frame)
-        prior = self.last.step if self.constant_velocity_prior else None  # the previous step used (None at first)
-        coasted, self._coasted = self._coasted, None
+        prior = self.last.motion if self.constant_velocity_prior else None  # the previous motion used (None at first)
+        coasted, gap = self._coasted, self._coasted_scans + 1  # the intervals the pair spans
+        self._coasted, self._coasted_scans = None, 0
         if prior is not None and coasted is not None:  # the pair spans the coasted scans too
             prior = coasted @ prior
         self.last = StepRecord()
@@ -167,18 +171,21 @@ class Odometry:
             t1 = time.perf_counter()
             refined = None
             if self.refinement is not None:  # from the network's step and/or the prior (Refinement.starts)
-                refined = self.refine(current, self.local_map.target(), *self._starts(raw, prior, planes, coasted))
+                starts = self._starts(raw, prior, planes, gap)
+                refined = self.refine(current, self.local_map.target(), *starts.values())
+                won = list(starts)[refined.start] + (", coarse pass" if refined.coarse else "")
                 if self.deskew_again and frame.sweep is not None:  # the scan deskewed again by its own refined step
                     refined = self._refine_deskewed_again(current, refined, coasted)
                     planes = current.frame.ground_plane, self._previous.frame.ground_plane
             t2 = time.perf_counter()
             pair_fit = None if refined is None else partial(self.fit, current, self.local_map.target())  # for the guard
-            record = self.postprocess(raw if refined is None else refined.pose, *planes, coasted=coasted, pair_fit=pair_fit)
+            record = self.postprocess(raw if refined is None else refined.pose, *planes, coasted=coasted, pair_fit=pair_fit, gap=gap)
             if refined is not None:
-                record = dataclasses.replace(record, raw=raw, refined=refined.pose, refine_iterations=refined.iterations)
+                record = dataclasses.replace(record, raw=raw, refined=refined.pose, refine_iterations=refined.iterations, start_won=won,
+                                             fit=(refined.cost, refined.inlier_fraction))  # fmt: skip
             self.last = record
             self._world = self._world @ record.step
-            self._recent_steps = [*self._recent_steps, record.step][-DESKEW_STEPS:]
+            self._recent_steps = [*self._recent_steps, record.motion][-DESKEW_STEPS:]
             self.timings_ms["refine"] = (t2 - t1) * 1e3 if refined is not None else 0.0
             self.timings_ms["pose"] = (t1 - t0 + time.perf_counter() - t2) * 1e3  # network + post-processing
         self._previous = current  # its encoder outputs serve again when it is the target
@@ -209,17 +216,17 @@ class Odometry:
             self.local_map.reset()
             self.local_map.add(again.refinement_cloud, self._world, again.ground_plane)
 
-    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None, coasted: np.ndarray | None = None) -> list[np.ndarray]:
-        """Where the refinement starts: the network's step, the prior (the identity without one), or both
+    def _starts(self, raw: np.ndarray, prior: np.ndarray | None, planes=None, gap: int = 1) -> dict[str, np.ndarray]:
+        """Where the refinement starts, by name: the network's step, the prior (the identity without one), or both
         (the network's alone where the two lie within ``Refinement.same_start_m``); with ``planes``
         (streaming) a step the motion guard rejects is no start."""
         prior = np.eye(4) if prior is None else prior
         how = self.refinement.starts
-        if how == "prior" or (planes is not None and not self.postprocess.plausible(raw, *planes, coasted)):
-            return [prior]
+        if how == "prior" or (planes is not None and not self.postprocess.plausible(raw, *planes, gap=gap)):
+            return {"prior": prior}
         if how == "network" or motion_at_10m(np.linalg.inv(prior) @ raw) < self.refinement.same_start_m:
-            return [raw]
-        return [raw, prior]
+            return {"network": raw}
+        return {"network": raw, "prior": prior}
 
     # ----- one pair -----
     def estimate(self, source: Scan, target: Scan) -> np.ndarray:
@@ -227,7 +234,7 @@ class Odometry:
         src, tgt = self.encode(self.prepare(as_scan(source, "source"))), self.encode(self.prepare(as_scan(target, "target")))
         pose = self.estimate_encoded(src, tgt, finest_level=self.finest_level).pose
         if self.refinement is not None:  # as register's first pair: from the network's step and the identity
-            pose = self.refine(src, tgt, *self._starts(pose, None)).pose
+            pose = self.refine(src, tgt, *self._starts(pose, None).values()).pose
         return self.postprocess.align(pose, src.frame.ground_plane, tgt.frame.ground_plane)[0]
 
     # ----- steps -----
@@ -294,13 +301,17 @@ class Odometry:
         if source.frame.refinement_cloud is None or target_cloud is None:
             raise ValueError("refine: a frame has no refinement cloud; prepare its scan with Odometry.prepare (this Odometry refines)")
         with SINGLE_THREADED_BLAS, kernel_threads(self.threads):  # threads.py
-            return refine_from_starts(source.frame.refinement_cloud, target_cloud, [start, *more_starts], self.refinement or Refinement())
+            return refine_from_starts(source.frame.refinement_cloud, target_cloud, [start, *more_starts], self._settings(source))
 
     def fit(self, source: EncodedFrame, target: EncodedFrame | RefinementCloud, pose: np.ndarray) -> tuple[float, float]:
         """How ``pose`` fits the source scan's cloud to the target's (refine.fit_at): (robust cost, fraction matched)."""
         target_cloud = target if isinstance(target, RefinementCloud) else target.frame.refinement_cloud
         with kernel_threads(self.threads):
-            return fit_at(source.frame.refinement_cloud, target_cloud, pose, self.refinement or Refinement())
+            return fit_at(source.frame.refinement_cloud, target_cloud, pose, self._settings(source))
+
+    def _settings(self, source: EncodedFrame) -> Refinement:
+        """The refinement's settings at the source scan's scale (Refinement.for_scene)."""
+        return source.frame.refinement_cloud.settings or self.refinement or Refinement()
 
     def estimate_encoded(self, source: EncodedFrame, target: EncodedFrame, initial: np.ndarray | None = None, finest_level: int = 0) -> PairResult:
         """Coarse to fine (l = 3..0) from ``initial`` (default the identity): the source is warped by

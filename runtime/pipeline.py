@@ -22,9 +22,10 @@ from .io import Scan, ScanError
 from .metrics import evaluate_trajectory
 from .odometry import DEFAULT_INTERVAL_S, Odometry
 from .options import DeploymentOptions
-from .poses import truth_at_instants
+from .poses import poses_at, truth_at_instants
 from .preprocess import PreprocessError, UnusableScan
 from .process import resident_mb, stop_requests
+from .realtime import ReplayClock
 from .run_folder import TIMING_COLUMNS, PoseJournal, RunResult, RunWriteError, write_run
 from .run_mcap import RunRecording, check_mcap_output
 from .sources import open_sequence
@@ -47,6 +48,8 @@ class RunOptions:
     map: Path | None = None  # also write the registered scans, voxelised, as this PLY or PCD file (world_map.py)
     map_voxel_m: float = 0.2  # the map's voxel size
     map_points: int = 2_000_000  # at most this many voxels (~150 MB): the map's memory stays bounded on a long drive
+    realtime: bool = False  # replay the scans at their own rate and take the newest when the previous is done (realtime.py)
+    realtime_speed: float = 1.0  # the replay's rate against the recording's own
 
 
 def run_sequence(
@@ -98,31 +101,49 @@ def run_sequence(
     frames = np.arange(start, stop)
     if odometry is None:
         odometry = deployment.odometry(model_dir, sequence.frame_rate_hz, threads)
-    result = RunResult(Path(), sequence, frames, np.empty((0, 4, 4)), platform=odometry.platform.name)  # filled in frame by frame (_register)
+    result = RunResult(
+        Path(), sequence, frames, np.empty((0, 4, 4)), platform=odometry.platform.name, realtime=options.realtime
+    )  # filled in frame by frame (_register)
     missing = sequence.missing_scans(frames)
     lidar_poses = []
     t_start = time.perf_counter()
     t0 = time.perf_counter()
-    scans = prepared_frames(odometry, frames, sequence.read, options.overlap, sequence)
+    clock = ReplayClock(sequence.stamps(frames), options.realtime_speed) if options.realtime else None
+    scans = prepared_frames(odometry, frames, sequence.read, options.overlap, sequence, clock)
     stopped_by = None
     journal = PoseJournal(Path(out_root), sequence.name)  # each pose on disk as its frame finishes
     recording = RunRecording(options.mcap) if options.mcap is not None else None
     world_map = WorldMap(options.map_voxel_m, options.map_points) if options.map is not None else None
+
+    def publish(index: int, pose: np.ndarray, cloud=(None, None)) -> None:  # one scan's pose out: the journal, the MCAP file, the map
+        lidar_poses.append(pose)
+        stamp = float(result.pose_stamps([index])[0])
+        journal.add(sequence.to_gt_frame(pose[None])[0], stamp)
+        if recording is not None:  # the sensor's own frame: odom -> sensor
+            recording.add(stamp, pose, *cloud)
+        if world_map is not None and cloud[0] is not None:
+            world_map.add(pose, *cloud)
+
     with stop_requests() as signals, _discarded_on_error(journal, recording):  # until the run folder is written: a signal then only ends the loop
         with closing(scans), SINGLE_THREADED_BLAS:  # for the preparing thread too (threads.py)
             try:
-                for i, (index, frame, prepared_ms) in enumerate(scans):
-                    lidar_poses.append(_register(odometry, frame, index, int(missing[i]), prepared_ms, t0, result))
-                    stamp = float(result.pose_stamps([index])[0])
-                    journal.add(sequence.to_gt_frame(lidar_poses[-1][None])[0], stamp)
-                    cloud = (None, None) if isinstance(frame, UnusableScan) else (frame.xyz, frame.intensity)  # as the network saw it
-                    if recording is not None:  # the sensor's own frame: odom -> sensor
-                        recording.add(stamp, lidar_poses[-1], *cloud)
-                    if world_map is not None and cloud[0] is not None:
-                        world_map.add(lidar_poses[-1], *cloud)
+                for index, frame, prepared_ms in scans:
+                    position = int(index) - start
+                    passed = frames[len(lidar_poses) : position]  # --realtime: delivered while the frame before was in hand
+                    for _ in passed:
+                        odometry.coast("passed over to keep up with the sensor (--realtime); the step after spans it")
+                    pose = _register(odometry, frame, index, int(missing[len(lidar_poses) : position + 1].sum()), prepared_ms, t0, result)
+                    if clock is not None:
+                        result.latency_ms.append((time.perf_counter() - clock.delivered_at(position)) * 1e3)
+                    if len(passed):  # their poses between the two processed ones, by their stamps
+                        result.passed_scans += [int(f) for f in passed]
+                        around = result.pose_stamps([frames[len(lidar_poses) - 1], index])
+                        for scan_index, between in zip(passed, poses_at(np.stack([lidar_poses[-1], pose]), around, result.pose_stamps(passed))):
+                            publish(int(scan_index), between)
+                    publish(int(index), pose, (None, None) if isinstance(frame, UnusableScan) else (frame.xyz, frame.intensity))  # as the network saw it
                     t0 = time.perf_counter()
                     if on_frame:
-                        on_frame(i + 1, len(frames))
+                        on_frame(len(lidar_poses), len(frames))
                     if signals.requested:
                         stopped_by = "signal"
                         break
@@ -180,6 +201,8 @@ def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: 
             result.point_times = result.point_times or frame.point_times.to_dict()
             if frame.point_times.offset_s:
                 result.stamp_offsets_s[int(index)] = frame.point_times.offset_s
+    if odometry.last.start_won:
+        result.starts_won[odometry.last.start_won] = result.starts_won.get(odometry.last.start_won, 0) + 1
     if odometry.last.replaced:
         result.replaced_steps[int(index)] = odometry.last.replaced
     if odometry.last.overruled:
@@ -195,16 +218,18 @@ def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: 
     return pose
 
 
-def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object], Scan], overlap: bool = True, sequence=None):
+def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object], Scan], overlap: bool = True, sequence=None, clock: ReplayClock | None = None):
     """(item, prepared frame, {read, deskew, preprocess, pyramid} ms) for each item in order, the scan being
     ``read(item)`` and deskewed by the latest step known (``sequence``: its stamps give each scan's interval); with
     ``overlap`` the next one is read, and prepared, in a worker thread while the caller registers the current one (a
     queue of one). A scan that deskewing moves (it has point times) is prepared only when it is next, by the motion
     that includes the step just registered: the overlapped loop gives the sequential loop's poses. A scan with too
-    little in it to register gives its UnusableScan in place of the frame."""
+    little in it to register gives its UnusableScan in place of the frame. With a ``clock`` (realtime.py) the item
+    taken after each is the newest the clock has delivered when its read starts: the items between are passed over."""
     stamps = sequence.stamps(np.asarray(items)) if sequence is not None and len(items) else None
     rate = sequence.frame_rate_hz if sequence is not None else None
     typical = 1.0 / rate if rate else DEFAULT_INTERVAL_S
+    following = clock.next_position if clock is not None else lambda position: position + 1
 
     def fetch(position):
         t0 = time.perf_counter()
@@ -219,20 +244,22 @@ def prepared_frames(odometry: Odometry, items: Sequence, read: Callable[[object]
             return items[position], unusable, timings
         return items[position], frame, {**timings, **prepared}
 
-    def ahead(position):  # in the worker: the read, and the preparation where no step can change it
+    def ahead(after):  # in the worker: which scan comes next, its read, and its preparation where no step can change it
+        position = following(after)
         scan, timings = fetch(position)
-        return ReadAhead(scan, timings) if odometry.deskew and scan.time is not None else prepare(position, scan, timings, None)
+        return position, ReadAhead(scan, timings) if odometry.deskew and scan.time is not None else prepare(position, scan, timings, None)
 
+    position = -1
     if not overlap:
-        for position in range(len(items)):
+        while position + 1 < len(items):
+            position = following(position)
             yield prepare(position, *fetch(position), odometry.deskew_motion())
         return
     with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(ahead, 0)
-        for position in range(len(items)):
-            current = pending.result()
-            if position + 1 < len(items):
-                pending = pool.submit(ahead, position + 1)
+        pending = pool.submit(ahead, position) if len(items) else None
+        while pending is not None:
+            position, current = pending.result()
+            pending = pool.submit(ahead, position) if position + 1 < len(items) else None
             if isinstance(current, ReadAhead):  # prepared now, by the motion of every step registered so far
                 current = prepare(position, *current, odometry.deskew_motion())
             yield current

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy.linalg import expm, logm
 from scipy.spatial.transform import Rotation
 
 from .errors import SnowloError
@@ -20,6 +21,17 @@ def compose_steps(steps) -> np.ndarray:
     for step in steps:
         poses.append(poses[-1] @ step)
     return np.stack(poses)
+
+
+def step_power(step: np.ndarray, exponent: float) -> np.ndarray:
+    """``step`` (4, 4) to a real power on SE(3): the same screw motion, ``exponent`` times as far (1/2: the first half of
+    a step spanning two intervals at constant velocity)."""
+    if exponent == 1:
+        return np.array(step, dtype=np.float64)
+    twist = logm(np.asarray(step, dtype=np.float64)).real  # a rotation below 180 deg: the principal logarithm is real
+    out = expm(exponent * twist)
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
 
 
 def poses_at(poses: np.ndarray, stamps: np.ndarray, instants: np.ndarray) -> np.ndarray:

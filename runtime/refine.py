@@ -34,9 +34,10 @@ class Refinement:
     # from the constant-velocity prior and keeps the lower cost; "network": the network's step where
     # the motion guard accepts it, else the prior; "prior": the prior alone (the network unused: an ablation)
     starts: Literal["both", "network", "prior"] = "both"
-    # two starts this close (a point 10 m away moved by less, as min_update_m) end in the same basin: the
-    # network's alone is refined (one run of the iterations saved per step where the network agrees with the prior)
-    same_start_m: float = 0.05
+    # two starts this close (a point 10 m away moved by less, as min_update_m) end in the same basin: the network's
+    # alone is refined (the iterations from the prior saved where the network agrees with it; 0.05 until 2026-12-22:
+    # 0.3 took ~20 ms off a 10 Hz frame and changed no held-out set by more than 0.04 points, docs/paper-silent.md)
+    same_start_m: float = 0.3
     # a wider first pass: from a start ~2 m off (a constant-velocity prior lost on an open road, a network step far
     # off) most true neighbours lie beyond max_distance_m and the iterations settle in a nearer, wrong basin (rural
     # snow: the fine pass from a near-zero prior 2 m short, at twice the cost of the true pose). A pass with this
@@ -62,6 +63,12 @@ class Refinement:
     normal_max_nn: int = 30
     min_neighbours: int = 5  # a voxel with fewer within normal_radius_m (itself included) has no reliable normal
     min_spread: float = 0.1  # middle / largest eigenvalue of its neighbourhood below this: a line, no normal
+    # the lengths above are a car's, for a scan whose 90th-percentile range is scale_reference_m or more (every scan
+    # of every outdoor set measured: 13.4-51 m). A smaller scene (a room: 4-12 m) scales voxel_m, normal_radius_m,
+    # max_distance_m, kernel_m and the coarse pass's reach and scale with it, to min_scale of them at least
+    # (for_scene; docs/paper-silent.md). None: the lengths as they are, whatever the scene
+    scale_reference_m: float | None = 12.0
+    min_scale: float = 0.25
 
     def __post_init__(self):
         positive = (self.max_distance_m, self.kernel_m, self.coarse_kernel_m, self.map_ground_band_m, self.range_m, self.voxel_m, self.normal_radius_m)
@@ -79,10 +86,26 @@ class Refinement:
             or not self.same_start_m >= 0
             or self.normal_max_nn < 3
             or not 0 <= self.min_spread <= 1
+            or not 0 < self.min_scale <= 1
+            or (self.scale_reference_m is not None and not self.scale_reference_m > 0)
         ):
             needs = "max_iterations, coarse_iterations and map_scans >= 1, positive distances, 0 <= min_range_m < range_m, min_update_m and same_start_m >= 0, "
-            needs += "normal_max_nn >= 3 and 0 <= min_spread <= 1"
+            needs += "normal_max_nn >= 3, 0 <= min_spread <= 1, 0 < min_scale <= 1 and a positive scale_reference_m (or None)"
             raise ValueError(f"Refinement: needs {needs}, got {self}")
+
+    def for_scene(self, range2: np.ndarray) -> Refinement:
+        """These settings at the scale of a scan whose points lie at these squared ranges (within the crop): the
+        lengths times its 90th-percentile range / scale_reference_m, within min_scale..1."""
+        if self.scale_reference_m is None or not len(range2):
+            return self
+        scale = float(np.clip(np.sqrt(np.percentile(range2, 90)) / self.scale_reference_m, self.min_scale, 1.0))
+        if scale == 1.0:
+            return self
+        lengths = ("voxel_m", "normal_radius_m", "max_distance_m", "kernel_m", "coarse_kernel_m")
+        scaled = {name: getattr(self, name) * scale for name in lengths}
+        if self.coarse_distance_m is not None:
+            scaled["coarse_distance_m"] = self.coarse_distance_m * scale
+        return replace(self, **scaled)
 
 
 @dataclass
@@ -92,24 +115,27 @@ class RefinementCloud:
     xyz: np.ndarray  # (V, 3) float32 voxel means
     normals: np.ndarray  # (V, 3) float32, unit, facing the sensor
     index: NearestIndex | None  # over xyz, cells of the refinement's reach (nearest.py); None: no usable voxel
+    settings: Refinement | None = None  # the refinement's settings at this scan's scale (Refinement.for_scene)
 
 
 def refinement_cloud(xyz: np.ndarray, intensity: np.ndarray | None, config: Refinement = Refinement(), mask_ratio: float | None = None) -> RefinementCloud:
     """The scan's finite points from ``min_range_m`` to ``range_m`` that pass the intensity mask (``mask_ratio``, paper
-    eq. mask; None or no intensity: all), as ``voxel_m`` voxel means with a defined normal."""
+    eq. mask; None or no intensity: all), as ``voxel_m`` voxel means with a defined normal, every length of ``config``
+    at the scan's scale (Refinement.for_scene; the cloud's ``settings``)."""
     xyz = np.asarray(xyz)
     with np.errstate(invalid="ignore", over="ignore"):  # NaN or inf coordinates: a range never within the crop
         range2 = np.einsum("ij,ij->i", xyz, xyz)
         keep = (range2 <= config.range_m**2) & (range2 >= config.min_range_m**2)
     if mask_ratio is not None and intensity is not None and keep.any():
         keep &= intensity_mask(np.nan_to_num(np.asarray(intensity)), mask_ratio)
+    config = config.for_scene(range2[keep])
     voxels, _ = voxel_downsample(xyz[keep], config.voxel_m)
     if len(voxels) < config.min_neighbours:  # nothing to register on: refine_clouds keeps the start
-        return RefinementCloud(np.empty((0, 3), np.float32), np.empty((0, 3), np.float32), None)
+        return RefinementCloud(np.empty((0, 3), np.float32), np.empty((0, 3), np.float32), None, config)
     normals, spread, count = normals_and_spread_at(voxels, voxels, config.normal_radius_m, config.normal_max_nn, search="grid")
     usable = (count >= config.min_neighbours) & (spread >= config.min_spread)
     points = np.ascontiguousarray(voxels[usable], dtype=np.float32)
-    return RefinementCloud(points, normals[usable].astype(np.float32), NearestIndex(points, config.max_distance_m) if len(points) else None)
+    return RefinementCloud(points, normals[usable].astype(np.float32), NearestIndex(points, config.max_distance_m) if len(points) else None, config)
 
 
 @dataclass
@@ -118,6 +144,8 @@ class RefinedStep:
     iterations: int
     inlier_fraction: float  # of the weighted source points, those with a neighbour within max_distance_m at the end
     cost: float = 1.0  # the weighted mean kernel loss at the end: rho(r) / rho(inf) in 0..1, 1 for no neighbour
+    start: int = 0  # refine_from_starts: which of its starts the kept end came from
+    coarse: bool = False  # and whether through the coarse pass
 
 
 def refine_step(
@@ -206,8 +234,8 @@ def refine_from_starts(source: RefinementCloud, target: RefinementCloud, starts:
         return any(motion_at_10m(np.linalg.inv(end.pose) @ step.pose) < config.same_start_m for end in ends)
 
     iterations = 0
-    for start in starts:
-        fine = run(start, config)
+    for which, start in enumerate(starts):
+        fine = replace(run(start, config), start=which)
         iterations += fine.iterations
         new_basin = not known(fine)
         ends.append(fine)
@@ -216,7 +244,7 @@ def refine_from_starts(source: RefinementCloud, target: RefinementCloud, starts:
         wide = run(start, coarse_config)
         iterations += wide.iterations
         if not known(wide):
-            from_coarse = run(wide.pose, config)
+            from_coarse = replace(run(wide.pose, config), start=which, coarse=True)
             iterations += from_coarse.iterations
             ends.append(from_coarse)
     return replace(min(ends, key=lambda r: r.cost), iterations=iterations)

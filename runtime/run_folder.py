@@ -24,6 +24,7 @@ from .files import OutputExistsError, json_text, publish_mode, rename_no_replace
 from .odometry import Odometry
 from .poses import format_kitti, format_tum
 from .process import peak_rss_mb
+from .realtime import latency_summary
 from .sources import ScanSequence
 
 TIMING_COLUMNS = ("read", "deskew", "preprocess", "pyramid", "refine_cloud", "encoder", "pose", "refine")
@@ -40,6 +41,10 @@ class RunResult:
     overruled_steps: dict[int, str] = field(default_factory=dict)  # frame -> the translation change limit its step broke, kept by its fit
     skipped_scans: dict[int, str] = field(default_factory=dict)  # frame -> why it had nothing to register (coasted over)
     missing_scans: dict[int, int] = field(default_factory=dict)  # frame -> scans missing before it by the timestamps (bridged)
+    starts_won: dict[str, int] = field(default_factory=dict)  # refinement start -> how many refined steps came from it
+    realtime: bool = False  # replayed at the recording's rate, the newest scan taken each time (realtime.py)
+    passed_scans: list[int] = field(default_factory=list)  # --realtime: scans passed over to keep up, their poses interpolated
+    latency_ms: list[float] = field(default_factory=list)  # --realtime: each processed scan's delivery to its pose
     ground_aligned_steps: int = 0  # steps whose z, roll, pitch came from the two ground planes
     ground_skipped: dict[int, str] = field(default_factory=dict)  # frame -> why the ground alignment (on) left its step
     point_times: dict | None = None  # how the first deskewed scan's times were read (deskew.PointTimes), None: no scan was
@@ -73,6 +78,12 @@ class RunResult:
     def frames_per_second(self) -> float:
         return len(self.frames) / self.wall_s if self.wall_s else float("nan")
 
+    def realtime_summary(self) -> dict | None:
+        """--realtime: frames processed against delivered, the latency percentiles, the scans passed over (None: not)."""
+        if not self.realtime:
+            return None
+        return {**latency_summary(self.latency_ms, len(self.frames) - len(self.passed_scans), len(self.frames)), "passed_scans": self.passed_scans}
+
     def summary(self) -> dict:
         """What ``snowlo run`` prints (``--json``): the run folder, median stage times, post-processing, metrics."""
         return {
@@ -90,6 +101,8 @@ class RunResult:
             "overruled_steps": {str(k): v for k, v in self.overruled_steps.items()},
             "skipped_scans": {str(k): v for k, v in self.skipped_scans.items()},
             "missing_scans": {str(k): v for k, v in self.missing_scans.items()},
+            "refinement_starts_won": self.starts_won,
+            "realtime": self.realtime_summary(),
             "mostly_replaced": self.mostly_replaced,
             "mcap": str(self.mcap) if self.mcap else None,
             "map": {"file": str(self.map), "points": self.map_points, "full": self.map_full} if self.map else None,
@@ -259,6 +272,7 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "motion_prior": "constant velocity" if odometry.constant_velocity_prior else "identity",
         "refinement": dataclasses.asdict(odometry.refinement) if odometry.refinement else "off",
         "network_finest_level": odometry.finest_level,
+        "network_points_l0": odometry.config.points_per_level[0],
         "ground_alignment": dataclasses.asdict(post.ground_alignment) if post.ground_alignment else "off",
         "ground_aligned_steps": r.ground_aligned_steps,
         "ground_skipped_steps": {str(k): v for k, v in r.ground_skipped.items()},
@@ -270,6 +284,8 @@ def _metadata(r: RunResult, model_dir, threads, odometry: Odometry) -> dict:
         "overruled_steps": {str(k): v for k, v in r.overruled_steps.items()},
         "skipped_scans": {str(k): v for k, v in r.skipped_scans.items()},
         "missing_scans": {str(k): v for k, v in r.missing_scans.items()},
+        "refinement_starts_won": r.starts_won,
+        "realtime": r.realtime_summary(),
         "mostly_replaced": r.mostly_replaced,
         "metrics": r.metrics,
     }

@@ -9,6 +9,7 @@ import numpy as np
 
 from .ground import GroundAlignment, align_to_ground
 from .motion_guard import MotionGuard, MotionLimits, PoseFit
+from .poses import step_power
 
 
 @dataclass
@@ -24,10 +25,19 @@ class StepRecord:
     overruled: str | None = None  # the translation change limit the step broke, kept by its fit (MotionLimits.overrule_fit_ratio), or None
     refined: np.ndarray | None = None  # after refine.py (None: refinement off), before the ground alignment
     refine_iterations: int = 0
+    start_won: str | None = None  # which refinement start the refined step came from: network | prior (", coarse pass")
+    fit: tuple[float, float] | None = None  # the refined step's (robust cost, fraction of voxels matched) on the local map (RefinedStep)
     skipped: str | None = None  # why the scan had no frame (Odometry.coast): its step is the previous step used
     # the steps coasted over between this pair's target and source (their product; None: adjacent scans). raw,
     # refined and planes are the pair's, across them; step is from the last coasted scan's pose
     coasted: np.ndarray | None = None
+    # the motion per frame interval that the next pair starts from and the guard holds the next step against: the
+    # step itself, or across coasted scans the pair's mean per interval (per_interval). None for the first scan
+    motion: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.motion is None:
+            self.motion = self.step
 
 
 class StepPostprocess:
@@ -54,32 +64,34 @@ class StepPostprocess:
             return None
         return "no ground plane in a scan" if source_plane is None or target_plane is None else "the two ground planes disagree"
 
-    def plausible(self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None) -> bool:
+    def plausible(self, raw: np.ndarray, source_plane, target_plane, gap: int = 1) -> bool:
         """Would the guard accept ``raw`` now (after the ground alignment)? Changes no state."""
-        return self.guard is None or self.guard.violation(self._one_step(self.align(raw, source_plane, target_plane)[0], coasted)) is None
+        return self.guard is None or self.guard.violation(per_interval(self.align(raw, source_plane, target_plane)[0], gap), gap) is None
 
-    def __call__(self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None, pair_fit: PoseFit | None = None) -> StepRecord:
-        """``coasted``: the steps of scans coasted over since the target (StepRecord.coasted): the guard
-        judges, and the record keeps, the one step from the last of them. ``pair_fit(pose)``: how a pose of the pair
+    def __call__(
+        self, raw: np.ndarray, source_plane, target_plane, coasted: np.ndarray | None = None, pair_fit: PoseFit | None = None, gap: int = 1
+    ) -> StepRecord:
+        """``gap``: the intervals the pair spans, 1 + the scans coasted over since its target (``coasted``, their steps'
+        product; StepRecord.coasted): the guard judges (MotionGuard.check), and the record keeps, the pair's step per
+        interval (its ``gap``-th root: the mean motion of the gap) as ``motion``, and as ``step`` what it leaves from the
+        last coasted scan's pose. ``pair_fit(pose)``: how a pose of the pair
         fits its scans (refine.fit_at; None: unknown): the guard may keep a step that fits far better than its
         replacement (MotionLimits.overrule_fit_ratio)."""
         step, aligned = self.align(raw, source_plane, target_plane)
-        step = self._one_step(step, coasted)
+        step = per_interval(step, gap)  # the guard judges the motion per interval
         replaced = overruled = None
         if self.guard is not None:  # an implausible step becomes the previous one, unless the scans say otherwise
-            fit = None if pair_fit is None else lambda one_step: pair_fit(self._pair_step(one_step, coasted))  # noqa: E731
-            step, replaced = self.guard.check(step, fit)
+            fit = None if pair_fit is None else lambda one_step: pair_fit(np.linalg.matrix_power(one_step, gap))  # noqa: E731
+            step, replaced = self.guard.check(step, fit, gap)
             overruled = self.guard.overruled
         skipped = self.ground_skipped(aligned, source_plane, target_plane)
-        return StepRecord(raw, step, (source_plane, target_plane), aligned, skipped, replaced, overruled, coasted=coasted)
-
-    @staticmethod
-    def _one_step(pair_step: np.ndarray, coasted: np.ndarray | None) -> np.ndarray:
-        return pair_step if coasted is None else np.linalg.inv(coasted) @ pair_step
-
-    @staticmethod
-    def _pair_step(one_step: np.ndarray, coasted: np.ndarray | None) -> np.ndarray:
-        return one_step if coasted is None else coasted @ one_step
+        from_coasted = step if coasted is None else np.linalg.inv(coasted) @ np.linalg.matrix_power(step, gap)
+        return StepRecord(raw, from_coasted, (source_plane, target_plane), aligned, skipped, replaced, overruled, coasted=coasted, motion=step)
 
 
-__all__ = ["StepPostprocess", "StepRecord"]
+def per_interval(pair_step: np.ndarray, gap: int) -> np.ndarray:
+    """The step per interval of a pair that spans ``gap`` intervals, at constant velocity across them."""
+    return pair_step if gap == 1 else step_power(pair_step, 1.0 / gap)
+
+
+__all__ = ["StepPostprocess", "StepRecord", "per_interval"]

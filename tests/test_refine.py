@@ -238,12 +238,13 @@ def test_two_starts_this_close_are_refined_once(exported_small):
 
     _, model_dir = exported_small
     prior = se3(rz=0.01, t=(1.0, 0.1, 0.0))
-    close, apart = prior @ se3(t=(0.02, 0.0, 0.0)), prior @ se3(t=(0.3, 0.0, 0.0))
+    close, apart = prior @ se3(t=(0.02, 0.0, 0.0)), prior @ se3(t=(0.5, 0.0, 0.0))
     both = Odometry(model_dir, threads=1)
-    assert [s is close for s in both._starts(close, prior)] == [True]
-    assert [s is apart for s in both._starts(apart, prior)] == [True, False]
-    assert len(Odometry(model_dir, threads=1, refinement=Refinement(same_start_m=0.0))._starts(close, prior)) == 2
-    assert [s is prior for s in Odometry(model_dir, threads=1, refinement=Refinement(starts="prior"))._starts(close, prior)] == [True]
+    assert {name: s is close for name, s in both._starts(close, prior).items()} == {"network": True}
+    assert {name: s is apart for name, s in both._starts(apart, prior).items()} == {"network": True, "prior": False}
+    assert list(Odometry(model_dir, threads=1, refinement=Refinement(same_start_m=0.0))._starts(close, prior)) == ["network", "prior"]
+    only_prior = Odometry(model_dir, threads=1, refinement=Refinement(starts="prior"))._starts(close, prior)
+    assert {name: s is prior for name, s in only_prior.items()} == {"prior": True}
 
 
 def test_the_kernel_sums_the_literal_equations_the_same_on_any_number_of_threads():
@@ -297,3 +298,26 @@ def test_fit_at_scores_a_pose_as_the_refinement_scores_its_end():
     assert 2 * fit_at(source, target, truth)[0] < fit_at(source, target, short)[0] < 1.0
     nothing = RefinementCloud(np.empty((0, 3), np.float32), np.empty((0, 3), np.float32), None)
     assert fit_at(source, nothing, truth) == (1.0, 0.0)
+
+
+def test_a_small_scene_scales_the_refinement_and_an_outdoor_one_keeps_a_cars_lengths():
+    # the 90th-percentile range of a room's scan (4 m x 4 m box: ~2.6 m) scales every length by it / 12 m,
+    # no lower than min_scale; a street's (points out to 40 m) keeps the defaults, the same object
+    rng = np.random.default_rng(3)
+    room = rng.uniform(-3.0, 3.0, size=(20000, 3))
+    street = rng.uniform(-40.0, 40.0, size=(20000, 3))
+    config = Refinement()
+    assert config.for_scene(np.einsum("ij,ij->i", street, street)) is config
+    range2 = np.einsum("ij,ij->i", room, room)
+    expected = max(np.sort(np.sqrt(range2))[int(0.9 * (len(range2) - 1))] / 12.0, config.min_scale)
+    scaled = config.for_scene(range2)
+    assert scaled.voxel_m == pytest.approx(0.5 * expected, rel=1e-3) and scaled.max_distance_m == pytest.approx(expected, rel=1e-3)
+    assert scaled.coarse_distance_m == pytest.approx(2.0 * expected, rel=1e-3) and scaled.kernel_m == pytest.approx(0.3 * expected, rel=1e-3)
+    assert scaled.range_m == config.range_m and scaled.max_iterations == config.max_iterations  # only lengths of the scene
+    tiny = config.for_scene(range2 / 100.0)
+    assert tiny.voxel_m == pytest.approx(0.5 * config.min_scale)  # bounded below
+    assert Refinement(scale_reference_m=None).for_scene(range2).voxel_m == 0.5
+    cloud = refinement_cloud(room, None, config)  # the cloud is built, and refined, at its own scale
+    assert cloud.settings.voxel_m == pytest.approx(scaled.voxel_m, rel=0.02) and cloud.index.cell == pytest.approx(cloud.settings.max_distance_m)
+    with pytest.raises(ValueError, match="min_scale"):
+        Refinement(min_scale=0.0)

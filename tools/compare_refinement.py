@@ -4,9 +4,9 @@
 
 Prints t_rel, r_rel and the guard's replacements of "snowlo (runtime)" with the defaults and with
 ``Refinement(FIELD=VALUE, ...)`` (``--set``) and ``MotionLimits`` fields (``--guard``), one line per simulated
-sequence with ground truth (``--platform``: what carries the sensor); ``--finest-level`` stops the changed row's network early; ``--time N`` also times
-both on the first N scans, interleaved in one process. How the refinement's settings were chosen on
-development seeds (docs/paper-silent.md).
+sequence with ground truth (``--platform``: what carries the sensor); ``--finest-level`` / ``--points`` set the
+changed row's network; ``--peers`` adds KISS-ICP and the network alone; ``--time N`` also times both on the first N
+scans, interleaved in one process. How the refinement's settings were chosen on development seeds (docs/paper-silent.md).
 """
 
 from __future__ import annotations
@@ -44,19 +44,27 @@ def main() -> None:
     parser.add_argument("sequences", type=Path, nargs="+")
     parser.add_argument("--set", dest="settings", action="append", default=[], type=setting_parser("--set", Refinement), metavar="FIELD=VALUE")
     parser.add_argument("--guard", action="append", default=[], type=setting_parser("--guard", MotionLimits), metavar="FIELD=VALUE")
-    parser.add_argument("--finest-level", type=int, default=0, choices=range(4), help="the changed row's network stops at this level (Odometry's finest_level)")
+    parser.add_argument("--finest-level", type=int, default=None, choices=range(4), help="the changed row's finest network level (default: the deployment's)")
+    parser.add_argument("--points", type=int, default=None, help="the changed row's network at this N0 (default: the deployment's)")
+    parser.add_argument("--threads", type=int, default=None, help="graph and kernel threads per run (1: two runs side by side on two cores)")
     parser.add_argument("--platform", default="car", help="what carries the sensor in every sequence (platforms.py): car, robot, handheld")
     parser.add_argument("--time", type=int, default=0, metavar="N", help="also time both on the first N scans, interleaved")
+    parser.add_argument("--peers", action="store_true", help="also KISS-ICP and the network alone from the prior (as deployed) on each sequence")
     args = parser.parse_args()
     changed = Refinement(**dict(args.settings))
-    rows = {"default": DeploymentOptions(), "changed": DeploymentOptions(refinement=changed, guard_settings=tuple(args.guard), finest_level=args.finest_level)}
-    print(f"changed: {changed}" + (f", guard {dict(args.guard)}" if args.guard else "") + (f", finest level {args.finest_level}" if args.finest_level else ""))
+    network = {"finest_level": args.finest_level, "points_l0": args.points}
+    rows = {"default": DeploymentOptions(), "changed": DeploymentOptions(refinement=changed, guard_settings=tuple(args.guard), **network)}
+    print(f"changed: {changed}" + (f", guard {dict(args.guard)}" if args.guard else "") + "".join(f", {k} {v}" for k, v in network.items() if v is not None))
     for seq in args.sequences:
         cells = []
         for label, variant in rows.items():
             methods.SNOWLO_VARIANTS[label] = variant  # compare_methods looks a snowlo row up by name
-            r = methods.compare_methods(args.model_dir, seq, methods=(label,), platform=args.platform)[1][label]
-            cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, guard {r.replaced:3d} (kept by fit {r.overruled})")
+            r = methods.compare_methods(args.model_dir, seq, args.threads, methods=(label,), platform=args.platform)[1][label]
+            cells.append(f"{label} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, ATE {r.ate:.3f} m, guard {r.replaced:3d} (kept by fit {r.overruled})")
+        if args.peers:
+            peers = ("KISS-ICP", "network only, from the prior")
+            for name, r in methods.compare_methods(args.model_dir, seq, args.threads, methods=peers, platform=args.platform)[1].items():
+                cells.append(f"{name} {r.t_rel:6.2f} % / {r.r_rel:6.2f} deg/100 m, ATE {r.ate:.3f} m")
         print(f"{seq.name:40s} " + " | ".join(cells), flush=True)
         if args.time:
             print(" " * 41 + interleaved_timing(args.model_dir, seq, rows, args.time), flush=True)
