@@ -67,7 +67,7 @@ def test_compare_runs_two_exports_side_by_side(exported_small, logs, tmp_path):
 
     model = load_checkpoint(exported_small[0])
     with torch.no_grad():
-        model.flow_heads[0].to_flow.weight.mul_(0.5)  # another checkpoint: other weights, the same architecture
+        model.flow_heads[1].to_flow.weight.mul_(0.5)  # another checkpoint: other weights in a level deployed at 10 Hz (level 1)
     other = export_model(save_checkpoint(model, tmp_path / "other.pt"), tmp_path / "other")
     out = run_cli("fleet", str(exported_small[1]), str(logs / "vehicle-a"), "--compare", str(other), "--out", str(tmp_path / "out"), "--cpus", "2", "--json")
     summary = _summary(out)
