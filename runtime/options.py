@@ -31,7 +31,8 @@ class DeploymentOptions:
     prior: bool = True  # each pair starts from the previous step (constant velocity); False: the identity
     # how much of the network runs (docs/paper-silent.md, "how far the network runs in deployment"): the finest level of
     # its coarse-to-fine estimate (0: all four, as parity compares) and its N0 (the levels below scaled alike). None: by
-    # the frame rate (network_at): at fast_from_hz or more, FAST_NETWORK, the frame budget's; below, the whole network
+    # the frame rate (network_at): at fast_from_hz or more and with the refinement, FAST_NETWORK, the frame budget's;
+    # below, or without the refinement, the whole network
     finest_level: int | None = None
     points_l0: int | None = None
     fast_from_hz: float | None = 5.0
@@ -46,8 +47,10 @@ class DeploymentOptions:
         platform(self.platform)  # a name it knows
 
     def network_at(self, frame_rate_hz: float | None) -> tuple[int, int | None, int | None]:
-        """(finest level, N0 or None for the model's, at most this N0 or None) at the data's frame rate (None: 10 Hz)."""
-        fast = self.fast_from_hz is not None and (frame_rate_hz or 1.0 / DEFAULT_INTERVAL_S) >= self.fast_from_hz
+        """(finest level, N0 or None for the model's, at most this N0 or None) at the data's frame rate (None: 10 Hz).
+        The fast network only before the refinement, which absorbs what it gives up: alone, the network runs whole."""
+        rate = frame_rate_hz or 1.0 / DEFAULT_INTERVAL_S
+        fast = self.refinement is not None and self.fast_from_hz is not None and rate >= self.fast_from_hz
         finest, most = FAST_NETWORK if fast else (0, None)
         return (finest if self.finest_level is None else self.finest_level), self.points_l0, most
 

@@ -16,6 +16,7 @@ def test_the_network_runs_to_level_1_at_4096_points_at_10_hz_and_whole_below_5_h
     assert deployed.network_at(5.0)[0] == 1 and deployed.network_at(4.99) == (0, None, None) == deployed.network_at(2.0)
     assert DeploymentOptions(finest_level=2, points_l0=2048).network_at(2.0) == (2, 2048, None)  # the user's choice wins
     assert DeploymentOptions(fast_from_hz=None).network_at(10.0) == (0, None, None)
+    assert DeploymentOptions(refinement=None).network_at(10.0) == (0, None, None)  # the network alone runs whole
     paper = ModelConfig()  # N0 8192: capped at 4096; a smaller model keeps its own
     assert paper.deployed(None, 4096).points_per_level == (4096, 1024, 256, 64)
     assert ModelConfig.small().deployed(None, 4096) == ModelConfig.small()
