@@ -280,7 +280,7 @@ def test_every_row_of_the_accuracy_report_runs_and_the_replayed_rows_match_their
     methods = tuple(m for m in REPORT_METHODS if m != "KISS-ICP")  # an optional peer
     _, results, _ = compare_methods(model_dir, sequence, threads=1, methods=methods)
     assert set(results) == set(methods) and all(np.isfinite(r.poses).all() for r in results.values())
-    deployed_level = DeploymentOptions().network_at(10.0)[0]  # the simulated drive's 10 Hz
+    deployed_level = DeploymentOptions(refinement=None).network_at(10.0)[0]  # the simulated drive's 10 Hz, no refinement: the whole network
     streamed = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=None, finest_level=deployed_level)
     seq = open_sequence(sequence)
     poses = np.stack([streamed.register(seq.read(i)) for i in range(len(seq))])
@@ -333,7 +333,7 @@ def test_a_scan_with_too_little_to_register_is_coasted_over(sequence, exported_s
     from snowlo.evaluation.methods import compare_methods
 
     _, replayed, _ = compare_methods(model_dir, cut, threads=1, methods=("network + ground alignment",))
-    deployed_level = DeploymentOptions().network_at(10.0)[0]  # the simulated drive's 10 Hz
+    deployed_level = DeploymentOptions(refinement=None).network_at(10.0)[0]  # the simulated drive's 10 Hz, no refinement: the whole network
     streamed = Odometry(model_dir, threads=1, motion_limits=None, constant_velocity_prior=False, refinement=None, finest_level=deployed_level)
     seq = open_sequence(cut)
     np.testing.assert_allclose(replayed["network + ground alignment"].poses, np.stack([streamed.register(seq.read(i)) for i in range(6)]), atol=1e-9)
