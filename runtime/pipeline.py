@@ -130,9 +130,7 @@ def run_sequence(
                 for index, frame, prepared_ms in scans:
                     position = int(index) - start
                     passed = frames[len(lidar_poses) : position]  # --realtime: delivered while the frame before was in hand
-                    for _ in passed:
-                        odometry.coast("passed over to keep up with the sensor (--realtime); the step after spans it")
-                    pose = _register(odometry, frame, index, int(missing[len(lidar_poses) : position + 1].sum()), prepared_ms, t0, result)
+                    pose = _register(odometry, frame, index, int(missing[len(lidar_poses) : position + 1].sum()), len(passed), prepared_ms, t0, result)
                     if clock is not None:
                         result.latency_ms.append((time.perf_counter() - clock.delivered_at(position)) * 1e3)
                     if len(passed):  # their poses between the two processed ones, by their stamps
@@ -180,13 +178,15 @@ def _discarded_on_error(journal: PoseJournal, recording: RunRecording | None):
         raise
 
 
-def _register(odometry: Odometry, frame, index: int, missing: int, prepared_ms: dict, t0: float, result: RunResult) -> np.ndarray:
-    """One frame of the run loop: its world pose; into ``result``: the scans ``missing`` before it (coasted
-    over), its own coasting (``frame`` an UnusableScan, as prepared_frames gives it) or the guard's
-    replacement, and its timings row."""
+def _register(odometry: Odometry, frame, index: int, missing: int, passed: int, prepared_ms: dict, t0: float, result: RunResult) -> np.ndarray:
+    """One frame of the run loop: its world pose; into ``result``: the scans ``missing`` before it and those ``passed``
+    over (--realtime; both coasted over), its own coasting (``frame`` an UnusableScan, as prepared_frames gives it) or
+    the guard's replacement, and its timings row."""
     odometry.timings_ms.clear()
     for _ in range(missing):  # dropped by the recording: coasted over, no pose of their own
         odometry.coast(f"{missing} scans missing before frame {index} by the timestamps")
+    for _ in range(passed):  # the step after spans them; their poses are interpolated once it is known
+        odometry.coast("passed over to keep up with the sensor (--realtime)")
     if missing:
         result.missing_scans[int(index)] = missing
     if isinstance(frame, UnusableScan):

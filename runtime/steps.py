@@ -91,7 +91,7 @@ class StepPostprocess:
 
 def per_interval(pair_step: np.ndarray, gap: int) -> np.ndarray:
     """The step per interval of a pair that spans ``gap`` intervals, at constant velocity across them."""
-    return pair_step if gap == 1 else step_power(pair_step, 1.0 / gap)
+    return step_power(pair_step, 1.0 / gap)
 
 
 __all__ = ["StepPostprocess", "StepRecord", "per_interval"]
